@@ -1,0 +1,14 @@
+//! propguard-core: the pure pieces every part of PropGuard agrees on.
+//!
+//! Nothing here does I/O, spawns threads or reads a clock. Frames follow
+//! MAVLink: world NED, body FRD, and a rotation `R` maps body → world.
+//! Units are in names (`thrust_n`, `rate_rad_s`, `dt_s`).
+
+pub mod airframe;
+pub mod control;
+pub mod frame;
+pub mod motors;
+pub mod observation;
+
+pub use airframe::{Airframe, AirframeError};
+pub use motors::{Motor, MotorHealth, Spin};

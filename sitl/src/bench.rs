@@ -1,0 +1,1 @@
+//! Physics benchmark (filled in below).
