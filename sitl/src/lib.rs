@@ -8,6 +8,7 @@
 
 pub mod batch;
 pub mod bench;
+pub mod demo;
 pub mod disturbance;
 pub mod failure;
 pub mod fc;
