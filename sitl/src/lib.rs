@@ -14,6 +14,7 @@ pub mod failure;
 pub mod fc;
 pub mod physics;
 pub mod sim;
+pub mod truth_log;
 
 pub use batch::BatchSim;
 pub use failure::{Failure, FailureSchedule};
