@@ -141,8 +141,30 @@ impl Extras {
     }
 }
 
-/// Advance one vehicle by one control period, holding `command`.
-/// `steps` is the physics-step counter (vehicle time = steps × dt).
+/// Advance one vehicle by one physics step, holding `command`. The wind
+/// changes at the start of each control period. `steps` is the physics-step
+/// counter (vehicle time = steps × dt). Returns a failure applied in this step.
+pub(crate) fn substep(
+    shared: &Shared,
+    body: &mut BodyState,
+    contact: &mut Contact,
+    extras: &mut Extras,
+    steps: &mut u64,
+    command: &[f64; MOTOR_COUNT],
+) -> Option<Failure> {
+    if let Some(w) = &shared.wind {
+        if *steps % u64::from(shared.substeps) == 0 {
+            extras.wind_ned_m_s = step_wind(w, &mut extras.gust_ned_m_s, shared.control_dt_s, &mut extras.wind_rng);
+        }
+    }
+    *steps += 1;
+    let t_s = *steps as f64 * shared.params.dt_s;
+    let applied = extras.failures.apply_due(t_s, &mut extras.health_scale);
+    physics::step(&shared.params, body, contact, command, &extras.health_scale, &extras.wind_ned_m_s, t_s);
+    applied
+}
+
+/// Advance one vehicle by one control period (all its physics steps).
 /// Returns the last failure applied in this period, if any.
 pub(crate) fn advance(
     shared: &Shared,
@@ -152,17 +174,9 @@ pub(crate) fn advance(
     steps: &mut u64,
     command: &[f64; MOTOR_COUNT],
 ) -> Option<Failure> {
-    if let Some(w) = &shared.wind {
-        extras.wind_ned_m_s = step_wind(w, &mut extras.gust_ned_m_s, shared.control_dt_s, &mut extras.wind_rng);
-    }
     let mut applied = None;
     for _ in 0..shared.substeps {
-        *steps += 1;
-        let t_s = *steps as f64 * shared.params.dt_s;
-        if let Some(f) = extras.failures.apply_due(t_s, &mut extras.health_scale) {
-            applied = Some(f);
-        }
-        physics::step(&shared.params, body, contact, command, &extras.health_scale, &extras.wind_ned_m_s, t_s);
+        applied = substep(shared, body, contact, extras, steps, command).or(applied);
     }
     applied
 }
@@ -231,6 +245,18 @@ impl Sim {
     pub fn step(&mut self, command: &[f64; MOTOR_COUNT]) -> Option<Failure> {
         self.last_command = command.map(physics::sanitize_command);
         advance(&self.shared, &mut self.body, &mut self.contact, &mut self.extras, &mut self.steps, command)
+    }
+
+    /// Advance one physics step only (for per-step truth logs); `step` is
+    /// the same as `substeps` of these.
+    pub fn physics_step(&mut self, command: &[f64; MOTOR_COUNT]) -> Option<Failure> {
+        self.last_command = command.map(physics::sanitize_command);
+        substep(&self.shared, &mut self.body, &mut self.contact, &mut self.extras, &mut self.steps, command)
+    }
+
+    /// Physics steps per control period.
+    pub fn substeps(&self) -> u32 {
+        self.shared.substeps
     }
 
     /// Sensor readings now (noisy when configured; draws from the sensor stream).
