@@ -10,12 +10,61 @@
 //!   it returns normalized motor commands M1..M4 in [0, 1].
 //! - [`Autopilot::arm`], [`Autopilot::disarm`], [`Autopilot::takeoff`],
 //!   [`Autopilot::land`], [`Autopilot::set_position_target`].
+//!
+//! The cascade, one module each:
+//! [`position`] (position P → velocity PI → thrust vector) →
+//! [`attitude`] (thrust vector + heading → attitude setpoint → rate setpoint) →
+//! [`rate`] (rate PI → torque) → [`mixer`] (thrust + torque → motor commands).
+//! Gains and limits are in [`gains`], derived from the airframe.
+//!
+//! The controller sees only the [`Measurement`] (never the true state), is
+//! pure and deterministic (no clock: time advances by `control_dt_s` per
+//! [`Autopilot::update`]), and assumes all four motors work: it is the
+//! baseline without fault tolerance.
+//!
+//! Modes:
+//! - `Disarmed`: commands 0. [`Autopilot::arm`] only on the ground → `Idle`.
+//! - `Idle`: every motor at [`Gains::idle_command`]; the targets follow the
+//!   vehicle. [`Autopilot::takeoff`] → `Takeoff`.
+//! - `Takeoff`: climb at [`Gains::takeoff_speed_m_s`] to the altitude above
+//!   the position at take-off time; within 0.15 m of it → `Hold`.
+//! - `Hold`: hold the position target; [`Autopilot::set_position_target`]
+//!   (offboard) moves it, also during `Takeoff` (which then ends).
+//! - `Land`: hold the horizontal position where landing began and descend at
+//!   [`Gains::land_speed_m_s`]; on the ground the collective is spooled down
+//!   over 0.5 s, and after 1 s on the ground with low thrust → `Disarmed`.
 
-use nalgebra::Vector3;
+pub mod attitude;
+pub mod gains;
+pub mod mixer;
+pub mod position;
+pub mod rate;
+
+use nalgebra::{UnitQuaternion, Vector3};
 use propguard_core::motors::MOTOR_COUNT;
 use propguard_core::Airframe;
 
 use crate::sim::Measurement;
+pub use attitude::AttitudeSetpoint;
+pub use gains::Gains;
+pub use mixer::{Mixer, MixerOutput};
+use position::{PositionController, PositionDemand};
+use rate::RateController;
+
+/// Continuous time on the ground (s) in `Land` before the autopilot disarms.
+pub const LAND_DISARM_DELAY_S: f64 = 1.0;
+/// Time (s) over which the collective is spooled down after touchdown.
+const LAND_SPOOL_DOWN_S: f64 = 0.5;
+/// Collective (fraction of hover) below which the thrust counts as low for the land detector.
+const LAND_LOW_THRUST_FRACTION: f64 = 0.3;
+/// Take-off ends within this vertical distance (m) of the take-off altitude.
+const TAKEOFF_DONE_M: f64 = 0.15;
+/// Faster than this (m/s) the vehicle cannot be standing on the ground: arming is refused.
+const ARM_MAX_SPEED_M_S: f64 = 1.0;
+/// More tilted than this (rad) the vehicle cannot be standing on its legs: arming is refused.
+const ARM_MAX_TILT_RAD: f64 = std::f64::consts::FRAC_PI_6;
+/// Control period used when `new` is given a non-positive or non-finite one (s).
+const DEFAULT_CONTROL_DT_S: f64 = 0.01;
 
 /// Where the controller should hold the vehicle.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -60,25 +109,91 @@ pub enum FcError {
     },
 }
 
+/// The setpoints of the last control period, for logs and tests.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlStatus {
+    /// Velocity setpoint (NED, m/s).
+    pub velocity_sp_ned_m_s: Vector3<f64>,
+    /// Thrust vector asked of the vehicle (NED, N).
+    pub thrust_sp_ned_n: Vector3<f64>,
+    /// Attitude setpoint, body → world.
+    pub attitude_sp: UnitQuaternion<f64>,
+    /// Body-rate setpoint (FRD, rad/s).
+    pub rate_sp_rad_s: Vector3<f64>,
+    /// Collective thrust asked of the mixer (N).
+    pub collective_sp_n: f64,
+    /// Torque asked of the mixer (N·m).
+    pub torque_sp_n_m: Vector3<f64>,
+    /// Collective thrust the commands make with all motors working (N).
+    pub collective_n: f64,
+    /// Torque the commands make with all motors working (N·m).
+    pub torque_n_m: Vector3<f64>,
+}
+
+impl Default for ControlStatus {
+    fn default() -> Self {
+        ControlStatus {
+            velocity_sp_ned_m_s: Vector3::zeros(),
+            thrust_sp_ned_n: Vector3::zeros(),
+            attitude_sp: UnitQuaternion::identity(),
+            rate_sp_rad_s: Vector3::zeros(),
+            collective_sp_n: 0.0,
+            torque_sp_n_m: Vector3::zeros(),
+            collective_n: 0.0,
+            torque_n_m: Vector3::zeros(),
+        }
+    }
+}
+
 /// The built-in autopilot.
 #[derive(Debug, Clone)]
 pub struct Autopilot {
     mode: FlightMode,
     target: PositionSetpoint,
-    #[allow(dead_code)]
     control_dt_s: f64,
-    #[allow(dead_code)]
     airframe: Airframe,
+    gains: Gains,
+    mixer: Mixer,
+    position: PositionController,
+    rate: RateController,
+    /// Heading setpoint, slewed towards `target.yaw_rad`.
+    yaw_sp_rad: f64,
+    /// The last finite measurement (for take-off and landing references).
+    last_measurement: Option<Measurement>,
+    /// `on_ground` of the last update; `None` before the first.
+    on_ground: Option<bool>,
+    /// Continuous time on the ground while landing (s).
+    ground_s: f64,
+    last_command: [f64; MOTOR_COUNT],
+    status: ControlStatus,
 }
 
 impl Autopilot {
-    /// Disarmed autopilot for `airframe`, run every `control_dt_s`.
+    /// Disarmed autopilot for `airframe`, run every `control_dt_s`
+    /// (a non-positive or non-finite period is replaced by 0.01 s).
     pub fn new(airframe: &Airframe, control_dt_s: f64) -> Autopilot {
+        Autopilot::with_gains(airframe, control_dt_s, Gains::for_airframe(airframe))
+    }
+
+    /// Like [`Autopilot::new`] with explicit gains.
+    pub fn with_gains(airframe: &Airframe, control_dt_s: f64, gains: Gains) -> Autopilot {
+        let control_dt_s =
+            if control_dt_s.is_finite() && control_dt_s > 0.0 { control_dt_s } else { DEFAULT_CONTROL_DT_S };
         Autopilot {
             mode: FlightMode::Disarmed,
             target: PositionSetpoint { position_ned_m: Vector3::zeros(), yaw_rad: 0.0 },
             control_dt_s,
             airframe: airframe.clone(),
+            mixer: Mixer::new(airframe),
+            gains,
+            position: PositionController::new(),
+            rate: RateController::new(),
+            yaw_sp_rad: 0.0,
+            last_measurement: None,
+            on_ground: None,
+            ground_s: 0.0,
+            last_command: [0.0; MOTOR_COUNT],
+            status: ControlStatus::default(),
         }
     }
 
@@ -97,34 +212,259 @@ impl Autopilot {
         self.target
     }
 
-    /// Arm on the ground (motors to idle).
-    pub fn arm(&mut self, _m: &Measurement) -> Result<(), FcError> {
-        Err(FcError::Refused { action: "arm", mode: self.mode })
+    /// The gains in use.
+    pub fn gains(&self) -> &Gains {
+        &self.gains
     }
 
-    /// Disarm; refused in flight unless `force`.
-    pub fn disarm(&mut self, _force: bool) -> Result<(), FcError> {
-        Err(FcError::Refused { action: "disarm", mode: self.mode })
+    /// The airframe the controller was built for.
+    pub fn airframe(&self) -> &Airframe {
+        &self.airframe
     }
 
-    /// Climb `altitude_m` above the current position and hold there.
-    pub fn takeoff(&mut self, _altitude_m: f64) -> Result<(), FcError> {
-        Err(FcError::Refused { action: "takeoff", mode: self.mode })
+    /// Control period (s).
+    pub fn control_dt_s(&self) -> f64 {
+        self.control_dt_s
     }
 
-    /// Descend and land below the current position.
-    pub fn land(&mut self) -> Result<(), FcError> {
-        Err(FcError::Refused { action: "land", mode: self.mode })
+    /// The commands of the last update.
+    pub fn last_command(&self) -> [f64; MOTOR_COUNT] {
+        self.last_command
     }
 
-    /// Hold at `setpoint` (offboard position control).
-    pub fn set_position_target(&mut self, setpoint: PositionSetpoint) -> Result<(), FcError> {
-        self.target = setpoint;
+    /// Setpoints of the last update in flight.
+    pub fn status(&self) -> &ControlStatus {
+        &self.status
+    }
+
+    /// Arm on the ground (motors to idle). Refused in flight modes, or when the
+    /// last update said the vehicle was airborne, or when `m` shows it moving
+    /// or tilted; arming while in `Idle` is a no-op.
+    pub fn arm(&mut self, m: &Measurement) -> Result<(), FcError> {
+        if !measurement_is_finite(m) {
+            return Err(FcError::Invalid { what: "measurement" });
+        }
+        match self.mode {
+            FlightMode::Idle => return Ok(()),
+            FlightMode::Disarmed => {}
+            _ => return Err(self.refused("arm")),
+        }
+        let tilt = propguard_core::frame::tilt_rad(m.attitude.to_rotation_matrix().matrix());
+        if self.on_ground == Some(false) || m.velocity_ned_m_s.norm() > ARM_MAX_SPEED_M_S || tilt > ARM_MAX_TILT_RAD {
+            return Err(self.refused("arm"));
+        }
+        self.last_measurement = Some(*m);
+        self.hold_here(m);
+        self.reset_controllers();
+        self.mode = FlightMode::Idle;
         Ok(())
     }
 
+    /// Disarm; refused in flight unless `force`. On the ground (as the last
+    /// update said) or in `Idle` it is always allowed; disarmed it is a no-op.
+    pub fn disarm(&mut self, force: bool) -> Result<(), FcError> {
+        match self.mode {
+            FlightMode::Disarmed | FlightMode::Idle => {}
+            _ if force || self.on_ground == Some(true) => {}
+            _ => return Err(self.refused("disarm")),
+        }
+        self.mode = FlightMode::Disarmed;
+        self.reset_controllers();
+        Ok(())
+    }
+
+    /// Climb `altitude_m` above the current position and hold there.
+    /// Refused when disarmed; `altitude_m` must be finite and > 0.
+    pub fn takeoff(&mut self, altitude_m: f64) -> Result<(), FcError> {
+        if !(altitude_m.is_finite() && altitude_m > 0.0) {
+            return Err(FcError::Invalid { what: "takeoff altitude" });
+        }
+        if self.mode == FlightMode::Disarmed {
+            return Err(self.refused("takeoff"));
+        }
+        let Some(m) = self.last_measurement else { return Err(self.refused("takeoff")) };
+        let here = m.position_ned_m;
+        let yaw = if self.mode == FlightMode::Idle { yaw_of(&m.attitude) } else { self.yaw_sp_rad };
+        self.yaw_sp_rad = yaw;
+        self.target = PositionSetpoint { position_ned_m: Vector3::new(here.x, here.y, here.z - altitude_m), yaw_rad: yaw };
+        self.mode = FlightMode::Takeoff;
+        Ok(())
+    }
+
+    /// Descend and land below the current position. Refused when disarmed.
+    pub fn land(&mut self) -> Result<(), FcError> {
+        if self.mode == FlightMode::Disarmed {
+            return Err(self.refused("land"));
+        }
+        if let Some(m) = self.last_measurement {
+            self.target.position_ned_m = m.position_ned_m;
+        }
+        self.target.yaw_rad = self.yaw_sp_rad;
+        self.ground_s = 0.0;
+        self.mode = FlightMode::Land;
+        Ok(())
+    }
+
+    /// Hold at `setpoint` (offboard position control). Accepted in `Hold` and
+    /// `Takeoff` (which then becomes `Hold`), refused otherwise; every number must be finite.
+    pub fn set_position_target(&mut self, setpoint: PositionSetpoint) -> Result<(), FcError> {
+        if setpoint.position_ned_m.iter().any(|v| !v.is_finite()) {
+            return Err(FcError::Invalid { what: "position target" });
+        }
+        if !setpoint.yaw_rad.is_finite() {
+            return Err(FcError::Invalid { what: "yaw target" });
+        }
+        match self.mode {
+            FlightMode::Hold | FlightMode::Takeoff => {
+                self.target = setpoint;
+                self.mode = FlightMode::Hold;
+                Ok(())
+            }
+            _ => Err(self.refused("set_position_target")),
+        }
+    }
+
     /// One control period: normalized motor commands M1..M4.
-    pub fn update(&mut self, _m: &Measurement, _on_ground: bool) -> [f64; MOTOR_COUNT] {
-        [0.0; MOTOR_COUNT]
+    ///
+    /// `on_ground`: the vehicle rests on the ground (the land detector's input).
+    /// A measurement with a NaN or infinity is ignored: the previous commands
+    /// are repeated (0 when disarmed).
+    pub fn update(&mut self, m: &Measurement, on_ground: bool) -> [f64; MOTOR_COUNT] {
+        if !measurement_is_finite(m) {
+            if self.mode == FlightMode::Disarmed {
+                self.last_command = [0.0; MOTOR_COUNT];
+            }
+            return self.last_command;
+        }
+        self.last_measurement = Some(*m);
+        self.on_ground = Some(on_ground);
+        let command = match self.mode {
+            FlightMode::Disarmed => {
+                self.reset_controllers();
+                self.hold_here(m);
+                [0.0; MOTOR_COUNT]
+            }
+            FlightMode::Idle => {
+                self.reset_controllers();
+                self.hold_here(m);
+                [self.gains.idle_command; MOTOR_COUNT]
+            }
+            FlightMode::Takeoff | FlightMode::Hold | FlightMode::Land => self.fly(m, on_ground),
+        };
+        self.last_command = command;
+        command
+    }
+
+    /// The cascade, in the flying modes.
+    fn fly(&mut self, m: &Measurement, on_ground: bool) -> [f64; MOTOR_COUNT] {
+        let g = &self.gains;
+        let dt = self.control_dt_s;
+
+        // Heading setpoint slews towards the target heading.
+        let max_step = g.max_yaw_slew_rad_s * dt;
+        let yaw_step = wrap_pi(self.target.yaw_rad - self.yaw_sp_rad).clamp(-max_step, max_step);
+        self.yaw_sp_rad = wrap_pi(self.yaw_sp_rad + yaw_step);
+        let yaw_rate_ff = yaw_step / dt;
+
+        let demand = PositionDemand {
+            position_ned_m: self.target.position_ned_m,
+            vertical_speed_m_s: (self.mode == FlightMode::Land).then_some(g.land_speed_m_s),
+            max_vel_up_m_s: if self.mode == FlightMode::Takeoff { g.takeoff_speed_m_s } else { g.max_vel_up_m_s },
+        };
+        let pos = self.position.update(g, &demand, m, dt, !on_ground);
+        let thrust = pos.thrust_ned_n;
+        let attitude_sp = attitude::attitude_from_thrust(&-thrust, self.yaw_sp_rad);
+        let mut collective_sp_n = thrust.norm();
+
+        // Land detector: spool down on the ground, then disarm.
+        if self.mode == FlightMode::Land && on_ground {
+            self.ground_s += dt;
+            let hover = g.hover_collective_n();
+            let spool = (1.0 - self.ground_s / LAND_SPOOL_DOWN_S).max(0.0);
+            collective_sp_n = collective_sp_n.min(hover * spool);
+            if self.ground_s >= LAND_DISARM_DELAY_S - 1e-9 && collective_sp_n <= LAND_LOW_THRUST_FRACTION * hover {
+                self.mode = FlightMode::Disarmed;
+                self.reset_controllers();
+                return [0.0; MOTOR_COUNT];
+            }
+        } else {
+            self.ground_s = 0.0;
+        }
+        if self.mode == FlightMode::Takeoff
+            && (m.position_ned_m.z - self.target.position_ned_m.z).abs() < TAKEOFF_DONE_M
+        {
+            self.mode = FlightMode::Hold;
+        }
+
+        let sp = AttitudeSetpoint { attitude: attitude_sp, yaw_rate_ff_rad_s: yaw_rate_ff };
+        let rate_sp = attitude::rate_setpoint(g, &m.attitude, &sp);
+        let torque_sp = self.rate.torque_n_m(g, &rate_sp, &m.rate_body_rad_s);
+        let out = self.mixer.mix(collective_sp_n, &torque_sp, g.idle_command);
+        if on_ground {
+            self.rate.reset();
+        } else {
+            self.rate.integrate(
+                g,
+                &rate_sp,
+                &m.rate_body_rad_s,
+                dt,
+                &out.saturated_positive,
+                &out.saturated_negative,
+            );
+        }
+        self.status = ControlStatus {
+            velocity_sp_ned_m_s: pos.velocity_sp_ned_m_s,
+            thrust_sp_ned_n: thrust,
+            attitude_sp,
+            rate_sp_rad_s: rate_sp,
+            collective_sp_n,
+            torque_sp_n_m: torque_sp,
+            collective_n: out.collective_n,
+            torque_n_m: out.torque_n_m,
+        };
+        out.commands
+    }
+
+    fn hold_here(&mut self, m: &Measurement) {
+        let yaw = yaw_of(&m.attitude);
+        self.target = PositionSetpoint { position_ned_m: m.position_ned_m, yaw_rad: yaw };
+        self.yaw_sp_rad = yaw;
+    }
+
+    fn reset_controllers(&mut self) {
+        self.position.reset();
+        self.rate.reset();
+        self.ground_s = 0.0;
+    }
+
+    fn refused(&self, action: &'static str) -> FcError {
+        FcError::Refused { action, mode: self.mode }
     }
 }
+
+fn measurement_is_finite(m: &Measurement) -> bool {
+    m.t_s.is_finite()
+        && m.attitude.coords.iter().all(|v| v.is_finite())
+        && m.rate_body_rad_s.iter().all(|v| v.is_finite())
+        && m.position_ned_m.iter().all(|v| v.is_finite())
+        && m.velocity_ned_m_s.iter().all(|v| v.is_finite())
+}
+
+/// Heading (rad) of a body → world attitude.
+fn yaw_of(q: &UnitQuaternion<f64>) -> f64 {
+    propguard_core::frame::yaw_rad(q)
+}
+
+/// Angle wrapped into (−π, π].
+fn wrap_pi(a: f64) -> f64 {
+    let two_pi = std::f64::consts::TAU;
+    let w = (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI;
+    if w <= -std::f64::consts::PI {
+        w + two_pi
+    } else {
+        w
+    }
+}
+
+#[cfg(test)]
+mod tests;
