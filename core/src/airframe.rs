@@ -89,8 +89,9 @@ impl Airframe {
     /// Not given by the paper, chosen: motor time constant 0.03 s (small
     /// brushless motors with ESCs measure 20–50 ms); rotational drag
     /// 2e-3 N·m·s/rad and linear drag 0.1 N·s/m (the order of small
-    /// quadrotors' identified drag); rotor inertia 2.5e-5 kg·m² and thrust
-    /// coefficient 1e-6 N·s²/rad² (a 6-inch propeller: 4.5 N near 2,100 rad/s).
+    /// quadrotors' identified drag); rotor inertia 1.2e-5 kg·m² (a 5 g, 6-inch
+    /// propeller ≈ 1e-5 plus the motor bell) and thrust coefficient
+    /// 1e-6 N·s²/rad² (4.5 N near 2,100 rad/s).
     pub fn paper() -> Airframe {
         Airframe {
             name: "paper".into(),
@@ -102,7 +103,7 @@ impl Airframe {
             motor_time_constant_s: 0.03,
             linear_drag_n_s_m: 0.1,
             rotational_drag_n_m_s_rad: 2e-3,
-            rotor_inertia_kg_m2: 2.5e-5,
+            rotor_inertia_kg_m2: 1.2e-5,
             rotor_thrust_coefficient_n_s2: 1e-6,
             layout: MotorLayout::QuadX,
         }

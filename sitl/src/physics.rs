@@ -230,7 +230,7 @@ pub fn step(
     s.velocity_ned_m_s += accel * dt;
     s.position_ned_m += s.velocity_ned_m_s * dt;
     s.rate_body_rad_s += w_dot * dt;
-    s.attitude = s.attitude * UnitQuaternion::from_scaled_axis(s.rate_body_rad_s * dt);
+    s.attitude *= UnitQuaternion::from_scaled_axis(s.rate_body_rad_s * dt);
 
     if s.position_ned_m.z >= 0.0 {
         touch_ground(p, s, contact, t_s);

@@ -68,28 +68,32 @@ impl Flight {
     fn yaw_rad(&self) -> f64 {
         propguard_core::frame::yaw_rad(&self.sim.state().attitude)
     }
-
-    /// Largest |error| per axis from `target` over `seconds`.
-    fn max_error(&mut self, seconds: f64, target: Vector3<f64>) -> Vector3<f64> {
-        let mut worst = Vector3::zeros();
-        self.fly(seconds, |f| {
-            let e = (f.position() - target).abs();
-            worst = worst.sup(&e);
-        });
-        worst
-    }
 }
 
 fn hover_target(altitude_m: f64) -> Vector3<f64> {
     Vector3::new(0.0, 0.0, -altitude_m)
 }
 
+/// Holds the current target for 10 s within `tolerance_m` per axis, with
+/// quiet body rates (no limit cycle in any axis).
 fn assert_holds_within(flight: &mut Flight, tolerance_m: f64, label: &str) -> Vector3<f64> {
     let target = flight.ap.position_target().position_ned_m;
-    let err = flight.max_error(10.0, target);
-    eprintln!("{label}: hold error over 10 s x {:.4} y {:.4} z {:.4} m", err.x, err.y, err.z);
-    assert!(err.max() < tolerance_m, "{label}: hold error {err}");
-    err
+    let mut max_rate = Vector3::zeros();
+    let mut worst = Vector3::zeros();
+    flight.fly(10.0, |f| {
+        worst = worst.sup(&(f.position() - target).abs());
+        max_rate = max_rate.sup(&f.sim.state().rate_body_rad_s.abs());
+    });
+    eprintln!(
+        "{label}: hold error over 10 s x {:.4} y {:.4} z {:.4} m, max |rate| {:.1e} rad/s",
+        worst.x,
+        worst.y,
+        worst.z,
+        max_rate.max()
+    );
+    assert!(worst.max() < tolerance_m, "{label}: hold error {worst}");
+    assert!(max_rate.max() < 0.01, "{label}: body rates {max_rate}");
+    worst
 }
 
 #[test]
@@ -115,6 +119,21 @@ fn mueller2014_takes_off_and_holds() {
     for t in f.sim.produced_thrust_n() {
         assert!((t - hover_n).abs() < 0.02 * hover_n);
     }
+    // Its weak yaw (κ = 2.75 mm, strong rotor reaction) still turns 90°.
+    let target = f.ap.position_target().position_ned_m;
+    f.ap.set_position_target(PositionSetpoint {
+        position_ned_m: target,
+        yaw_rad: FRAC_PI_2,
+    })
+    .unwrap();
+    let mut drift = 0.0_f64;
+    f.fly(8.0, |f| drift = drift.max((f.position() - target).abs().max()));
+    let yaw_err = (f.yaw_rad() - FRAC_PI_2).abs();
+    eprintln!(
+        "mueller2014 yaw 90°: error after 8 s {:.3}°, drift {drift:.4} m",
+        yaw_err.to_degrees()
+    );
+    assert!(yaw_err < 1f64.to_radians() && drift < 0.1, "{yaw_err} {drift}");
 }
 
 #[test]
@@ -139,7 +158,11 @@ fn follows_a_1m_step_in_y() {
     let mut f = Flight::paper();
     f.take_off(5.0);
     let target = Vector3::new(0.0, 1.0, -5.0);
-    f.ap.set_position_target(PositionSetpoint { position_ned_m: target, yaw_rad: 0.0 }).unwrap();
+    f.ap.set_position_target(PositionSetpoint {
+        position_ned_m: target,
+        yaw_rad: 0.0,
+    })
+    .unwrap();
     let (mut max_y, mut off_axis, mut max_tilt) = (f64::MIN, 0.0_f64, 0.0_f64);
     let mut t_90 = None;
     let mut t = 0.0;
@@ -169,7 +192,11 @@ fn follows_a_1m_step_in_y() {
     assert!(final_err < 0.02, "final {final_err}");
 
     // Then a 90° heading change, holding position.
-    f.ap.set_position_target(PositionSetpoint { position_ned_m: target, yaw_rad: FRAC_PI_2 }).unwrap();
+    f.ap.set_position_target(PositionSetpoint {
+        position_ned_m: target,
+        yaw_rad: FRAC_PI_2,
+    })
+    .unwrap();
     let mut drift = 0.0_f64;
     let mut max_yaw_rate = 0.0_f64;
     f.fly(6.0, |f| {
@@ -189,19 +216,40 @@ fn follows_a_1m_step_in_y() {
 
 #[test]
 fn holds_position_in_gusts_with_sensor_noise() {
-    for seed in [1, 2, 3] {
+    let cases = [
+        (Airframe::paper(), 1),
+        (Airframe::paper(), 2),
+        (Airframe::paper(), 3),
+        (Airframe::mueller2014(), 4),
+    ];
+    for (airframe, seed) in cases {
+        let name = airframe.name.clone();
         let config = SimConfig {
             seed,
             noise: Some(SensorNoise::default()),
             wind: Some(WindConfig::default()),
-            ..SimConfig::new(Airframe::paper())
+            ..SimConfig::new(airframe)
         };
         let mut f = Flight::new(config);
         f.take_off(5.0);
-        let err = f.max_error(20.0, hover_target(5.0));
-        eprintln!("gusts seed {seed}: max error x {:.3} y {:.3} z {:.3} m over 20 s", err.x, err.y, err.z);
+        let (mut err, mut max_yaw_rate, mut max_tilt) = (Vector3::zeros(), 0.0_f64, 0.0_f64);
+        f.fly(20.0, |f| {
+            err = err.sup(&(f.position() - hover_target(5.0)).abs());
+            max_yaw_rate = max_yaw_rate.max(f.sim.state().rate_body_rad_s.z.abs());
+            max_tilt = max_tilt.max(propguard_core::frame::tilt_rad(&f.sim.state().rotation()));
+        });
+        eprintln!(
+            "gusts {name} seed {seed}: max error x {:.3} y {:.3} z {:.3} m over 20 s, \
+             max yaw rate {max_yaw_rate:.3} rad/s, max tilt {:.1}°",
+            err.x,
+            err.y,
+            err.z,
+            max_tilt.to_degrees()
+        );
         assert!(!f.sim.contact().is_crashed());
-        assert!(err.max() < 0.5, "seed {seed}: {err}");
+        assert!(err.max() < 0.5, "{name} seed {seed}: {err}");
+        // No yaw limit cycle excited by the noise (the rotor reaction makes one easy).
+        assert!(max_yaw_rate < 0.2, "{name} seed {seed}: yaw rate {max_yaw_rate}");
     }
 }
 
@@ -247,10 +295,22 @@ fn motor_off_at_hover_crashes_without_fault_tolerance() {
         let mut f = Flight::paper();
         f.take_off(5.0);
         let fail_s = f.sim.time_s() + 0.5;
-        f.sim.inject(Failure { t_s: fail_s, motor, thrust_scale: 0.0 });
+        f.sim.inject(Failure {
+            t_s: fail_s,
+            motor,
+            thrust_scale: 0.0,
+        });
         f.fly(6.0, |_| {});
-        let Contact::Crashed { t_s, speed_m_s, tilt_rad } = f.sim.contact() else {
-            panic!("{motor}: the FC alone survived a lost propeller: {:?}", f.sim.state());
+        let Contact::Crashed {
+            t_s,
+            speed_m_s,
+            tilt_rad,
+        } = f.sim.contact()
+        else {
+            panic!(
+                "{motor}: the FC alone survived a lost propeller: {:?}",
+                f.sim.state()
+            );
         };
         eprintln!(
             "{motor} off: crash {:.2} s after the failure at {speed_m_s:.1} m/s, tilt {:.0}°",
@@ -268,8 +328,20 @@ fn refuses_mode_changes_that_are_unsafe() {
     assert!(matches!(f.ap.land(), Err(FcError::Refused { .. })));
     f.take_off(5.0);
     let m = f.sim.measure();
-    assert_eq!(f.ap.arm(&m), Err(FcError::Refused { action: "arm", mode: FlightMode::Hold }));
-    assert_eq!(f.ap.disarm(false), Err(FcError::Refused { action: "disarm", mode: FlightMode::Hold }));
+    assert_eq!(
+        f.ap.arm(&m),
+        Err(FcError::Refused {
+            action: "arm",
+            mode: FlightMode::Hold
+        })
+    );
+    assert_eq!(
+        f.ap.disarm(false),
+        Err(FcError::Refused {
+            action: "disarm",
+            mode: FlightMode::Hold
+        })
+    );
     assert!(f.ap.armed());
     // Still flying fine after the refusals.
     assert_holds_within(&mut f, 0.1, "after refusals");

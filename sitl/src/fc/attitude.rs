@@ -5,9 +5,10 @@
 //! quaternion `q⁻¹·q_sp`, and the rate setpoint is `2·sign(w)·imag ⊙ kp`.
 //! Roll and pitch have priority over yaw: the setpoint is first reduced to the
 //! shortest rotation that aligns the thrust axis ("reduced attitude"), and
-//! only the fraction `kp_yaw / kp_rp` of the remaining rotation about the
-//! thrust axis is added back. A yaw-rate feed-forward (world z) is added, and
-//! each axis is limited.
+//! only the fraction [`Gains::yaw_weight`] of the remaining rotation about
+//! the thrust axis is added back (the yaw gain is divided by the weight, so
+//! that small yaw errors still see `kp_att_yaw_1_s`). A yaw-rate
+//! feed-forward (world z) is added, and each axis is limited.
 //!
 //! Also here: [`attitude_from_thrust`], PX4's `bodyzToAttitude`, which turns
 //! a thrust direction and a heading into the attitude setpoint.
@@ -35,7 +36,7 @@ pub fn rate_setpoint(g: &Gains, attitude: &UnitQuaternion<f64>, sp: &AttitudeSet
     let e_z_d = qd * Vector3::z();
 
     // Reduced attitude: tilt q's thrust axis onto the desired one by the shortest rotation.
-    let yaw_w = (g.kp_att_yaw_1_s / g.kp_att_rp_1_s).clamp(0.0, 1.0);
+    let yaw_w = g.yaw_weight.clamp(0.0, 1.0);
     let qd = match UnitQuaternion::rotation_between(&e_z, &e_z_d) {
         Some(tilt) => {
             let qd_red = tilt * q;
@@ -58,12 +59,24 @@ pub fn rate_setpoint(g: &Gains, attitude: &UnitQuaternion<f64>, sp: &AttitudeSet
         qe = -qe;
     }
     let eq = qe.imag() * 2.0;
-    let kp = Vector3::new(g.kp_att_rp_1_s, g.kp_att_rp_1_s, g.kp_att_yaw_1_s);
+    // The yaw weight shrank the yaw part of the error: undo that in the gain (as PX4).
+    let kp_yaw = if yaw_w > 1e-4 {
+        g.kp_att_yaw_1_s / yaw_w
+    } else {
+        g.kp_att_yaw_1_s
+    };
+    let kp = Vector3::new(g.kp_att_rp_1_s, g.kp_att_rp_1_s, kp_yaw);
     let mut rate = eq.component_mul(&kp);
     // Heading-rate feed-forward: world z expressed in the body frame.
     rate += q.inverse() * Vector3::z() * sp.yaw_rate_ff_rad_s;
     let lim = Vector3::new(g.max_rate_rp_rad_s, g.max_rate_rp_rad_s, g.max_rate_yaw_rad_s);
-    Vector3::from_fn(|i, _| if rate[i].is_finite() { rate[i].clamp(-lim[i], lim[i]) } else { 0.0 })
+    Vector3::from_fn(|i, _| {
+        if rate[i].is_finite() {
+            rate[i].clamp(-lim[i], lim[i])
+        } else {
+            0.0
+        }
+    })
 }
 
 /// PX4's `bodyzToAttitude`: the attitude whose body z axis (down) is `body_z_world`
@@ -71,7 +84,7 @@ pub fn rate_setpoint(g: &Gains, attitude: &UnitQuaternion<f64>, sp: &AttitudeSet
 /// A zero or non-finite vector gives a level attitude.
 pub fn attitude_from_thrust(body_z_world: &Vector3<f64>, yaw_rad: f64) -> UnitQuaternion<f64> {
     let mut z = *body_z_world;
-    if !(z.norm_squared() > f64::EPSILON) || z.iter().any(|v| !v.is_finite()) {
+    if z.iter().any(|v| !v.is_finite()) || z.norm_squared() <= f64::EPSILON {
         z = Vector3::z();
     }
     let z = z.normalize();
@@ -99,7 +112,10 @@ mod tests {
     }
 
     fn sp(q: UnitQuaternion<f64>) -> AttitudeSetpoint {
-        AttitudeSetpoint { attitude: q, yaw_rate_ff_rad_s: 0.0 }
+        AttitudeSetpoint {
+            attitude: q,
+            yaw_rate_ff_rad_s: 0.0,
+        }
     }
 
     #[test]
@@ -113,9 +129,15 @@ mod tests {
         let g = gains();
         let level = UnitQuaternion::identity();
         let r = rate_setpoint(&g, &level, &sp(UnitQuaternion::from_euler_angles(0.1, 0.0, 0.0)));
-        assert!((r.x - g.kp_att_rp_1_s * 0.1).abs() < 1e-3 && r.y.abs() < 1e-9, "{r}");
+        assert!(
+            (r.x - g.kp_att_rp_1_s * 0.1).abs() < 1e-3 && r.y.abs() < 1e-9,
+            "{r}"
+        );
         let r = rate_setpoint(&g, &level, &sp(UnitQuaternion::from_euler_angles(0.0, 0.0, -0.1)));
-        assert!((r.z + g.kp_att_yaw_1_s * 0.1).abs() < 1e-3 && r.x.abs() < 1e-9, "{r}");
+        assert!(
+            (r.z + g.kp_att_yaw_1_s * 0.1).abs() < 1e-3 && r.x.abs() < 1e-9,
+            "{r}"
+        );
     }
 
     #[test]
@@ -127,7 +149,10 @@ mod tests {
         // A large heading error does not steal the tilt correction.
         let tilt_only = rate_setpoint(&g, &level, &sp(UnitQuaternion::from_euler_angles(0.3, 0.0, 0.0)));
         let tilt_rate = (r.x.powi(2) + r.y.powi(2)).sqrt();
-        assert!((tilt_rate - tilt_only.x).abs() < 0.05 * tilt_only.x, "{r} vs {tilt_only}");
+        assert!(
+            (tilt_rate - tilt_only.x).abs() < 0.05 * tilt_only.x,
+            "{r} vs {tilt_only}"
+        );
     }
 
     #[test]

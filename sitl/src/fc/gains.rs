@@ -17,9 +17,18 @@
 //! 0.95), but stiffer than PX4's defaults because the presets have a
 //! thrust-to-weight ratio of 3.3–4.6 and hold position in 2 m/s gusts.
 //!
-//! Values chosen for the presets (`paper`, `mueller2014`, both τ = 0.03 s):
-//! rate 20 / 20 / 10 1/s (roll, pitch, yaw), attitude 7 / 7 / 3 1/s,
-//! velocity 3.5 1/s (xy) and 4 1/s (z), position 1.4 1/s. See the field docs.
+//! Yaw is different: the physics models the rotors' inertia, and a change
+//! of the yaw thrust split spins rotors up and down, whose reaction torque
+//! dwarfs the drag torque `κ·T` at the rate loop's frequencies (see
+//! [`yaw_reaction_time_s`]). The yaw-rate gains are derived from that ratio
+//! so that the 100 Hz loop does not oscillate at 50 Hz.
+//!
+//! Values for the presets (`paper`, `mueller2014`, both τ = 0.03 s):
+//! rate P 20 / 20 1/s and I 40 / 40 1/s² (roll, pitch); yaw-rate P 1.52 and
+//! I 10.1 (`paper`, c/κ = 0.79 s) or P 0.29 and I 1.95 (`mueller2014`,
+//! c/κ = 4.1 s); attitude 7 / 7 / 3 1/s with yaw weight 0.4; velocity
+//! P 3.5 1/s, I 1.5 1/s² (xy) and P 4 1/s, I 2 1/s² (z); position 1.4 1/s.
+//! See the field docs for the limits.
 
 use propguard_core::frame::GRAVITY_M_S2;
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
@@ -72,8 +81,11 @@ pub struct Gains {
     // ---- attitude (P on the quaternion error) ------------------------------
     /// Roll/pitch attitude gain: body-rate setpoint per radian (1/s).
     pub kp_att_rp_1_s: f64,
-    /// Yaw attitude gain (1/s); its ratio to the roll/pitch gain is PX4's yaw weight.
+    /// Yaw attitude gain (1/s).
     pub kp_att_yaw_1_s: f64,
+    /// Fraction of a heading error kept when the tilt is also wrong (PX4's
+    /// MC_YAW_WEIGHT, 0..1): roll and pitch are corrected first.
+    pub yaw_weight: f64,
     /// Largest roll/pitch rate setpoint (rad/s).
     pub max_rate_rp_rad_s: f64,
     /// Largest yaw rate setpoint (rad/s).
@@ -99,6 +111,20 @@ pub struct Gains {
     pub idle_command: f64,
 }
 
+/// Largest loop gain of the yaw-rate loop at high frequency (through the rotors' reaction).
+const YAW_FAST_LOOP_GAIN: f64 = 1.2;
+/// Target yaw-rate bandwidth (rad/s), set through the yaw-rate integral gain.
+const YAW_RATE_BANDWIDTH_RAD_S: f64 = 8.0;
+
+/// Ratio `c/κ` (s) of the rotors' reaction impulse to the drag torque per
+/// newton of yaw thrust split, at hover: `c = J_r / (2·√(k_f·T_hover))`.
+/// 0 when the rotors have no inertia.
+pub fn yaw_reaction_time_s(airframe: &Airframe) -> f64 {
+    let hover_n = airframe.hover_thrust_per_motor_n();
+    let c = airframe.rotor_inertia_kg_m2 / (2.0 * (airframe.rotor_thrust_coefficient_n_s2 * hover_n).sqrt());
+    c / airframe.yaw_moment_coefficient_m
+}
+
 impl Gains {
     /// Gains for `airframe`, tuned on the `paper` and `mueller2014` presets.
     pub fn for_airframe(airframe: &Airframe) -> Gains {
@@ -109,8 +135,9 @@ impl Gains {
         let kp_att_rp = (kp_rate_rp / 2.85).min(7.0);
         let max_collective_n = 0.9 * MOTOR_COUNT as f64 * airframe.motor_max_thrust_n;
 
-        // Integrator limits: 30 % of the angular acceleration the motors can make
-        // about each axis from hover (half the motors up to full, half down to 0).
+        // Integrator limits: 30 % (roll, pitch) and 100 % (yaw, where the
+        // integrator carries most of the command, see below) of the angular
+        // acceleration the motors can make about each axis from hover.
         let b = airframe.effectiveness(MotorHealth::ALL_WORKING);
         let hover_n = airframe.hover_thrust_per_motor_n();
         let max_alpha = |axis: usize| {
@@ -118,6 +145,25 @@ impl Gains {
                 .map(|m| b[axis + 1][m].abs() * hover_n.min(airframe.motor_max_thrust_n - hover_n))
                 .sum();
             torque / airframe.inertia_kg_m2[axis]
+        };
+
+        // Yaw: a change of the yaw thrust split spins two rotors up and two
+        // down, and the rotors' reaction adds an impulse `c·Δu` (c = J_r·dΩ/dT
+        // at hover) to the drag torque `κ·u`. Above `κ/c` rad/s the reaction
+        // dominates, so the yaw rate responds *proportionally* to the command:
+        // the P gain must keep `kp · c/κ` (the loop gain at high frequency)
+        // near 1 or the 100 Hz loop oscillates at 50 Hz; the integral gain
+        // then sets the yaw-rate bandwidth (≈ ki · c/κ).
+        let reaction_s = yaw_reaction_time_s(airframe);
+        let kp_rate_yaw = if reaction_s > 0.0 {
+            (YAW_FAST_LOOP_GAIN / reaction_s).min(kp_rate_rp / 2.0)
+        } else {
+            kp_rate_rp / 2.0
+        };
+        let ki_rate_yaw = if reaction_s > 0.0 {
+            (YAW_RATE_BANDWIDTH_RAD_S / reaction_s).min(kp_rate_rp)
+        } else {
+            kp_rate_rp
         };
 
         Gains {
@@ -141,12 +187,13 @@ impl Gains {
             max_collective_n,
             kp_att_rp_1_s: kp_att_rp,
             kp_att_yaw_1_s: 3.0,
+            yaw_weight: 0.4,
             max_rate_rp_rad_s: 220f64.to_radians(),
             max_rate_yaw_rad_s: 120f64.to_radians(),
             max_yaw_slew_rad_s: 60f64.to_radians(),
-            kp_rate_1_s: [kp_rate_rp, kp_rate_rp, kp_rate_rp / 2.0],
-            ki_rate_1_s2: [2.0 * kp_rate_rp, 2.0 * kp_rate_rp, kp_rate_rp],
-            max_rate_int_rad_s2: [0.3 * max_alpha(0), 0.3 * max_alpha(1), 0.3 * max_alpha(2)],
+            kp_rate_1_s: [kp_rate_rp, kp_rate_rp, kp_rate_yaw],
+            ki_rate_1_s2: [2.0 * kp_rate_rp, 2.0 * kp_rate_rp, ki_rate_yaw],
+            max_rate_int_rad_s2: [0.3 * max_alpha(0), 0.3 * max_alpha(1), max_alpha(2)],
             mass_kg: airframe.mass_kg,
             inertia_kg_m2: airframe.inertia_kg_m2,
             idle_command: 0.05,
@@ -184,8 +231,29 @@ mod tests {
             assert!(g.kp_att_rp_1_s > 1.5 * g.kp_vel_xy_1_s);
             assert!(g.kp_vel_xy_1_s > 2.0 * g.kp_pos_xy_1_s);
             // The thrust range contains a hover.
-            assert!(g.min_collective_n < g.hover_collective_n() && g.hover_collective_n() < g.max_collective_n);
+            assert!(
+                g.min_collective_n < g.hover_collective_n() && g.hover_collective_n() < g.max_collective_n
+            );
         }
+    }
+
+    #[test]
+    fn yaw_rate_gain_keeps_the_rotor_reaction_loop_gain_near_one() {
+        for name in Airframe::PRESETS {
+            let a = Airframe::preset(name).unwrap();
+            let g = Gains::for_airframe(&a);
+            let fast_loop_gain = g.kp_rate_1_s[2] * yaw_reaction_time_s(&a);
+            // Stable at the 50 Hz Nyquist frequency with the 30 ms motor lag:
+            // below (1 + e^(−dt/τ)) / (1 − e^(−dt/τ)) ≈ 6, and here well damped.
+            assert!(
+                fast_loop_gain <= YAW_FAST_LOOP_GAIN + 1e-12,
+                "{name}: {fast_loop_gain}"
+            );
+        }
+        let mut a = Airframe::paper();
+        a.rotor_inertia_kg_m2 = 0.0;
+        assert_eq!(yaw_reaction_time_s(&a), 0.0);
+        assert!(Gains::for_airframe(&a).kp_rate_1_s[2] > 5.0);
     }
 
     #[test]

@@ -66,7 +66,11 @@ impl Mixer {
             .or_else(|| effectiveness.pseudo_inverse(1e-12).ok())
             .unwrap_or_else(Matrix4::zeros);
         let max_thrust_n = airframe.motor_max_thrust_n;
-        Mixer { effectiveness, mix: inverse / max_thrust_n, max_thrust_n }
+        Mixer {
+            effectiveness,
+            mix: inverse / max_thrust_n,
+            max_thrust_n,
+        }
     }
 
     /// Commands for `collective_n` and `torque_n_m`, each motor in `[min_command, 1]`.
@@ -88,7 +92,13 @@ impl Mixer {
 
         // Yaw last, given up first.
         sp += yaw_col * torque_n_m.z;
-        desaturate(&mut sp, &yaw_col, min, max + (max - min) * MINIMUM_YAW_MARGIN, false);
+        desaturate(
+            &mut sp,
+            &yaw_col,
+            min,
+            max + (max - min) * MINIMUM_YAW_MARGIN,
+            false,
+        );
         desaturate(&mut sp, &thrust_col, min, max, true);
 
         let commands: [f64; MOTOR_COUNT] = std::array::from_fn(|i| sp[i].clamp(min, max));
@@ -168,7 +178,10 @@ mod tests {
         let (a, m) = mixer();
         let out = m.mix(a.weight_n(), &Vector3::zeros(), 0.05);
         let expected = a.hover_thrust_per_motor_n() / a.motor_max_thrust_n;
-        assert!(out.commands.iter().all(|c| (c - expected).abs() < 1e-12), "{out:?}");
+        assert!(
+            out.commands.iter().all(|c| (c - expected).abs() < 1e-12),
+            "{out:?}"
+        );
         assert!((out.collective_n - a.weight_n()).abs() < 1e-9);
     }
 
@@ -213,7 +226,10 @@ mod tests {
         for &t in &[-10.0, 0.0, 1.0, 30.0, 100.0] {
             for &tau in &[-5.0, -0.1, 0.0, 0.2, 5.0] {
                 let out = m.mix(t, &Vector3::new(tau, -tau, 2.0 * tau), 0.05);
-                assert!(out.commands.iter().all(|c| (0.05..=1.0).contains(c)), "{t} {tau} {out:?}");
+                assert!(
+                    out.commands.iter().all(|c| (0.05..=1.0).contains(c)),
+                    "{t} {tau} {out:?}"
+                );
             }
         }
         let out = m.mix(f64::NAN, &Vector3::zeros(), 0.05);

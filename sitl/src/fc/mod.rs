@@ -39,6 +39,7 @@ pub mod gains;
 pub mod mixer;
 pub mod position;
 pub mod rate;
+pub mod status;
 
 use nalgebra::{UnitQuaternion, Vector3};
 use propguard_core::motors::MOTOR_COUNT;
@@ -50,6 +51,7 @@ pub use gains::Gains;
 pub use mixer::{Mixer, MixerOutput};
 use position::{PositionController, PositionDemand};
 use rate::RateController;
+pub use status::ControlStatus;
 
 /// Continuous time on the ground (s) in `Land` before the autopilot disarms.
 pub const LAND_DISARM_DELAY_S: f64 = 1.0;
@@ -109,42 +111,6 @@ pub enum FcError {
     },
 }
 
-/// The setpoints of the last control period, for logs and tests.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ControlStatus {
-    /// Velocity setpoint (NED, m/s).
-    pub velocity_sp_ned_m_s: Vector3<f64>,
-    /// Thrust vector asked of the vehicle (NED, N).
-    pub thrust_sp_ned_n: Vector3<f64>,
-    /// Attitude setpoint, body → world.
-    pub attitude_sp: UnitQuaternion<f64>,
-    /// Body-rate setpoint (FRD, rad/s).
-    pub rate_sp_rad_s: Vector3<f64>,
-    /// Collective thrust asked of the mixer (N).
-    pub collective_sp_n: f64,
-    /// Torque asked of the mixer (N·m).
-    pub torque_sp_n_m: Vector3<f64>,
-    /// Collective thrust the commands make with all motors working (N).
-    pub collective_n: f64,
-    /// Torque the commands make with all motors working (N·m).
-    pub torque_n_m: Vector3<f64>,
-}
-
-impl Default for ControlStatus {
-    fn default() -> Self {
-        ControlStatus {
-            velocity_sp_ned_m_s: Vector3::zeros(),
-            thrust_sp_ned_n: Vector3::zeros(),
-            attitude_sp: UnitQuaternion::identity(),
-            rate_sp_rad_s: Vector3::zeros(),
-            collective_sp_n: 0.0,
-            torque_sp_n_m: Vector3::zeros(),
-            collective_n: 0.0,
-            torque_n_m: Vector3::zeros(),
-        }
-    }
-}
-
 /// The built-in autopilot.
 #[derive(Debug, Clone)]
 pub struct Autopilot {
@@ -177,11 +143,17 @@ impl Autopilot {
 
     /// Like [`Autopilot::new`] with explicit gains.
     pub fn with_gains(airframe: &Airframe, control_dt_s: f64, gains: Gains) -> Autopilot {
-        let control_dt_s =
-            if control_dt_s.is_finite() && control_dt_s > 0.0 { control_dt_s } else { DEFAULT_CONTROL_DT_S };
+        let control_dt_s = if control_dt_s.is_finite() && control_dt_s > 0.0 {
+            control_dt_s
+        } else {
+            DEFAULT_CONTROL_DT_S
+        };
         Autopilot {
             mode: FlightMode::Disarmed,
-            target: PositionSetpoint { position_ned_m: Vector3::zeros(), yaw_rad: 0.0 },
+            target: PositionSetpoint {
+                position_ned_m: Vector3::zeros(),
+                yaw_rad: 0.0,
+            },
             control_dt_s,
             airframe: airframe.clone(),
             mixer: Mixer::new(airframe),
@@ -250,7 +222,10 @@ impl Autopilot {
             _ => return Err(self.refused("arm")),
         }
         let tilt = propguard_core::frame::tilt_rad(m.attitude.to_rotation_matrix().matrix());
-        if self.on_ground == Some(false) || m.velocity_ned_m_s.norm() > ARM_MAX_SPEED_M_S || tilt > ARM_MAX_TILT_RAD {
+        if self.on_ground == Some(false)
+            || m.velocity_ned_m_s.norm() > ARM_MAX_SPEED_M_S
+            || tilt > ARM_MAX_TILT_RAD
+        {
             return Err(self.refused("arm"));
         }
         self.last_measurement = Some(*m);
@@ -277,16 +252,27 @@ impl Autopilot {
     /// Refused when disarmed; `altitude_m` must be finite and > 0.
     pub fn takeoff(&mut self, altitude_m: f64) -> Result<(), FcError> {
         if !(altitude_m.is_finite() && altitude_m > 0.0) {
-            return Err(FcError::Invalid { what: "takeoff altitude" });
+            return Err(FcError::Invalid {
+                what: "takeoff altitude",
+            });
         }
         if self.mode == FlightMode::Disarmed {
             return Err(self.refused("takeoff"));
         }
-        let Some(m) = self.last_measurement else { return Err(self.refused("takeoff")) };
+        let Some(m) = self.last_measurement else {
+            return Err(self.refused("takeoff"));
+        };
         let here = m.position_ned_m;
-        let yaw = if self.mode == FlightMode::Idle { yaw_of(&m.attitude) } else { self.yaw_sp_rad };
+        let yaw = if self.mode == FlightMode::Idle {
+            yaw_of(&m.attitude)
+        } else {
+            self.yaw_sp_rad
+        };
         self.yaw_sp_rad = yaw;
-        self.target = PositionSetpoint { position_ned_m: Vector3::new(here.x, here.y, here.z - altitude_m), yaw_rad: yaw };
+        self.target = PositionSetpoint {
+            position_ned_m: Vector3::new(here.x, here.y, here.z - altitude_m),
+            yaw_rad: yaw,
+        };
         self.mode = FlightMode::Takeoff;
         Ok(())
     }
@@ -309,7 +295,9 @@ impl Autopilot {
     /// `Takeoff` (which then becomes `Hold`), refused otherwise; every number must be finite.
     pub fn set_position_target(&mut self, setpoint: PositionSetpoint) -> Result<(), FcError> {
         if setpoint.position_ned_m.iter().any(|v| !v.is_finite()) {
-            return Err(FcError::Invalid { what: "position target" });
+            return Err(FcError::Invalid {
+                what: "position target",
+            });
         }
         if !setpoint.yaw_rad.is_finite() {
             return Err(FcError::Invalid { what: "yaw target" });
@@ -369,7 +357,11 @@ impl Autopilot {
         let demand = PositionDemand {
             position_ned_m: self.target.position_ned_m,
             vertical_speed_m_s: (self.mode == FlightMode::Land).then_some(g.land_speed_m_s),
-            max_vel_up_m_s: if self.mode == FlightMode::Takeoff { g.takeoff_speed_m_s } else { g.max_vel_up_m_s },
+            max_vel_up_m_s: if self.mode == FlightMode::Takeoff {
+                g.takeoff_speed_m_s
+            } else {
+                g.max_vel_up_m_s
+            },
         };
         let pos = self.position.update(g, &demand, m, dt, !on_ground);
         let thrust = pos.thrust_ned_n;
@@ -382,7 +374,9 @@ impl Autopilot {
             let hover = g.hover_collective_n();
             let spool = (1.0 - self.ground_s / LAND_SPOOL_DOWN_S).max(0.0);
             collective_sp_n = collective_sp_n.min(hover * spool);
-            if self.ground_s >= LAND_DISARM_DELAY_S - 1e-9 && collective_sp_n <= LAND_LOW_THRUST_FRACTION * hover {
+            if self.ground_s >= LAND_DISARM_DELAY_S - 1e-9
+                && collective_sp_n <= LAND_LOW_THRUST_FRACTION * hover
+            {
                 self.mode = FlightMode::Disarmed;
                 self.reset_controllers();
                 return [0.0; MOTOR_COUNT];
@@ -396,7 +390,10 @@ impl Autopilot {
             self.mode = FlightMode::Hold;
         }
 
-        let sp = AttitudeSetpoint { attitude: attitude_sp, yaw_rate_ff_rad_s: yaw_rate_ff };
+        let sp = AttitudeSetpoint {
+            attitude: attitude_sp,
+            yaw_rate_ff_rad_s: yaw_rate_ff,
+        };
         let rate_sp = attitude::rate_setpoint(g, &m.attitude, &sp);
         let torque_sp = self.rate.torque_n_m(g, &rate_sp, &m.rate_body_rad_s);
         let out = self.mixer.mix(collective_sp_n, &torque_sp, g.idle_command);
@@ -427,7 +424,10 @@ impl Autopilot {
 
     fn hold_here(&mut self, m: &Measurement) {
         let yaw = yaw_of(&m.attitude);
-        self.target = PositionSetpoint { position_ned_m: m.position_ned_m, yaw_rad: yaw };
+        self.target = PositionSetpoint {
+            position_ned_m: m.position_ned_m,
+            yaw_rad: yaw,
+        };
         self.yaw_sp_rad = yaw;
     }
 
@@ -438,7 +438,10 @@ impl Autopilot {
     }
 
     fn refused(&self, action: &'static str) -> FcError {
-        FcError::Refused { action, mode: self.mode }
+        FcError::Refused {
+            action,
+            mode: self.mode,
+        }
     }
 }
 

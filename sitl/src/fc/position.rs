@@ -116,11 +116,15 @@ impl PositionController {
         if integrate {
             let acc_asked_xy = Vector2::new(acc_wanted.x, acc_wanted.y);
             let acc_produced_xy = thrust_xy / g.mass_kg;
-            let acc_limited_xy =
-                if acc_asked_xy.norm_squared() > acc_produced_xy.norm_squared() { acc_produced_xy } else { acc_asked_xy };
+            let acc_limited_xy = if acc_asked_xy.norm_squared() > acc_produced_xy.norm_squared() {
+                acc_produced_xy
+            } else {
+                acc_asked_xy
+            };
             let arw = (acc_asked_xy - acc_limited_xy) * (2.0 / g.kp_vel_xy_1_s);
             let e_xy = Vector2::new(vel_err.x, vel_err.y) - arw;
-            let mut int_xy = Vector2::new(self.vel_int_m_s2.x, self.vel_int_m_s2.y) + e_xy * g.ki_vel_xy_1_s2 * dt_s;
+            let mut int_xy =
+                Vector2::new(self.vel_int_m_s2.x, self.vel_int_m_s2.y) + e_xy * g.ki_vel_xy_1_s2 * dt_s;
             limit_norm(&mut int_xy, g.max_vel_int_m_s2);
             // Stop where the thrust cannot follow the error: at its floor or the
             // downward acceleration limit while asked to go down, at its ceiling
@@ -132,13 +136,21 @@ impl PositionController {
             if !stop_z {
                 int_z += vel_err.z * g.ki_vel_z_1_s2 * dt_s;
             }
-            let next = Vector3::new(int_xy.x, int_xy.y, int_z.clamp(-g.max_vel_int_m_s2, g.max_vel_int_m_s2));
+            let next = Vector3::new(
+                int_xy.x,
+                int_xy.y,
+                int_z.clamp(-g.max_vel_int_m_s2, g.max_vel_int_m_s2),
+            );
             if next.iter().all(|v| v.is_finite()) {
                 self.vel_int_m_s2 = next;
             }
         }
 
-        PositionOutput { velocity_sp_ned_m_s: vel_sp, acceleration_sp_ned_m_s2: acc_sp, thrust_ned_n: thrust }
+        PositionOutput {
+            velocity_sp_ned_m_s: vel_sp,
+            acceleration_sp_ned_m_s2: acc_sp,
+            thrust_ned_n: thrust,
+        }
     }
 }
 
@@ -184,7 +196,11 @@ mod tests {
     }
 
     fn demand(p: Vector3<f64>) -> PositionDemand {
-        PositionDemand { position_ned_m: p, vertical_speed_m_s: None, max_vel_up_m_s: 2.0 }
+        PositionDemand {
+            position_ned_m: p,
+            vertical_speed_m_s: None,
+            max_vel_up_m_s: 2.0,
+        }
     }
 
     #[test]
@@ -200,7 +216,13 @@ mod tests {
     fn far_targets_are_flown_at_the_speed_and_tilt_limits() {
         let g = Gains::for_airframe(&Airframe::paper());
         let mut c = PositionController::new();
-        let out = c.update(&g, &demand(Vector3::new(100.0, 100.0, -100.0)), &measurement(Vector3::zeros(), Vector3::zeros()), 0.01, true);
+        let out = c.update(
+            &g,
+            &demand(Vector3::new(100.0, 100.0, -100.0)),
+            &measurement(Vector3::zeros(), Vector3::zeros()),
+            0.01,
+            true,
+        );
         let v = out.velocity_sp_ned_m_s;
         assert!((v.xy().norm() - g.max_vel_xy_m_s).abs() < 1e-12);
         assert!((v.z + 2.0).abs() < 1e-12);
@@ -209,8 +231,17 @@ mod tests {
         assert!(tilt <= g.max_tilt_rad + 1e-9, "tilt {tilt}");
         assert!(t.norm() <= g.max_collective_n + 1e-9);
         // Landing: the vertical speed is given.
-        let d = PositionDemand { vertical_speed_m_s: Some(0.7), ..demand(Vector3::zeros()) };
-        let out = c.update(&g, &d, &measurement(Vector3::new(0.0, 0.0, -50.0), Vector3::zeros()), 0.01, true);
+        let d = PositionDemand {
+            vertical_speed_m_s: Some(0.7),
+            ..demand(Vector3::zeros())
+        };
+        let out = c.update(
+            &g,
+            &d,
+            &measurement(Vector3::new(0.0, 0.0, -50.0), Vector3::zeros()),
+            0.01,
+            true,
+        );
         assert_eq!(out.velocity_sp_ned_m_s.z, 0.7);
     }
 
@@ -223,7 +254,10 @@ mod tests {
             c.update(&g, &demand(Vector3::new(1000.0, 0.0, 1000.0)), &m, 0.01, true);
         }
         let i = c.integral_m_s2();
-        assert!(i.xy().norm() <= g.max_vel_int_m_s2 + 1e-9 && i.z.abs() <= g.max_vel_int_m_s2 + 1e-9, "{i}");
+        assert!(
+            i.xy().norm() <= g.max_vel_int_m_s2 + 1e-9 && i.z.abs() <= g.max_vel_int_m_s2 + 1e-9,
+            "{i}"
+        );
         c.reset();
         c.update(&g, &demand(Vector3::new(1.0, 0.0, 0.0)), &m, 0.01, false);
         assert_eq!(c.integral_m_s2(), Vector3::zeros());

@@ -43,7 +43,12 @@ impl RateController {
     }
 
     /// Torque (N·m) that drives `rate_rad_s` to `rate_sp_rad_s`.
-    pub fn torque_n_m(&self, g: &Gains, rate_sp_rad_s: &Vector3<f64>, rate_rad_s: &Vector3<f64>) -> Vector3<f64> {
+    pub fn torque_n_m(
+        &self,
+        g: &Gains,
+        rate_sp_rad_s: &Vector3<f64>,
+        rate_rad_s: &Vector3<f64>,
+    ) -> Vector3<f64> {
         let e = rate_sp_rad_s - rate_rad_s;
         Vector3::from_fn(|i, _| g.inertia_kg_m2[i] * (g.kp_rate_1_s[i] * e[i] + self.integral_rad_s2[i]))
     }
@@ -96,11 +101,25 @@ mod tests {
         let g = Gains::for_airframe(&Airframe::paper());
         let mut r = RateController::new();
         let sp = Vector3::new(1.0, 1.0, 1.0);
-        r.integrate(&g, &sp, &Vector3::zeros(), 0.01, &[true, false, false], &[false; 3]);
+        r.integrate(
+            &g,
+            &sp,
+            &Vector3::zeros(),
+            0.01,
+            &[true, false, false],
+            &[false; 3],
+        );
         assert_eq!(r.integral_rad_s2().x, 0.0);
         assert!(r.integral_rad_s2().y > 0.0);
         // A saturated positive flag does not block unwinding.
-        r.integrate(&g, &-sp, &Vector3::zeros(), 0.01, &[false, true, false], &[false; 3]);
+        r.integrate(
+            &g,
+            &-sp,
+            &Vector3::zeros(),
+            0.01,
+            &[false, true, false],
+            &[false; 3],
+        );
         assert!(r.integral_rad_s2().x < 0.0);
         for _ in 0..100_000 {
             r.integrate(&g, &sp, &Vector3::zeros(), 0.01, &[false; 3], &[false; 3]);

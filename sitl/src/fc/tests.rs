@@ -33,11 +33,23 @@ fn arming_is_refused_in_the_air_or_when_moving() {
     let mut ap = autopilot();
     let m = at(Vector3::new(0.0, 0.0, -5.0));
     ap.update(&m, false);
-    assert_eq!(ap.arm(&m), Err(FcError::Refused { action: "arm", mode: FlightMode::Disarmed }));
+    assert_eq!(
+        ap.arm(&m),
+        Err(FcError::Refused {
+            action: "arm",
+            mode: FlightMode::Disarmed
+        })
+    );
     let mut ap = autopilot();
-    let moving = Measurement { velocity_ned_m_s: Vector3::new(3.0, 0.0, 0.0), ..at(Vector3::zeros()) };
+    let moving = Measurement {
+        velocity_ned_m_s: Vector3::new(3.0, 0.0, 0.0),
+        ..at(Vector3::zeros())
+    };
     assert!(ap.arm(&moving).is_err());
-    let nan = Measurement { velocity_ned_m_s: Vector3::new(f64::NAN, 0.0, 0.0), ..at(Vector3::zeros()) };
+    let nan = Measurement {
+        velocity_ned_m_s: Vector3::new(f64::NAN, 0.0, 0.0),
+        ..at(Vector3::zeros())
+    };
     assert_eq!(ap.arm(&nan), Err(FcError::Invalid { what: "measurement" }));
 }
 
@@ -45,12 +57,29 @@ fn arming_is_refused_in_the_air_or_when_moving() {
 fn takeoff_and_land_need_an_armed_vehicle_and_a_valid_altitude() {
     let mut ap = autopilot();
     let m = at(Vector3::new(1.0, 2.0, 0.0));
-    assert_eq!(ap.takeoff(5.0), Err(FcError::Refused { action: "takeoff", mode: FlightMode::Disarmed }));
-    assert_eq!(ap.land(), Err(FcError::Refused { action: "land", mode: FlightMode::Disarmed }));
+    assert_eq!(
+        ap.takeoff(5.0),
+        Err(FcError::Refused {
+            action: "takeoff",
+            mode: FlightMode::Disarmed
+        })
+    );
+    assert_eq!(
+        ap.land(),
+        Err(FcError::Refused {
+            action: "land",
+            mode: FlightMode::Disarmed
+        })
+    );
     ap.update(&m, true);
     ap.arm(&m).unwrap();
     for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-        assert_eq!(ap.takeoff(bad), Err(FcError::Invalid { what: "takeoff altitude" }));
+        assert_eq!(
+            ap.takeoff(bad),
+            Err(FcError::Invalid {
+                what: "takeoff altitude"
+            })
+        );
     }
     ap.takeoff(5.0).unwrap();
     assert_eq!(ap.mode(), FlightMode::Takeoff);
@@ -61,16 +90,33 @@ fn takeoff_and_land_need_an_armed_vehicle_and_a_valid_altitude() {
 fn offboard_targets_are_validated_and_accepted_only_in_flight_modes() {
     let mut ap = autopilot();
     let m = at(Vector3::zeros());
-    let sp = PositionSetpoint { position_ned_m: Vector3::new(0.0, 1.0, -5.0), yaw_rad: 0.0 };
+    let sp = PositionSetpoint {
+        position_ned_m: Vector3::new(0.0, 1.0, -5.0),
+        yaw_rad: 0.0,
+    };
     assert!(matches!(ap.set_position_target(sp), Err(FcError::Refused { .. })));
     ap.update(&m, true);
     ap.arm(&m).unwrap();
     assert!(matches!(ap.set_position_target(sp), Err(FcError::Refused { .. })));
     ap.takeoff(5.0).unwrap();
-    let bad = PositionSetpoint { position_ned_m: Vector3::new(f64::NAN, 0.0, 0.0), ..sp };
-    assert_eq!(ap.set_position_target(bad), Err(FcError::Invalid { what: "position target" }));
-    let bad = PositionSetpoint { yaw_rad: f64::INFINITY, ..sp };
-    assert_eq!(ap.set_position_target(bad), Err(FcError::Invalid { what: "yaw target" }));
+    let bad = PositionSetpoint {
+        position_ned_m: Vector3::new(f64::NAN, 0.0, 0.0),
+        ..sp
+    };
+    assert_eq!(
+        ap.set_position_target(bad),
+        Err(FcError::Invalid {
+            what: "position target"
+        })
+    );
+    let bad = PositionSetpoint {
+        yaw_rad: f64::INFINITY,
+        ..sp
+    };
+    assert_eq!(
+        ap.set_position_target(bad),
+        Err(FcError::Invalid { what: "yaw target" })
+    );
     ap.set_position_target(sp).unwrap();
     assert_eq!(ap.mode(), FlightMode::Hold);
     assert_eq!(ap.position_target(), sp);
@@ -84,7 +130,13 @@ fn disarm_in_flight_needs_force() {
     ap.arm(&ground).unwrap();
     ap.takeoff(5.0).unwrap();
     ap.update(&at(Vector3::new(0.0, 0.0, -2.0)), false);
-    assert_eq!(ap.disarm(false), Err(FcError::Refused { action: "disarm", mode: FlightMode::Takeoff }));
+    assert_eq!(
+        ap.disarm(false),
+        Err(FcError::Refused {
+            action: "disarm",
+            mode: FlightMode::Takeoff
+        })
+    );
     assert!(ap.armed());
     ap.disarm(true).unwrap();
     assert!(!ap.armed());
@@ -99,7 +151,10 @@ fn non_finite_measurements_never_reach_the_motors() {
     ap.arm(&ground).unwrap();
     ap.takeoff(5.0).unwrap();
     let good = ap.update(&ground, true);
-    let nan = Measurement { rate_body_rad_s: Vector3::new(f64::NAN, 0.0, 0.0), ..ground };
+    let nan = Measurement {
+        rate_body_rad_s: Vector3::new(f64::NAN, 0.0, 0.0),
+        ..ground
+    };
     assert_eq!(ap.update(&nan, true), good);
     assert!(good.iter().all(|c| c.is_finite() && (0.0..=1.0).contains(c)));
 }
