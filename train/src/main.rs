@@ -1,25 +1,305 @@
-//! propguard-train: PPO controllers, LSTM fault detectors, ONNX export and
-//! evaluation campaigns. This is the skeleton of the foundation issue; the
-//! trainers arrive with the PPO and detector issues.
+//! propguard-train: thin binary over the library. Trains recovery policies,
+//! evaluates them, and exports them to ONNX.
 
-use clap::Parser;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use propguard_core::motors::{Motor, MotorHealth};
+use propguard_core::Airframe;
+use propguard_train::ppo::{checkpoint_path, write_curve_csv, Checkpoint, PpoConfig, Trainer};
 
 /// Train and evaluate PropGuard's models.
 #[derive(Debug, Parser)]
 #[command(version, about)]
-enum Cli {
-    /// Print the airframes and motor layouts the trainer knows.
-    Info,
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Train a recovery policy with PPO.
+    Policy(PolicyArgs),
+    /// Write a trained agent (`*.agent.json`) as an ONNX policy with its metadata.
+    Export(ExportArgs),
+    /// Evaluation campaigns; each prints JSON last and writes it to --out.
+    #[command(subcommand)]
+    Eval(EvalCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum EvalCommand {
+    /// The paper's failure rate: random SO(3) starts 5 m up, failure = touching the ground.
+    FailureRate(FailureRateArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ExportArgs {
+    /// The trained agent JSON.
+    #[arg(long)]
+    agent: PathBuf,
+    /// The ONNX file to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// The command that trained it (metadata).
+    #[arg(long, default_value = "")]
+    training_command: String,
+    /// Extra metadata `key=value` (e.g. measured metrics), repeatable.
+    #[arg(long = "meta")]
+    meta: Vec<String>,
+}
+
+#[derive(Debug, clap::Args)]
+struct FailureRateArgs {
+    /// Working motors: 4, 3 or 2.
+    #[arg(long)]
+    motors: u8,
+    /// Failed motors (default: 1 for three motors, 1,2 for two).
+    #[arg(long, value_delimiter = ',')]
+    failed: Vec<u8>,
+    /// Runs.
+    #[arg(long, default_value_t = 500)]
+    runs: usize,
+    /// Seed of the initial states (never a training seed).
+    #[arg(long, default_value_t = 1001)]
+    seed: u64,
+    /// Flight time per run (s).
+    #[arg(long, default_value_t = 10.0)]
+    flight_s: f64,
+    /// Policy ONNX (default: onnx/policy_<motors>.onnx).
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Airframe preset or TOML file.
+    #[arg(long, default_value = "paper")]
+    airframe: String,
+    /// Also write the JSON here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// Which motors fail, as the CLI says it: `--motors 3 --failed 1`.
+fn health_from(motors: u8, failed: &[u8]) -> anyhow::Result<MotorHealth> {
+    let mut health = MotorHealth::ALL_WORKING;
+    let defaults: &[u8] = match motors {
+        4 => &[],
+        3 => &[1],
+        2 => &[1, 2],
+        other => anyhow::bail!("--motors must be 4, 3 or 2, not {other}"),
+    };
+    let failed = if failed.is_empty() { defaults } else { failed };
+    for &m in failed {
+        let motor = Motor::from_number(m).with_context(|| format!("--failed {m}: motors are 1..4"))?;
+        health = health.with_failed(motor);
+    }
+    anyhow::ensure!(
+        health.working_count() == usize::from(motors),
+        "--failed {failed:?} leaves {} motors, not --motors {motors}",
+        health.working_count()
+    );
+    if motors == 2 {
+        let f: Vec<Motor> = health.failed().collect();
+        anyhow::ensure!(
+            f[0].opposite() == f[1],
+            "two failed motors must be an opposing pair (1,2) or (3,4)"
+        );
+    }
+    Ok(health)
+}
+
+#[derive(Debug, clap::Args)]
+struct PolicyArgs {
+    /// Working motors: 4, 3 or 2.
+    #[arg(long)]
+    motors: u8,
+    /// Failed motors (default: 1 for three motors, 1,2 for two).
+    #[arg(long, value_delimiter = ',')]
+    failed: Vec<u8>,
+    /// Airframe preset or TOML file.
+    #[arg(long, default_value = "paper")]
+    airframe: String,
+    /// Seed of everything random in training.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Total environment steps.
+    #[arg(long, default_value_t = 20_000_000)]
+    steps: u64,
+    /// Parallel vehicles.
+    #[arg(long, default_value_t = 256)]
+    envs: usize,
+    /// Output model (the agent JSON is written beside it; ONNX when export lands).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue from the checkpoint beside `--out`.
+    #[arg(long)]
+    resume: bool,
+    /// Updates between checkpoints.
+    #[arg(long, default_value_t = 10)]
+    checkpoint_every: usize,
+    /// No progress bar (logs one line per update instead).
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
+    let airframe = Airframe::resolve(&args.airframe)?;
+    let health = health_from(args.motors, &args.failed)?;
+    let ckpt_path = checkpoint_path(&args.out);
+    let mut trainer = if args.resume {
+        let text = std::fs::read_to_string(&ckpt_path)
+            .with_context(|| format!("--resume: {}", ckpt_path.display()))?;
+        let ckpt: Checkpoint =
+            serde_json::from_str(&text).with_context(|| format!("{}", ckpt_path.display()))?;
+        anyhow::ensure!(
+            ckpt.agent.health_mask == health.mask(),
+            "checkpoint is for another motor health"
+        );
+        let mut t = Trainer::resume(&airframe, ckpt)?;
+        t.config.total_steps = args.steps;
+        t
+    } else {
+        let config = PpoConfig {
+            envs: args.envs,
+            total_steps: args.steps,
+            ..PpoConfig::default()
+        };
+        Trainer::new(&airframe, health, config, args.seed)?
+    };
+    if let Some(dir) = args.out.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let total = trainer.total_updates();
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total as u64)
+    };
+    bar.set_style(ProgressStyle::with_template(
+        "{bar:30} {pos}/{len} updates {elapsed_precise} eta {eta} {msg}",
+    )?);
+    bar.set_position(trainer.updates as u64);
+    let started = Instant::now();
+    let curve_path = args.out.with_extension("curve.csv");
+    while trainer.updates < total {
+        let s = trainer.step(started.elapsed().as_secs_f64());
+        let line = format!(
+            "survival {:.3} reward {:.4} angle {:.0}° std {:.3} kl {:.4} vloss {:.4} ({:.1}+{:.1} s)",
+            s.survival,
+            s.mean_reward,
+            s.max_angle_deg,
+            s.action_std,
+            s.approx_kl,
+            s.value_loss,
+            s.rollout_s,
+            s.update_s
+        );
+        if args.quiet {
+            eprintln!("update {}/{} steps {} {line}", s.update, total, s.env_steps);
+        }
+        bar.set_message(line);
+        bar.inc(1);
+        if trainer.updates % args.checkpoint_every == 0 || trainer.updates == total {
+            let ckpt = trainer.checkpoint(trainer.curve.last().map_or(0.0, |s| s.wall_s));
+            let tmp = ckpt_path.with_extension("tmp");
+            std::fs::write(&tmp, serde_json::to_vec(&ckpt)?)?;
+            std::fs::rename(&tmp, &ckpt_path)?;
+            write_curve_csv(&curve_path, &trainer.curve)?;
+        }
+    }
+    bar.finish();
+    let agent_path = args.out.with_extension("agent.json");
+    std::fs::write(&agent_path, serde_json::to_vec(&trainer.agent)?)?;
+    let last = trainer.curve.last();
+    let summary = serde_json::json!({
+        "motors": health.working_count(),
+        "failed": health.failed().map(|m| m.number()).collect::<Vec<_>>(),
+        "updates": trainer.updates,
+        "env_steps": trainer.env_steps,
+        "wall_s": last.map(|s| s.wall_s),
+        "final_survival": last.map(|s| s.survival),
+        "final_max_angle_deg": last.map(|s| s.max_angle_deg),
+        "agent": agent_path,
+    });
+    println!("trained {} updates, {} steps", trainer.updates, trainer.env_steps);
+    println!("{summary}");
+    Ok(())
+}
+
+fn export(args: &ExportArgs) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&args.agent).with_context(|| format!("{}", args.agent.display()))?;
+    let agent: propguard_train::ppo::Agent = serde_json::from_str(&text)?;
+    let health = MotorHealth::from_mask(agent.health_mask).context("agent has a bad health mask")?;
+    let commit = std::process::Command::new("git")
+        .args(["rev-parse", "--short", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map_or_else(
+            || "unknown".to_string(),
+            |o| String::from_utf8_lossy(&o.stdout).trim().to_string(),
+        );
+    let mut meta = propguard_train::onnx::policy_metadata(&agent, health, &args.training_command, &commit);
+    for kv in &args.meta {
+        let (k, v) = kv
+            .split_once('=')
+            .with_context(|| format!("--meta {kv}: expected key=value"))?;
+        meta.push((k.to_string(), v.to_string()));
+    }
+    let model = propguard_train::onnx::policy_model(&agent, &meta);
+    std::fs::write(&args.out, propguard_train::onnx::to_bytes(&model)?)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
+fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
+    let airframe = Airframe::resolve(&args.airframe)?;
+    let health = health_from(args.motors, &args.failed)?;
+    anyhow::ensure!(args.runs > 0, "--runs must be > 0");
+    anyhow::ensure!(
+        args.flight_s.is_finite() && args.flight_s > 0.0,
+        "--flight-s must be > 0"
+    );
+    let path = args
+        .policy
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("onnx/policy_{}.onnx", args.motors)));
+    let policy = propguard_train::onnx::PolicyFile::read(&path)?;
+    anyhow::ensure!(
+        policy.mlp.outputs() == health.working_count(),
+        "{}: the policy has {} outputs but {} motors work",
+        path.display(),
+        policy.mlp.outputs(),
+        health.working_count()
+    );
+    let r =
+        propguard_train::eval::failure_rate(&airframe, health, args.runs, args.seed, args.flight_s, |obs| {
+            policy.act(obs)
+        })?;
+    println!(
+        "failure rate {:.1} % ({}/{}) with {} motors (failed {:?}); built-in FC alone {:.1} %; survivors' median error {:.2} m, yaw rate {:.1} rad/s",
+        100.0 * r.failure_rate,
+        r.failures,
+        r.runs,
+        r.motors,
+        r.failed,
+        100.0 * r.baseline_fc_failure_rate,
+        r.median_final_error_m,
+        r.median_final_yaw_rate_rad_s
+    );
+    let json = serde_json::to_string(&r)?;
+    if let Some(out) = &args.out {
+        std::fs::write(out, format!("{json}\n"))?;
+    }
+    println!("{json}");
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
-    match Cli::parse() {
-        Cli::Info => {
-            for name in propguard_core::Airframe::PRESETS {
-                let a = propguard_core::Airframe::resolve(name)?;
-                println!("{name}: {:.3} kg, hover {:.3} N per motor", a.mass_kg, a.hover_thrust_per_motor_n());
-            }
-        }
+    match Cli::parse().command {
+        Command::Policy(args) => train_policy(&args),
+        Command::Export(args) => export(&args),
+        Command::Eval(EvalCommand::FailureRate(args)) => eval_failure_rate(&args),
     }
-    Ok(())
 }

@@ -1,0 +1,356 @@
+//! The recovery environment: a batch of vehicles flying one motor-health
+//! case, driven by a policy's per-working-motor outputs through the paper's
+//! PD inner loop and the allotment onto working motors.
+//!
+//! Control signal (honest physics: nothing but motor thrust moves the body):
+//! `thrust = base + action_scale · allot(a) + allocate(PD torque)`, clamped
+//! to each motor's range; failed motors get nothing. `base` is the share of
+//! the weight each working motor carries in a level hover.
+//!
+//! Reward (the paper's costs, plus what the throwaway prototype of DESIGN.md
+//! measured to help): `−(2e-3‖p − p_target‖ + 1e-4‖ω‖ + 5e-4·α) + 0.01`
+//! alive bonus per step, −1 when the vehicle touches the ground or leaves a
+//! 20 m ball (and the episode ends). Episodes are truncated after
+//! `episode_steps` and bootstrapped with the value function.
+
+use nalgebra::{UnitQuaternion, Vector3};
+use propguard_core::control::{allot, compose_motor_commands, pd_torque_body_n_m, PdGains, TorqueAllocator};
+use propguard_core::frame::tilt_rad;
+use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
+use propguard_core::observation::{ObservationV1, LAYOUT_V1_LEN};
+use propguard_core::Airframe;
+use propguard_sitl::{BatchSim, BodyState, Contact, SimConfig};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+/// Alive bonus per step.
+pub const ALIVE_BONUS: f32 = 0.01;
+/// Reward of the step that ends in a crash or out of bounds.
+pub const CRASH_PENALTY: f32 = -1.0;
+/// Distance from the target that ends an episode (m).
+pub const OUT_OF_BOUNDS_M: f64 = 20.0;
+
+/// How vehicles start an episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum InitialStates {
+    /// Training: truncated Gaussians (±3σ) — position σ 1 m, velocity σ 1 m/s,
+    /// body rate σ 2 rad/s — and a random rotation of angle ≤ `max_angle_rad`
+    /// (uniform on SO(3) once it reaches π). The paper used σ = 5 for the
+    /// velocities, which from 5 m above the ground is often unrecoverable.
+    Training {
+        /// Largest initial rotation from level (the tilt curriculum).
+        max_angle_rad: f64,
+    },
+    /// The paper's evaluation: orientation uniform on SO(3), position,
+    /// velocity and body rate uniform in [−1, 1] per axis.
+    Evaluation,
+}
+
+/// The PD gains used for a motor health: the paper's for four motors,
+/// roll/pitch only once a rotor is lost (the vehicle must then spin).
+pub fn pd_gains_for(health: MotorHealth) -> PdGains {
+    if health.working_count() == MOTOR_COUNT {
+        PdGains::PAPER
+    } else {
+        PdGains::PAPER.roll_pitch_only()
+    }
+}
+
+/// Where the paper's evaluation puts the target: 5 m above the ground.
+pub fn default_target() -> Vector3<f64> {
+    Vector3::new(0.0, 0.0, -5.0)
+}
+
+/// The control signal of a policy action: shared by training, evaluation and
+/// (later) the daemon so that all three fly the same thing.
+#[derive(Debug, Clone)]
+pub struct ActionMap {
+    airframe: Airframe,
+    health: MotorHealth,
+    allocator: TorqueAllocator,
+    gains: PdGains,
+    /// Hover share of each working motor (N).
+    pub base_thrust_n: f64,
+    /// Thrust per unit of action (N).
+    pub action_scale_n: f64,
+}
+
+impl ActionMap {
+    /// The map for `airframe` flying on the motors of `health`.
+    pub fn new(airframe: &Airframe, health: MotorHealth) -> ActionMap {
+        let axes = if health.working_count() == MOTOR_COUNT {
+            [true; 3]
+        } else {
+            [true, true, false]
+        };
+        ActionMap {
+            airframe: airframe.clone(),
+            health,
+            allocator: TorqueAllocator::new(airframe, health, axes),
+            gains: pd_gains_for(health),
+            base_thrust_n: airframe.weight_n() / health.working_count() as f64,
+            action_scale_n: 0.5 * airframe.motor_max_thrust_n,
+        }
+    }
+
+    /// Motor health flown.
+    pub fn health(&self) -> MotorHealth {
+        self.health
+    }
+
+    /// Normalized motor commands for `action` (one value per working motor).
+    /// A non-finite action is a stopped output (the caller decides; training never sees one).
+    pub fn commands(&self, body: &BodyState, action: &[f32]) -> [f64; MOTOR_COUNT] {
+        let a: Vec<f64> = action.iter().map(|&v| f64::from(v)).collect();
+        let per_motor = allot(&a, self.health).unwrap_or([0.0; MOTOR_COUNT]);
+        let mut base = [0.0; MOTOR_COUNT];
+        for m in self.health.working() {
+            base[m.index()] = self.base_thrust_n + self.action_scale_n * per_motor[m.index()];
+        }
+        let r = body.rotation();
+        let omega_world = r * body.rate_body_rad_s;
+        let torque = pd_torque_body_n_m(&r, &omega_world, &self.gains);
+        compose_motor_commands(&self.airframe, &base, &torque, &self.allocator)
+            .map(|c| c.0)
+            .unwrap_or([0.0; MOTOR_COUNT])
+    }
+}
+
+/// What one step of every vehicle gave.
+#[derive(Debug, Clone, Default)]
+pub struct StepOutcome {
+    /// Reward per vehicle.
+    pub reward: Vec<f32>,
+    /// The episode ended in failure (terminal: no bootstrap).
+    pub failed: Vec<bool>,
+    /// The episode ran out of time (bootstrap from `final_obs`).
+    pub truncated: Vec<bool>,
+    /// Observation before the automatic reset, for truncated vehicles (`[n][18]`, zeros elsewhere).
+    pub final_obs: Vec<f32>,
+}
+
+/// A batch of vehicles learning to recover on the motors of one health case.
+#[derive(Debug)]
+pub struct RecoveryEnv {
+    batch: BatchSim,
+    map: ActionMap,
+    target: Vector3<f64>,
+    episode_steps: u32,
+    steps: Vec<u32>,
+    episodes: u64,
+    rng: ChaCha8Rng,
+    /// How new episodes start.
+    pub initial: InitialStates,
+}
+
+fn truncated_normal(rng: &mut ChaCha8Rng, std: f64) -> f64 {
+    loop {
+        let v: f64 = rng.sample(StandardNormal);
+        if v.abs() <= 3.0 {
+            return v * std;
+        }
+    }
+}
+
+fn uniform_rotation(rng: &mut ChaCha8Rng) -> UnitQuaternion<f64> {
+    loop {
+        let q: [f64; 4] = std::array::from_fn(|_| rng.sample(StandardNormal));
+        let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if n > 1e-6 {
+            return UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+        }
+    }
+}
+
+/// A random initial body state around `target`.
+pub fn initial_state(
+    initial: InitialStates,
+    target: &Vector3<f64>,
+    map: &ActionMap,
+    rng: &mut ChaCha8Rng,
+) -> BodyState {
+    let (p, v, w, q) = match initial {
+        InitialStates::Evaluation => {
+            let mut u = || Vector3::from_fn(|_, _| rng.gen_range(-1.0..=1.0));
+            let (p, v, w) = (u(), u(), u());
+            (p, v, w, uniform_rotation(rng))
+        }
+        InitialStates::Training { max_angle_rad } => {
+            let p = Vector3::from_fn(|_, _| truncated_normal(rng, 1.0));
+            let v = Vector3::from_fn(|_, _| truncated_normal(rng, 1.0));
+            let w = Vector3::from_fn(|_, _| truncated_normal(rng, 2.0));
+            let q = if max_angle_rad >= std::f64::consts::PI {
+                uniform_rotation(rng)
+            } else {
+                let axis = Vector3::from_fn(|_, _| rng.sample::<f64, _>(StandardNormal));
+                let angle = rng.gen_range(0.0..=max_angle_rad.max(0.0));
+                UnitQuaternion::from_scaled_axis(axis.normalize() * angle)
+            };
+            (p, v, w, q)
+        }
+    };
+    let mut thrust = [0.0; MOTOR_COUNT];
+    for m in map.health().working() {
+        thrust[m.index()] = map.base_thrust_n;
+    }
+    BodyState {
+        position_ned_m: target + p,
+        velocity_ned_m_s: v,
+        attitude: q,
+        rate_body_rad_s: w,
+        motor_thrust_n: thrust,
+    }
+}
+
+impl RecoveryEnv {
+    /// `count` vehicles of `airframe` flying on the motors of `health`.
+    pub fn new(
+        airframe: &Airframe,
+        health: MotorHealth,
+        count: usize,
+        episode_steps: u32,
+        initial: InitialStates,
+        seed: u64,
+    ) -> anyhow::Result<RecoveryEnv> {
+        anyhow::ensure!(health.working_count() >= 2, "at least two motors must work");
+        let mut failures = Vec::new();
+        for m in health.failed() {
+            failures.push(propguard_sitl::Failure {
+                t_s: 0.0,
+                motor: m,
+                thrust_scale: 0.0,
+            });
+        }
+        let config = SimConfig {
+            seed,
+            failures: failures.clone(),
+            ..SimConfig::new(airframe.clone())
+        };
+        let batch = BatchSim::new(&config, count)?;
+        let map = ActionMap::new(airframe, health);
+        let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
+        rng.set_stream(7);
+        let mut env = RecoveryEnv {
+            batch,
+            map,
+            target: default_target(),
+            episode_steps,
+            steps: vec![0; count],
+            episodes: 0,
+            rng,
+            initial,
+        };
+        for i in 0..count {
+            env.reset(i);
+            // Stagger episode clocks so that resets spread over time.
+            env.steps[i] = env.rng.gen_range(0..episode_steps.max(1));
+        }
+        Ok(env)
+    }
+
+    fn reset(&mut self, i: usize) {
+        let body = initial_state(self.initial, &self.target, &self.map, &mut self.rng);
+        self.episodes += 1;
+        let failures = self
+            .map
+            .health()
+            .failed()
+            .map(|motor| propguard_sitl::Failure {
+                t_s: 0.0,
+                motor,
+                thrust_scale: 0.0,
+            })
+            .collect();
+        self.batch.reset_vehicle(i, body, self.episodes, failures);
+        // Apply the failures now (t = 0 is due), so the first step already flies without them.
+        self.steps[i] = 0;
+    }
+
+    /// Number of vehicles.
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    /// Whether there are no vehicles.
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    /// The action map flown.
+    pub fn action_map(&self) -> &ActionMap {
+        &self.map
+    }
+
+    /// Episodes started so far.
+    pub fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    /// Layout-v1 observation of vehicle `i` (true state).
+    pub fn observation(&self, i: usize) -> ObservationV1 {
+        let b = self.batch.body(i);
+        ObservationV1::new(
+            &b.rotation(),
+            &b.position_ned_m,
+            &self.target,
+            &b.velocity_ned_m_s,
+            &b.rate_body_rad_s,
+        )
+    }
+
+    /// All observations, `[n][18]` as f32.
+    pub fn observe_into(&self, out: &mut Vec<f32>) {
+        out.clear();
+        for i in 0..self.len() {
+            out.extend(self.observation(i).0.iter().map(|&v| v as f32));
+        }
+    }
+
+    /// Step every vehicle with `actions` (`[n][working motors]`); resets ended episodes.
+    pub fn step(&mut self, actions: &[f32], out: &mut StepOutcome) {
+        let n = self.len();
+        let k = self.map.health().working_count();
+        let commands: Vec<[f64; MOTOR_COUNT]> = (0..n)
+            .map(|i| {
+                self.map
+                    .commands(&self.batch.body(i), &actions[i * k..(i + 1) * k])
+            })
+            .collect();
+        self.batch.step(&commands);
+        out.reward.clear();
+        out.failed.clear();
+        out.truncated.clear();
+        out.final_obs.clear();
+        out.final_obs.resize(n * LAYOUT_V1_LEN, 0.0);
+        for i in 0..n {
+            self.steps[i] += 1;
+            let b = self.batch.body(i);
+            let err = b.position_ned_m - self.target;
+            let failed = self.batch.contact[i] != Contact::Airborne || err.norm() > OUT_OF_BOUNDS_M;
+            let reward = if failed {
+                CRASH_PENALTY
+            } else {
+                let omega = b.rate_body_rad_s.norm();
+                let cost = 2e-3 * err.norm() + 1e-4 * omega + 5e-4 * tilt_rad(&b.rotation());
+                ALIVE_BONUS - cost as f32
+            };
+            let truncated = !failed && self.steps[i] >= self.episode_steps;
+            if truncated {
+                let o = self.observation(i);
+                for (dst, src) in out.final_obs[i * LAYOUT_V1_LEN..(i + 1) * LAYOUT_V1_LEN]
+                    .iter_mut()
+                    .zip(o.0)
+                {
+                    *dst = src as f32;
+                }
+            }
+            out.reward.push(reward);
+            out.failed.push(failed);
+            out.truncated.push(truncated);
+            if failed || truncated {
+                self.reset(i);
+            }
+        }
+    }
+}

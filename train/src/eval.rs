@@ -1,0 +1,181 @@
+//! Evaluation campaigns. Failure rate (the paper's protocol): N vehicles
+//! start with orientation uniform on SO(3) and position, velocity and body
+//! rate uniform in [−1, 1] around a target 5 m above the ground; a run fails
+//! when the vehicle touches the ground within the flight time. The built-in
+//! flight controller flies the same initial states as the baseline.
+
+use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
+use propguard_core::observation::ObservationV1;
+use propguard_core::Airframe;
+use propguard_sitl::fc::{Autopilot, PositionSetpoint};
+use propguard_sitl::{BatchSim, BodyState, Contact, Failure, SimConfig};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use crate::env::{default_target, initial_state, ActionMap, InitialStates};
+
+/// The result of `eval failure-rate` (DESIGN.md's keys).
+#[derive(Debug, Clone, Serialize)]
+pub struct FailureRate {
+    /// Working motors.
+    pub motors: usize,
+    /// Failed motors (PX4 numbers).
+    pub failed: Vec<u8>,
+    /// Runs.
+    pub runs: usize,
+    /// Runs that touched the ground.
+    pub failures: usize,
+    /// failures / runs.
+    pub failure_rate: f64,
+    /// The built-in flight controller alone from the same states.
+    pub baseline_fc_failure_rate: f64,
+    /// Flight time per run (s).
+    pub flight_s: f64,
+    /// Median final position error of the runs that survived (m).
+    pub median_final_error_m: f64,
+    /// Median final |yaw rate| of the survivors (rad/s).
+    pub median_final_yaw_rate_rad_s: f64,
+}
+
+/// The initial states of a campaign (a pure function of the seed).
+pub fn initial_states(airframe: &Airframe, health: MotorHealth, runs: usize, seed: u64) -> Vec<BodyState> {
+    let map = ActionMap::new(airframe, health);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..runs)
+        .map(|_| initial_state(InitialStates::Evaluation, &default_target(), &map, &mut rng))
+        .collect()
+}
+
+/// Fly `starts` for `steps` control periods with `control` choosing every
+/// vehicle's commands; returns each vehicle's final state and whether it touched the ground.
+pub fn fly_batch(
+    airframe: &Airframe,
+    health: MotorHealth,
+    starts: &[BodyState],
+    steps: usize,
+    mut control: impl FnMut(&BatchSim) -> Vec<[f64; MOTOR_COUNT]>,
+) -> anyhow::Result<Vec<(BodyState, bool)>> {
+    let failures = health
+        .failed()
+        .map(|motor| Failure {
+            t_s: 0.0,
+            motor,
+            thrust_scale: 0.0,
+        })
+        .collect();
+    let config = SimConfig {
+        failures,
+        ..SimConfig::new(airframe.clone())
+    };
+    let mut batch = BatchSim::new(&config, starts.len())?;
+    for (i, s) in starts.iter().enumerate() {
+        batch.set_body(i, *s);
+    }
+    let mut touched = vec![false; starts.len()];
+    for _ in 0..steps {
+        let commands = control(&batch);
+        batch.step(&commands);
+        for (i, t) in touched.iter_mut().enumerate() {
+            *t |= batch.contact[i] != Contact::Airborne;
+        }
+    }
+    Ok((0..starts.len()).map(|i| (batch.body(i), touched[i])).collect())
+}
+
+/// Observations `[n][18]` of a batch against the default target.
+pub fn batch_observations(batch: &BatchSim) -> Vec<f32> {
+    let target = default_target();
+    let mut out = Vec::with_capacity(batch.len() * 18);
+    for i in 0..batch.len() {
+        let b = batch.body(i);
+        let o = ObservationV1::new(
+            &b.rotation(),
+            &b.position_ned_m,
+            &target,
+            &b.velocity_ned_m_s,
+            &b.rate_body_rad_s,
+        );
+        out.extend(o.0.iter().map(|&v| v as f32));
+    }
+    out
+}
+
+/// Failure rate of a policy (`act`: raw observations → actions) and of the FC baseline.
+pub fn failure_rate(
+    airframe: &Airframe,
+    health: MotorHealth,
+    runs: usize,
+    seed: u64,
+    flight_s: f64,
+    act: impl Fn(&[f32]) -> Vec<f32>,
+) -> anyhow::Result<FailureRate> {
+    let starts = initial_states(airframe, health, runs, seed);
+    let steps = (flight_s * 100.0).round() as usize;
+    let map = ActionMap::new(airframe, health);
+    let k = health.working_count();
+    let policy = fly_batch(airframe, health, &starts, steps, |batch| {
+        let actions = act(&batch_observations(batch));
+        (0..batch.len())
+            .map(|i| map.commands(&batch.body(i), &actions[i * k..(i + 1) * k]))
+            .collect()
+    })?;
+    let target = default_target();
+    let mut fcs: Vec<Autopilot> = starts
+        .iter()
+        .map(|_| {
+            let mut ap = Autopilot::new(airframe, 0.01);
+            // A fresh autopilot is always willing to hold; an error here is a bug in the target.
+            let _ = ap.engage_in_flight(PositionSetpoint {
+                position_ned_m: target,
+                yaw_rad: 0.0,
+            });
+            ap
+        })
+        .collect();
+    let baseline = fly_batch(airframe, health, &starts, steps, |batch| {
+        (0..batch.len())
+            .map(|i| {
+                let m = propguard_sitl::sim::Measurement {
+                    t_s: batch.time_s(),
+                    attitude: batch.attitude[i],
+                    rate_body_rad_s: batch.rate_body_rad_s[i],
+                    position_ned_m: batch.position_ned_m[i],
+                    velocity_ned_m_s: batch.velocity_ned_m_s[i],
+                };
+                fcs[i].update(&m, batch.contact[i] == Contact::Landed)
+            })
+            .collect()
+    })?;
+    let failures = policy.iter().filter(|(_, t)| *t).count();
+    let fc_failures = baseline.iter().filter(|(_, t)| *t).count();
+    let mut errors: Vec<f64> = policy
+        .iter()
+        .filter(|(_, t)| !t)
+        .map(|(b, _)| (b.position_ned_m - target).norm())
+        .collect();
+    let mut yaw: Vec<f64> = policy
+        .iter()
+        .filter(|(_, t)| !t)
+        .map(|(b, _)| b.rate_body_rad_s.z.abs())
+        .collect();
+    Ok(FailureRate {
+        motors: k,
+        failed: health.failed().map(|m| m.number()).collect(),
+        runs,
+        failures,
+        failure_rate: failures as f64 / runs as f64,
+        baseline_fc_failure_rate: fc_failures as f64 / runs as f64,
+        flight_s,
+        median_final_error_m: median(&mut errors),
+        median_final_yaw_rate_rad_s: median(&mut yaw),
+    })
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}

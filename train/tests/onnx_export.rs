@@ -1,0 +1,100 @@
+//! ONNX export: the exported graph computes what the trainer's network
+//! computes. This test checks the Rust side (the graph's constants read back
+//! and evaluated in the graph's order) and leaves inputs and expected outputs
+//! in `target/onnx-check/` for tests/python/test_onnx_models.py, which runs
+//! the same files through ONNX Runtime.
+
+use std::path::{Path, PathBuf};
+
+use propguard_core::motors::{Motor, MotorHealth};
+use propguard_core::Airframe;
+use propguard_train::onnx::{policy_metadata, policy_model, to_bytes, PolicyFile};
+use propguard_train::ppo::{PpoConfig, Trainer};
+use rand::{Rng, SeedableRng};
+
+fn check_dir() -> PathBuf {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/onnx-check");
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn random_observations(rows: usize, seed: u64) -> Vec<f32> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..rows * 18).map(|_| rng.gen_range(-3.0..3.0)).collect()
+}
+
+fn write_reference(dir: &Path, name: &str, model: &Path, obs: &[f32], expected: &[f32], outputs: usize) {
+    let json = serde_json::json!({
+        "model": model.canonicalize().unwrap(),
+        "obs": obs,
+        "rows": obs.len() / 18,
+        "outputs": outputs,
+        "expected": expected,
+        "tolerance": 1e-5,
+    });
+    std::fs::write(dir.join(format!("{name}.json")), json.to_string()).unwrap();
+}
+
+#[test]
+fn exported_policy_equals_the_trainers_network() {
+    let airframe = Airframe::paper();
+    let health = MotorHealth::ALL_WORKING.with_failed(Motor::M3);
+    // A few seconds of real training, so the weights and normalization are not trivial.
+    let config = PpoConfig {
+        envs: 32,
+        rollout_steps: 64,
+        minibatch: 1024,
+        epochs: 2,
+        total_steps: 4096,
+        ..PpoConfig::default()
+    };
+    let mut trainer = Trainer::new(&airframe, health, config, 5).unwrap();
+    for _ in 0..2 {
+        trainer.step(0.0);
+    }
+    let agent = &trainer.agent;
+    assert!(agent.norm.count > 1.0, "normalization was fitted");
+    let meta = policy_metadata(agent, health, "test", "test");
+    let model = policy_model(agent, &meta);
+    let dir = check_dir();
+    let path = dir.join("smoke_policy_3.onnx");
+    std::fs::write(&path, to_bytes(&model).unwrap()).unwrap();
+
+    let obs = random_observations(64, 9);
+    let want = agent.act(&obs);
+    let file = PolicyFile::read(&path).unwrap();
+    assert_eq!(file.meta("kind"), Some("policy"));
+    assert_eq!(file.meta("observation_layout"), Some("v1"));
+    assert_eq!(file.meta("motors"), Some("3"));
+    assert_eq!(file.meta("failed_motors"), Some("3"));
+    let got = file.act(&obs);
+    assert_eq!(got.len(), 64 * 3);
+    let worst = want
+        .iter()
+        .zip(&got)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "worst difference {worst}");
+    write_reference(&dir, "smoke_policy_3", &path, &obs, &want, 3);
+}
+
+#[test]
+fn committed_policies_parse_and_leave_references_for_onnx_runtime() {
+    let onnx_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx");
+    let dir = check_dir();
+    for entry in std::fs::read_dir(&onnx_dir).unwrap() {
+        let path = entry.unwrap().path();
+        let name = path.file_stem().unwrap().to_string_lossy().to_string();
+        if !name.starts_with("policy_") || path.extension().is_none_or(|e| e != "onnx") {
+            continue;
+        }
+        let file = PolicyFile::read(&path).unwrap();
+        assert_eq!(file.meta("kind"), Some("policy"), "{name}");
+        let motors: usize = file.meta("motors").unwrap().parse().unwrap();
+        assert_eq!(file.mlp.outputs(), motors, "{name}");
+        let obs = random_observations(32, 11);
+        let expected = file.act(&obs);
+        assert!(expected.iter().all(|v| v.is_finite()), "{name}");
+        write_reference(&dir, &name, &path, &obs, &expected, motors);
+    }
+}
