@@ -51,6 +51,17 @@ impl ObservationV1 {
         ObservationV1(o)
     }
 
+    /// This observation with each axis of the position error clamped to
+    /// ±`max_m`: a far target (take-off, a long step) is approached at the edge
+    /// of the states a policy was trained on instead of beyond them.
+    #[must_use]
+    pub fn with_position_error_clamped(mut self, max_m: f64) -> ObservationV1 {
+        for v in &mut self.0[V1_POSITION_ERROR..V1_POSITION_ERROR + 3] {
+            *v = v.clamp(-max_m, max_m);
+        }
+        self
+    }
+
     /// `R` (body → world).
     pub fn rotation(&self) -> Matrix3<f64> {
         Matrix3::from_row_slice(&self.0[V1_ROTATION..V1_ROTATION + 9])

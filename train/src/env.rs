@@ -9,6 +9,7 @@
 //!
 //! Reward (the paper's costs, plus what the throwaway prototype of DESIGN.md
 //! measured to help): `−(2e-3‖p − p_target‖ + 1e-4‖ω‖ + 5e-4·α) + 0.01`
+//! (weights in [`RewardWeights`]; the position weight can be raised)
 //! alive bonus per step, −1 when the vehicle touches the ground or leaves a
 //! 20 m ball (and the episode ends). Episodes are truncated after
 //! `episode_steps` and bootstrapped with the value function.
@@ -30,6 +31,27 @@ pub const ALIVE_BONUS: f32 = 0.01;
 pub const CRASH_PENALTY: f32 = -1.0;
 /// Distance from the target that ends an episode (m).
 pub const OUT_OF_BOUNDS_M: f64 = 20.0;
+
+/// Weights of the reward's costs (the paper's by default).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RewardWeights {
+    /// Cost per metre of position error (paper 2e-3).
+    pub position_per_m: f64,
+    /// Cost per rad/s of angular velocity (paper 1e-4).
+    pub rate_per_rad_s: f64,
+    /// Cost per rad of tilt (paper 5e-4).
+    pub tilt_per_rad: f64,
+}
+
+impl Default for RewardWeights {
+    fn default() -> Self {
+        RewardWeights {
+            position_per_m: 2e-3,
+            rate_per_rad_s: 1e-4,
+            tilt_per_rad: 5e-4,
+        }
+    }
+}
 
 /// How vehicles start an episode.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -142,6 +164,8 @@ pub struct RecoveryEnv {
     rng: ChaCha8Rng,
     /// How new episodes start.
     pub initial: InitialStates,
+    /// Reward weights.
+    pub reward: RewardWeights,
 }
 
 fn truncated_normal(rng: &mut ChaCha8Rng, std: f64) -> f64 {
@@ -240,6 +264,7 @@ impl RecoveryEnv {
             episodes: 0,
             rng,
             initial,
+            reward: RewardWeights::default(),
         };
         for i in 0..count {
             env.reset(i);
@@ -332,7 +357,10 @@ impl RecoveryEnv {
                 CRASH_PENALTY
             } else {
                 let omega = b.rate_body_rad_s.norm();
-                let cost = 2e-3 * err.norm() + 1e-4 * omega + 5e-4 * tilt_rad(&b.rotation());
+                let w = &self.reward;
+                let cost = w.position_per_m * err.norm()
+                    + w.rate_per_rad_s * omega
+                    + w.tilt_per_rad * tilt_rad(&b.rotation());
                 ALIVE_BONUS - cost as f32
             };
             let truncated = !failed && self.steps[i] >= self.episode_steps;

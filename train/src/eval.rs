@@ -172,6 +172,115 @@ pub fn failure_rate(
     })
 }
 
+/// The result of `eval tracking` (DESIGN.md's keys plus context).
+#[derive(Debug, Clone, Serialize)]
+pub struct Tracking {
+    /// Working motors.
+    pub motors: usize,
+    /// Failed motors.
+    pub failed: Vec<u8>,
+    /// Largest |error| after the step, per axis (m).
+    pub max_err_x_m: f64,
+    /// See `max_err_x_m`.
+    pub max_err_y_m: f64,
+    /// See `max_err_x_m`.
+    pub max_err_z_m: f64,
+    /// Largest |yaw rate| after the step (rad/s).
+    pub max_yaw_rate_rad_s: f64,
+    /// No crash, no touch of the ground after lifting off.
+    pub survived: bool,
+    /// Error 0–10 s after the step has settled: mean |error| over the last 2 s (m).
+    pub final_err_m: f64,
+}
+
+/// Largest per-axis error a policy is shown (m): the ±3σ bound of its training starts.
+pub const MAX_POSITION_ERROR_M: f64 = 3.0;
+
+/// The paper's step scenario: take off from the ground to 5 m, at t = 10 s
+/// the target steps +1 m in Y; errors are measured from the step to t = 20 s
+/// against the new target. `trace` receives (t, position, target, yaw rate) each tick.
+pub fn tracking(
+    airframe: &Airframe,
+    health: MotorHealth,
+    seed: u64,
+    act: impl Fn(&[f32]) -> Vec<f32>,
+    mut trace: impl FnMut(f64, &nalgebra::Vector3<f64>, &nalgebra::Vector3<f64>, f64),
+) -> anyhow::Result<Tracking> {
+    let failures = health
+        .failed()
+        .map(|motor| Failure {
+            t_s: 0.0,
+            motor,
+            thrust_scale: 0.0,
+        })
+        .collect();
+    let config = SimConfig {
+        seed,
+        failures,
+        ..SimConfig::new(airframe.clone())
+    };
+    let mut sim = propguard_sitl::Sim::new(config)?;
+    let map = ActionMap::new(airframe, health);
+    let (step_s, end_s) = (10.0, 20.0);
+    let mut target = default_target();
+    let (mut ex, mut ey, mut ez, mut yaw, mut final_sum, mut final_n) =
+        (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0, 0);
+    let mut airborne_once = false;
+    let mut survived = true;
+    while sim.time_s() < end_s {
+        if sim.time_s() >= step_s {
+            target = default_target() + nalgebra::Vector3::new(0.0, 1.0, 0.0);
+        }
+        let b = *sim.state();
+        let o = ObservationV1::new(
+            &b.rotation(),
+            &b.position_ned_m,
+            &target,
+            &b.velocity_ned_m_s,
+            &b.rate_body_rad_s,
+        )
+        .with_position_error_clamped(MAX_POSITION_ERROR_M);
+        let obs: Vec<f32> = o.0.iter().map(|&v| v as f32).collect();
+        let action = act(&obs);
+        sim.step(&map.commands(&b, &action));
+        let s = sim.state();
+        trace(sim.time_s(), &s.position_ned_m, &target, s.rate_body_rad_s.z);
+        match sim.contact() {
+            Contact::Airborne => airborne_once = true,
+            Contact::Landed if !airborne_once => {}
+            _ => survived = false,
+        }
+        if !survived {
+            break;
+        }
+        if sim.time_s() >= step_s {
+            let e = s.position_ned_m - target;
+            ex = ex.max(e.x.abs());
+            ey = ey.max(e.y.abs());
+            ez = ez.max(e.z.abs());
+            yaw = yaw.max(s.rate_body_rad_s.z.abs());
+            if sim.time_s() >= end_s - 2.0 {
+                final_sum += e.norm();
+                final_n += 1;
+            }
+        }
+    }
+    Ok(Tracking {
+        motors: health.working_count(),
+        failed: health.failed().map(|m| m.number()).collect(),
+        max_err_x_m: ex,
+        max_err_y_m: ey,
+        max_err_z_m: ez,
+        max_yaw_rate_rad_s: yaw,
+        survived,
+        final_err_m: if final_n > 0 {
+            final_sum / f64::from(final_n)
+        } else {
+            f64::NAN
+        },
+    })
+}
+
 fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return f64::NAN;

@@ -34,6 +34,30 @@ enum Command {
 enum EvalCommand {
     /// The paper's failure rate: random SO(3) starts 5 m up, failure = touching the ground.
     FailureRate(FailureRateArgs),
+    /// The paper's step scenario: take off to 5 m, +1 m step in Y at t = 10 s.
+    Tracking(TrackingArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct TrackingArgs {
+    /// Working motors: 4, 3 or 2.
+    #[arg(long)]
+    motors: u8,
+    /// Failed motors (default: 1 for three motors, 1,2 for two).
+    #[arg(long, value_delimiter = ',')]
+    failed: Vec<u8>,
+    /// Seed.
+    #[arg(long, default_value_t = 1001)]
+    seed: u64,
+    /// Policy ONNX (default: onnx/policy_<motors>.onnx).
+    #[arg(long)]
+    policy: Option<PathBuf>,
+    /// Airframe preset or TOML file.
+    #[arg(long, default_value = "paper")]
+    airframe: String,
+    /// Also write the JSON here (and the trajectory CSV beside it).
+    #[arg(long)]
+    out: Option<PathBuf>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -138,6 +162,12 @@ struct PolicyArgs {
     /// Updates between checkpoints.
     #[arg(long, default_value_t = 10)]
     checkpoint_every: usize,
+    /// Reward cost per metre of position error (the paper's is 0.002).
+    #[arg(long, default_value_t = 2e-3)]
+    position_cost: f64,
+    /// Initial log standard deviation of the actions.
+    #[arg(long, default_value_t = -1.0, allow_hyphen_values = true)]
+    init_log_std: f32,
     /// No progress bar (logs one line per update instead).
     #[arg(long)]
     quiet: bool,
@@ -296,10 +326,64 @@ fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn load_policy(
+    path: Option<&PathBuf>,
+    motors: u8,
+    health: MotorHealth,
+) -> anyhow::Result<propguard_train::onnx::PolicyFile> {
+    let path = path
+        .cloned()
+        .unwrap_or_else(|| PathBuf::from(format!("onnx/policy_{motors}.onnx")));
+    let policy = propguard_train::onnx::PolicyFile::read(&path)?;
+    anyhow::ensure!(
+        policy.mlp.outputs() == health.working_count(),
+        "{}: the policy has {} outputs but {} motors work",
+        path.display(),
+        policy.mlp.outputs(),
+        health.working_count()
+    );
+    Ok(policy)
+}
+
+fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let airframe = Airframe::resolve(&args.airframe)?;
+    let health = health_from(args.motors, &args.failed)?;
+    let policy = load_policy(args.policy.as_ref(), args.motors, health)?;
+    let mut csv = String::from("t_s,x_m,y_m,z_m,target_x_m,target_y_m,target_z_m,yaw_rate_rad_s\n");
+    let r = propguard_train::eval::tracking(
+        &airframe,
+        health,
+        args.seed,
+        |o| policy.act(o),
+        |t, p, g, w| {
+            let _ = writeln!(csv, "{t:.2},{},{},{},{},{},{},{w}", p.x, p.y, p.z, g.x, g.y, g.z);
+        },
+    )?;
+    println!(
+        "tracking with {} motors (failed {:?}): max error x {:.2} y {:.2} z {:.2} m, max yaw rate {:.1} rad/s, {}",
+        r.motors,
+        r.failed,
+        r.max_err_x_m,
+        r.max_err_y_m,
+        r.max_err_z_m,
+        r.max_yaw_rate_rad_s,
+        if r.survived { "survived" } else { "CRASHED" }
+    );
+    let json = serde_json::to_string(&r)?;
+    if let Some(out) = &args.out {
+        std::fs::write(out, format!("{json}\n"))?;
+        std::fs::write(out.with_extension("csv"), csv)?;
+    }
+    println!("{json}");
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Policy(args) => train_policy(&args),
         Command::Export(args) => export(&args),
         Command::Eval(EvalCommand::FailureRate(args)) => eval_failure_rate(&args),
+        Command::Eval(EvalCommand::Tracking(args)) => eval_tracking(&args),
     }
 }

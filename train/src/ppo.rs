@@ -65,6 +65,9 @@ pub struct PpoConfig {
     pub curriculum_step_deg: f64,
     /// Curriculum: survival needed to widen.
     pub curriculum_survival: f64,
+    /// Reward weights.
+    #[serde(default)]
+    pub reward: crate::env::RewardWeights,
 }
 
 impl Default for PpoConfig {
@@ -88,6 +91,7 @@ impl Default for PpoConfig {
             curriculum_start_deg: 30.0,
             curriculum_step_deg: 15.0,
             curriculum_survival: 0.8,
+            reward: crate::env::RewardWeights::default(),
         }
     }
 }
