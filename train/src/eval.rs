@@ -36,6 +36,9 @@ pub struct FailureRate {
     pub median_final_error_m: f64,
     /// Median final |yaw rate| of the survivors (rad/s).
     pub median_final_yaw_rate_rad_s: f64,
+    /// Failure rate per 30° bin of initial tilt: (bin centre deg, policy, FC).
+    #[serde(skip)]
+    pub by_tilt: Vec<(f64, f64, f64)>,
 }
 
 /// The initial states of a campaign (a pure function of the seed).
@@ -159,7 +162,27 @@ pub fn failure_rate(
         .filter(|(_, t)| !t)
         .map(|(b, _)| b.rate_body_rad_s.z.abs())
         .collect();
+    let mut bins = vec![(0usize, 0usize, 0usize); 6];
+    for ((s, (_, p)), (_, f)) in starts.iter().zip(&policy).zip(&baseline) {
+        let bin = ((propguard_core::frame::tilt_rad(&s.rotation()).to_degrees() / 30.0) as usize).min(5);
+        bins[bin].0 += 1;
+        bins[bin].1 += usize::from(*p);
+        bins[bin].2 += usize::from(*f);
+    }
+    let by_tilt = bins
+        .iter()
+        .enumerate()
+        .filter(|(_, b)| b.0 > 0)
+        .map(|(i, b)| {
+            (
+                15.0 + 30.0 * i as f64,
+                b.1 as f64 / b.0 as f64,
+                b.2 as f64 / b.0 as f64,
+            )
+        })
+        .collect();
     Ok(FailureRate {
+        by_tilt,
         motors: k,
         failed: health.failed().map(|m| m.number()).collect(),
         runs,

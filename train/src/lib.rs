@@ -8,4 +8,5 @@ pub mod env;
 pub mod eval;
 pub mod nn;
 pub mod onnx;
+pub mod plot;
 pub mod ppo;

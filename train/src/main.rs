@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::Airframe;
+use propguard_train::plot::{line_plots, Panel, Series};
 use propguard_train::ppo::{checkpoint_path, write_curve_csv, Checkpoint, PpoConfig, Trainer};
 
 /// Train and evaluate PropGuard's models.
@@ -236,6 +237,39 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             std::fs::write(&tmp, serde_json::to_vec(&ckpt)?)?;
             std::fs::rename(&tmp, &ckpt_path)?;
             write_curve_csv(&curve_path, &trainer.curve)?;
+            let c = &trainer.curve;
+            let pts = |f: fn(&propguard_train::ppo::UpdateStats) -> f64| -> Vec<(f64, f64)> {
+                c.iter().map(|s| (s.env_steps as f64 / 1e6, f(s))).collect()
+            };
+            let panels = [
+                Panel {
+                    title: format!("PPO, {} motors: episode survival", health.working_count()),
+                    x_label: "environment steps (M)".into(),
+                    y_label: "fraction".into(),
+                    series: vec![Series {
+                        name: "survival".into(),
+                        points: pts(|s| s.survival),
+                    }],
+                },
+                Panel {
+                    title: "curriculum and exploration".into(),
+                    x_label: "environment steps (M)".into(),
+                    y_label: "".into(),
+                    series: vec![
+                        Series {
+                            name: "max initial angle / 180°".into(),
+                            points: pts(|s| s.max_angle_deg / 180.0),
+                        },
+                        Series {
+                            name: "action std".into(),
+                            points: pts(|s| s.action_std),
+                        },
+                    ],
+                },
+            ];
+            if let Err(e) = line_plots(&args.out.with_extension("curve.png"), &panels) {
+                eprintln!("warning: no learning-curve plot: {e}");
+            }
         }
     }
     bar.finish();
@@ -321,9 +355,31 @@ fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
     let json = serde_json::to_string(&r)?;
     if let Some(out) = &args.out {
         std::fs::write(out, format!("{json}\n"))?;
+        let series = |name: &str, f: fn(&(f64, f64, f64)) -> f64| Series {
+            name: name.into(),
+            points: r.by_tilt.iter().map(|b| (b.0, 100.0 * f(b))).collect(),
+        };
+        let panel = Panel {
+            title: format!(
+                "failure rate, {} motors (failed {:?}), {} runs",
+                r.motors, r.failed, r.runs
+            ),
+            x_label: "initial tilt (deg, 30° bins)".into(),
+            y_label: "failure rate (%)".into(),
+            series: vec![series("policy", |b| b.1), series("built-in FC alone", |b| b.2)],
+        };
+        plot_or_warn(&out.with_extension("png"), &[panel]);
     }
     println!("{json}");
     Ok(())
+}
+
+/// Plots are for people: a missing font is a warning, the numbers still come out.
+fn plot_or_warn(path: &std::path::Path, panels: &[Panel]) {
+    match line_plots(path, panels) {
+        Ok(()) => eprintln!("plot: {}", path.display()),
+        Err(e) => eprintln!("warning: no plot {}: {e}", path.display()),
+    }
 }
 
 fn load_policy(
@@ -373,7 +429,40 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
     let json = serde_json::to_string(&r)?;
     if let Some(out) = &args.out {
         std::fs::write(out, format!("{json}\n"))?;
-        std::fs::write(out.with_extension("csv"), csv)?;
+        std::fs::write(out.with_extension("csv"), &csv)?;
+        let rows: Vec<Vec<f64>> = csv
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').filter_map(|v| v.parse().ok()).collect())
+            .collect();
+        let col = |c: usize, name: &str| Series {
+            name: name.into(),
+            points: rows.iter().map(|r| (r[0], r[c])).collect(),
+        };
+        let panels = [
+            Panel {
+                title: format!(
+                    "tracking, {} motors (failed {:?}): position NED",
+                    r.motors, r.failed
+                ),
+                x_label: "t (s)".into(),
+                y_label: "m".into(),
+                series: vec![
+                    col(1, "x"),
+                    col(2, "y"),
+                    col(3, "z"),
+                    col(5, "target y"),
+                    col(6, "target z"),
+                ],
+            },
+            Panel {
+                title: "yaw rate".into(),
+                x_label: "t (s)".into(),
+                y_label: "rad/s".into(),
+                series: vec![col(7, "r")],
+            },
+        ];
+        plot_or_warn(&out.with_extension("png"), &panels);
     }
     println!("{json}");
     Ok(())
