@@ -170,21 +170,33 @@ impl Airframe {
             if value.is_finite() && value > 0.0 {
                 Ok(())
             } else {
-                Err(AirframeError::Invalid { field, value, reason: "must be a finite number > 0" })
+                Err(AirframeError::Invalid {
+                    field,
+                    value,
+                    reason: "must be a finite number > 0",
+                })
             }
         }
         fn non_negative(field: &'static str, value: f64) -> Result<(), AirframeError> {
             if value.is_finite() && value >= 0.0 {
                 Ok(())
             } else {
-                Err(AirframeError::Invalid { field, value, reason: "must be a finite number ≥ 0" })
+                Err(AirframeError::Invalid {
+                    field,
+                    value,
+                    reason: "must be a finite number ≥ 0",
+                })
             }
         }
         positive("mass_kg", self.mass_kg)?;
         positive("arm_length_m", self.arm_length_m)?;
-        for (i, field) in ["inertia_kg_m2[0] (Ixx)", "inertia_kg_m2[1] (Iyy)", "inertia_kg_m2[2] (Izz)"]
-            .into_iter()
-            .enumerate()
+        for (i, field) in [
+            "inertia_kg_m2[0] (Ixx)",
+            "inertia_kg_m2[1] (Iyy)",
+            "inertia_kg_m2[2] (Izz)",
+        ]
+        .into_iter()
+        .enumerate()
         {
             positive(field, self.inertia_kg_m2[i])?;
         }
@@ -202,7 +214,10 @@ impl Airframe {
         non_negative("linear_drag_n_s_m", self.linear_drag_n_s_m)?;
         non_negative("rotational_drag_n_m_s_rad", self.rotational_drag_n_m_s_rad)?;
         non_negative("rotor_inertia_kg_m2", self.rotor_inertia_kg_m2)?;
-        positive("rotor_thrust_coefficient_n_s2", self.rotor_thrust_coefficient_n_s2)?;
+        positive(
+            "rotor_thrust_coefficient_n_s2",
+            self.rotor_thrust_coefficient_n_s2,
+        )?;
         let weight_n = self.mass_kg * crate::frame::GRAVITY_M_S2;
         if self.motor_max_thrust_n * MOTOR_COUNT as f64 <= weight_n {
             return Err(AirframeError::Invalid {
@@ -283,7 +298,9 @@ mod tests {
     fn zero_inertia_names_the_field() {
         let mut a = Airframe::paper();
         a.inertia_kg_m2[2] = 0.0;
-        let err = Airframe::from_toml_str(&toml::to_string(&a).unwrap()).unwrap_err().to_string();
+        let err = Airframe::from_toml_str(&toml::to_string(&a).unwrap())
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("Izz"), "{err}");
     }
 
@@ -291,9 +308,18 @@ mod tests {
     fn unknown_field_and_missing_file_are_errors() {
         let mut text = toml::to_string(&Airframe::paper()).unwrap();
         text.push_str("\nmass_lb = 1.0\n");
-        assert!(Airframe::from_toml_str(&text).unwrap_err().to_string().contains("mass_lb"));
-        assert!(matches!(Airframe::resolve("no/such/file.toml"), Err(AirframeError::Io { .. })));
-        assert!(matches!(Airframe::resolve("nonsense"), Err(AirframeError::Unknown(_))));
+        assert!(Airframe::from_toml_str(&text)
+            .unwrap_err()
+            .to_string()
+            .contains("mass_lb"));
+        assert!(matches!(
+            Airframe::resolve("no/such/file.toml"),
+            Err(AirframeError::Io { .. })
+        ));
+        assert!(matches!(
+            Airframe::resolve("nonsense"),
+            Err(AirframeError::Unknown(_))
+        ));
     }
 
     #[test]

@@ -24,13 +24,19 @@ pub struct PdGains {
 
 impl PdGains {
     /// The paper's gains: −0.2 / −0.06 on x and y, one sixth of those on z.
-    pub const PAPER: PdGains = PdGains { kp: [-0.2, -0.2, -0.033], kd: [-0.06, -0.06, -0.01] };
+    pub const PAPER: PdGains = PdGains {
+        kp: [-0.2, -0.2, -0.033],
+        kd: [-0.06, -0.06, -0.01],
+    };
 
     /// These gains with the yaw terms removed: once a rotor is lost the vehicle
     /// must spin about its vertical axis, and a yaw PD term fights that.
     #[must_use]
     pub fn roll_pitch_only(self) -> PdGains {
-        PdGains { kp: [self.kp[0], self.kp[1], 0.0], kd: [self.kd[0], self.kd[1], 0.0] }
+        PdGains {
+            kp: [self.kp[0], self.kp[1], 0.0],
+            kd: [self.kd[0], self.kd[1], 0.0],
+        }
     }
 }
 
@@ -142,9 +148,15 @@ pub fn compose_motor_commands(
 /// The paper's cyclic output allotment: policy output k goes to the k-th
 /// working motor in ascending PX4 order (M3 failed: outputs 1, 2, 3 → M1, M2, M4).
 /// Failed motors get `T::default()`.
-pub fn allot<T: Copy + Default>(outputs: &[T], health: MotorHealth) -> Result<[T; MOTOR_COUNT], ControlError> {
+pub fn allot<T: Copy + Default>(
+    outputs: &[T],
+    health: MotorHealth,
+) -> Result<[T; MOTOR_COUNT], ControlError> {
     if outputs.len() != health.working_count() {
-        return Err(ControlError::OutputCount { outputs: outputs.len(), working: health.working_count() });
+        return Err(ControlError::OutputCount {
+            outputs: outputs.len(),
+            working: health.working_count(),
+        });
     }
     let mut out = [T::default(); MOTOR_COUNT];
     for (value, motor) in outputs.iter().zip(health.working()) {
@@ -174,7 +186,11 @@ mod tests {
         let r = *q.to_rotation_matrix().matrix();
         let t = pd_torque_body_n_m(&r, &Vector3::zeros(), &PdGains::PAPER);
         assert!(t.x < 0.0 && t.y.abs() < 1e-12);
-        let t = pd_torque_body_n_m(&Matrix3::identity(), &Vector3::new(0.0, 1.0, 0.0), &PdGains::PAPER);
+        let t = pd_torque_body_n_m(
+            &Matrix3::identity(),
+            &Vector3::new(0.0, 1.0, 0.0),
+            &PdGains::PAPER,
+        );
         assert!(t.y < 0.0);
     }
 
@@ -220,7 +236,9 @@ mod tests {
     fn cyclic_allotment_matches_the_paper_example() {
         let health = MotorHealth::ALL_WORKING.with_failed(Motor::M3);
         assert_eq!(allot(&[1.0, 2.0, 3.0], health).unwrap(), [1.0, 2.0, 0.0, 3.0]);
-        let pair = MotorHealth::ALL_WORKING.with_failed(Motor::M1).with_failed(Motor::M2);
+        let pair = MotorHealth::ALL_WORKING
+            .with_failed(Motor::M1)
+            .with_failed(Motor::M2);
         assert_eq!(allot(&[7.0, 8.0], pair).unwrap(), [0.0, 0.0, 7.0, 8.0]);
         assert_eq!(gather(&[0.0, 0.0, 7.0, 8.0], pair), vec![7.0, 8.0]);
         assert!(allot(&[1.0; 4], health).is_err());

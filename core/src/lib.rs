@@ -9,6 +9,7 @@ pub mod control;
 pub mod frame;
 pub mod motors;
 pub mod observation;
+pub mod symmetry;
 
 pub use airframe::{Airframe, AirframeError};
 pub use motors::{Motor, MotorHealth, Spin};

@@ -20,7 +20,7 @@ use std::fmt;
 pub const MOTOR_COUNT: usize = 4;
 
 /// A motor of the PX4 Quad-X layout.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 pub enum Motor {
     /// Front right, counter-clockwise.
     M1,
@@ -117,7 +117,7 @@ impl fmt::Display for Motor {
 }
 
 /// Which motors work. A bit per motor, bit 0 = M1.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 pub struct MotorHealth(u8);
 
 impl Default for MotorHealth {
@@ -208,7 +208,10 @@ mod tests {
         let h = MotorHealth::ALL_WORKING.with_failed(Motor::M3);
         assert_eq!(h.working_count(), 3);
         assert!(!h.is_working(Motor::M3));
-        assert_eq!(h.working().collect::<Vec<_>>(), vec![Motor::M1, Motor::M2, Motor::M4]);
+        assert_eq!(
+            h.working().collect::<Vec<_>>(),
+            vec![Motor::M1, Motor::M2, Motor::M4]
+        );
         assert_eq!(h.to_string(), "failed: M3");
         assert_eq!(MotorHealth::from_mask(0x10), None);
     }

@@ -19,6 +19,7 @@ use propguard_core::control::{allot, compose_motor_commands, pd_torque_body_n_m,
 use propguard_core::frame::tilt_rad;
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::{ObservationV1, LAYOUT_V1_LEN};
+use propguard_core::symmetry::Symmetry;
 use propguard_core::Airframe;
 use propguard_sitl::{BatchSim, BodyState, Contact, SimConfig};
 use rand::Rng;
@@ -90,6 +91,7 @@ pub fn default_target() -> Vector3<f64> {
 pub struct ActionMap {
     airframe: Airframe,
     health: MotorHealth,
+    symmetry: Symmetry,
     allocator: TorqueAllocator,
     gains: PdGains,
     /// Hover share of each working motor (N).
@@ -99,8 +101,16 @@ pub struct ActionMap {
 }
 
 impl ActionMap {
-    /// The map for `airframe` flying on the motors of `health`.
+    /// Default thrust per unit of action, as a fraction of a motor's maximum.
+    pub const DEFAULT_ACTION_SCALE_FRACTION: f64 = 0.5;
+
+    /// The map for `airframe` flying on the motors of `health`, with the default action scale.
     pub fn new(airframe: &Airframe, health: MotorHealth) -> ActionMap {
+        Self::with_scale(airframe, health, Self::DEFAULT_ACTION_SCALE_FRACTION * airframe.motor_max_thrust_n)
+    }
+
+    /// The map with `action_scale_n` newtons per unit of action.
+    pub fn with_scale(airframe: &Airframe, health: MotorHealth, action_scale_n: f64) -> ActionMap {
         let axes = if health.working_count() == MOTOR_COUNT {
             [true; 3]
         } else {
@@ -109,23 +119,43 @@ impl ActionMap {
         ActionMap {
             airframe: airframe.clone(),
             health,
+            symmetry: Symmetry::IDENTITY,
             allocator: TorqueAllocator::new(airframe, health, axes),
             gains: pd_gains_for(health),
             base_thrust_n: airframe.weight_n() / health.working_count() as f64,
-            action_scale_n: 0.5 * airframe.motor_max_thrust_n,
+            action_scale_n,
         }
     }
 
-    /// Motor health flown.
+    /// Fly the real motor health `health` with a policy trained for
+    /// `canonical`, through the airframe symmetry that maps one onto the other.
+    pub fn for_case(
+        airframe: &Airframe,
+        health: MotorHealth,
+        canonical: MotorHealth,
+        action_scale_n: f64,
+    ) -> anyhow::Result<ActionMap> {
+        let symmetry = Symmetry::to_canonical(health, canonical)
+            .ok_or_else(|| anyhow::anyhow!("no symmetry maps motor health `{health}` onto the policy's `{canonical}`"))?;
+        Ok(ActionMap { symmetry, ..Self::with_scale(airframe, health, action_scale_n) })
+    }
+
+    /// Motor health flown (the real one).
     pub fn health(&self) -> MotorHealth {
         self.health
+    }
+
+    /// The observation the policy sees: the real one through the symmetry.
+    pub fn observe(&self, real: &ObservationV1) -> ObservationV1 {
+        self.symmetry.observation(real)
     }
 
     /// Normalized motor commands for `action` (one value per working motor).
     /// A non-finite action is a stopped output (the caller decides; training never sees one).
     pub fn commands(&self, body: &BodyState, action: &[f32]) -> [f64; MOTOR_COUNT] {
         let a: Vec<f64> = action.iter().map(|&v| f64::from(v)).collect();
-        let per_motor = allot(&a, self.health).unwrap_or([0.0; MOTOR_COUNT]);
+        let canonical = self.symmetry.virtual_health(self.health);
+        let per_motor = self.symmetry.to_real(&allot(&a, canonical).unwrap_or([0.0; MOTOR_COUNT]));
         let mut base = [0.0; MOTOR_COUNT];
         for m in self.health.working() {
             base[m.index()] = self.base_thrust_n + self.action_scale_n * per_motor[m.index()];
@@ -229,9 +259,11 @@ pub fn initial_state(
 
 impl RecoveryEnv {
     /// `count` vehicles of `airframe` flying on the motors of `health`.
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         airframe: &Airframe,
         health: MotorHealth,
+        action_scale_n: f64,
         count: usize,
         episode_steps: u32,
         initial: InitialStates,
@@ -252,7 +284,7 @@ impl RecoveryEnv {
             ..SimConfig::new(airframe.clone())
         };
         let batch = BatchSim::new(&config, count)?;
-        let map = ActionMap::new(airframe, health);
+        let map = ActionMap::with_scale(airframe, health, action_scale_n);
         let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
         rng.set_stream(7);
         let mut env = RecoveryEnv {

@@ -86,28 +86,25 @@ pub fn fly_batch(
     Ok((0..starts.len()).map(|i| (batch.body(i), touched[i])).collect())
 }
 
-/// Observations `[n][18]` of a batch against the default target.
-pub fn batch_observations(batch: &BatchSim) -> Vec<f32> {
+/// Observations `[n][18]` of a batch against the default target, as `map`'s policy sees them.
+pub fn batch_observations(batch: &BatchSim, map: &ActionMap) -> Vec<f32> {
     let target = default_target();
     let mut out = Vec::with_capacity(batch.len() * 18);
     for i in 0..batch.len() {
         let b = batch.body(i);
-        let o = ObservationV1::new(
-            &b.rotation(),
-            &b.position_ned_m,
-            &target,
-            &b.velocity_ned_m_s,
-            &b.rate_body_rad_s,
-        );
-        out.extend(o.0.iter().map(|&v| v as f32));
+        let o = ObservationV1::new(&b.rotation(), &b.position_ned_m, &target, &b.velocity_ned_m_s, &b.rate_body_rad_s)
+            .with_position_error_clamped(MAX_POSITION_ERROR_M);
+        out.extend(map.observe(&o).0.iter().map(|&v| v as f32));
     }
     out
 }
 
 /// Failure rate of a policy (`act`: raw observations → actions) and of the FC baseline.
+#[allow(clippy::too_many_arguments)]
 pub fn failure_rate(
     airframe: &Airframe,
     health: MotorHealth,
+    map: &ActionMap,
     runs: usize,
     seed: u64,
     flight_s: f64,
@@ -115,10 +112,9 @@ pub fn failure_rate(
 ) -> anyhow::Result<FailureRate> {
     let starts = initial_states(airframe, health, runs, seed);
     let steps = (flight_s * 100.0).round() as usize;
-    let map = ActionMap::new(airframe, health);
     let k = health.working_count();
     let policy = fly_batch(airframe, health, &starts, steps, |batch| {
-        let actions = act(&batch_observations(batch));
+        let actions = act(&batch_observations(batch, map));
         (0..batch.len())
             .map(|i| map.commands(&batch.body(i), &actions[i * k..(i + 1) * k]))
             .collect()
@@ -225,6 +221,7 @@ pub const MAX_POSITION_ERROR_M: f64 = 3.0;
 pub fn tracking(
     airframe: &Airframe,
     health: MotorHealth,
+    map: &ActionMap,
     seed: u64,
     act: impl Fn(&[f32]) -> Vec<f32>,
     mut trace: impl FnMut(f64, &nalgebra::Vector3<f64>, &nalgebra::Vector3<f64>, f64),
@@ -243,7 +240,6 @@ pub fn tracking(
         ..SimConfig::new(airframe.clone())
     };
     let mut sim = propguard_sitl::Sim::new(config)?;
-    let map = ActionMap::new(airframe, health);
     let (step_s, end_s) = (10.0, 20.0);
     let mut target = default_target();
     let (mut ex, mut ey, mut ez, mut yaw, mut final_sum, mut final_n) =
@@ -263,7 +259,7 @@ pub fn tracking(
             &b.rate_body_rad_s,
         )
         .with_position_error_clamped(MAX_POSITION_ERROR_M);
-        let obs: Vec<f32> = o.0.iter().map(|&v| v as f32).collect();
+        let obs: Vec<f32> = map.observe(&o).0.iter().map(|&v| v as f32).collect();
         let action = act(&obs);
         sim.step(&map.commands(&b, &action));
         let s = sim.state();

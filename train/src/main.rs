@@ -166,6 +166,9 @@ struct PolicyArgs {
     /// Reward cost per metre of position error (the paper's is 0.002).
     #[arg(long, default_value_t = 2e-3)]
     position_cost: f64,
+    /// Thrust per unit of action, as a fraction of a motor's maximum thrust.
+    #[arg(long, default_value_t = 0.5)]
+    action_scale: f64,
     /// Initial log standard deviation of the actions.
     #[arg(long, default_value_t = -1.0, allow_hyphen_values = true)]
     init_log_std: f32,
@@ -325,20 +328,10 @@ fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
         args.flight_s.is_finite() && args.flight_s > 0.0,
         "--flight-s must be > 0"
     );
-    let path = args
-        .policy
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("onnx/policy_{}.onnx", args.motors)));
-    let policy = propguard_train::onnx::PolicyFile::read(&path)?;
-    anyhow::ensure!(
-        policy.mlp.outputs() == health.working_count(),
-        "{}: the policy has {} outputs but {} motors work",
-        path.display(),
-        policy.mlp.outputs(),
-        health.working_count()
-    );
+    let policy = load_policy(args.policy.as_ref(), args.motors, health)?;
+    let map = policy.action_map(&airframe, health)?;
     let r =
-        propguard_train::eval::failure_rate(&airframe, health, args.runs, args.seed, args.flight_s, |obs| {
+        propguard_train::eval::failure_rate(&airframe, health, &map, args.runs, args.seed, args.flight_s, |obs| {
             policy.act(obs)
         })?;
     println!(
@@ -407,9 +400,11 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
     let health = health_from(args.motors, &args.failed)?;
     let policy = load_policy(args.policy.as_ref(), args.motors, health)?;
     let mut csv = String::from("t_s,x_m,y_m,z_m,target_x_m,target_y_m,target_z_m,yaw_rate_rad_s\n");
+    let map = policy.action_map(&airframe, health)?;
     let r = propguard_train::eval::tracking(
         &airframe,
         health,
+        &map,
         args.seed,
         |o| policy.act(o),
         |t, p, g, w| {

@@ -318,6 +318,27 @@ impl PolicyFile {
         Self::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
     }
 
+    /// The control map of this policy flying the real motor health `health`
+    /// (through the symmetry onto the failure it was trained for).
+    pub fn action_map(
+        &self,
+        airframe: &propguard_core::Airframe,
+        health: propguard_core::motors::MotorHealth,
+    ) -> anyhow::Result<crate::env::ActionMap> {
+        let scale: f64 = self
+            .meta("action_scale_n")
+            .ok_or_else(|| anyhow::anyhow!("policy metadata has no action_scale_n"))?
+            .parse()
+            .map_err(|_| anyhow::anyhow!("policy metadata action_scale_n is not a number"))?;
+        anyhow::ensure!(scale.is_finite() && scale > 0.0, "policy metadata action_scale_n = {scale}");
+        let canonical = self
+            .meta("health_mask")
+            .and_then(|m| m.parse::<u8>().ok())
+            .and_then(propguard_core::motors::MotorHealth::from_mask)
+            .ok_or_else(|| anyhow::anyhow!("policy metadata has no valid health_mask"))?;
+        crate::env::ActionMap::for_case(airframe, health, canonical, scale)
+    }
+
     /// A metadata value.
     pub fn meta(&self, key: &str) -> Option<&str> {
         self.metadata
@@ -346,7 +367,10 @@ pub fn policy_metadata(
     commit: &str,
 ) -> Vec<(String, String)> {
     let airframe = propguard_core::Airframe::resolve(&agent.airframe).ok();
-    let map = airframe.as_ref().map(|a| crate::env::ActionMap::new(a, health));
+    let map = airframe.as_ref().map(|a| match agent.action_scale_n {
+        Some(scale) => crate::env::ActionMap::with_scale(a, health, scale),
+        None => crate::env::ActionMap::new(a, health),
+    });
     let failed: Vec<String> = health.failed().map(|m| m.number().to_string()).collect();
     let mut meta = vec![
         ("kind".into(), "policy".into()),

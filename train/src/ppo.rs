@@ -68,6 +68,16 @@ pub struct PpoConfig {
     /// Reward weights.
     #[serde(default)]
     pub reward: crate::env::RewardWeights,
+    /// Thrust per unit of action as a fraction of a motor's maximum. Small
+    /// enough that exploration noise rarely hits the thrust clamp: a clamped
+    /// Gaussian has a biased mean, which the policy otherwise learns to lean
+    /// on and which then shows as a sag when the mean action flies.
+    #[serde(default = "default_action_scale_fraction")]
+    pub action_scale_fraction: f64,
+}
+
+fn default_action_scale_fraction() -> f64 {
+    crate::env::ActionMap::DEFAULT_ACTION_SCALE_FRACTION
 }
 
 impl Default for PpoConfig {
@@ -92,6 +102,7 @@ impl Default for PpoConfig {
             curriculum_step_deg: 15.0,
             curriculum_survival: 0.8,
             reward: crate::env::RewardWeights::default(),
+            action_scale_fraction: default_action_scale_fraction(),
         }
     }
 }
@@ -168,6 +179,9 @@ pub struct Agent {
     pub value: Net,
     /// Observation normalization.
     pub norm: ObsNorm,
+    /// Thrust per unit of action (N).
+    #[serde(default)]
+    pub action_scale_n: Option<f64>,
 }
 
 /// Serializable network (sizes + flat parameters).
@@ -361,6 +375,7 @@ impl Trainer {
             policy: Net::from(&policy),
             value: Net::from(&value),
             norm: ObsNorm::new(LAYOUT_V1_LEN),
+            action_scale_n: Some(config.action_scale_fraction * airframe.motor_max_thrust_n),
         };
         Self::with_agent(airframe, agent, config, seed, 0, 0, None, Vec::new(), 0.0)
     }
@@ -389,14 +404,9 @@ impl Trainer {
         };
         // The environment's random streams continue from where a resumed run stopped.
         let env_seed = seed.wrapping_add(updates as u64 * 0x9E37);
-        let env = RecoveryEnv::new(
-            airframe,
-            health,
-            config.envs,
-            config.episode_steps,
-            initial,
-            env_seed,
-        )?;
+        let scale = agent.action_scale_n.unwrap_or(default_action_scale_fraction() * airframe.motor_max_thrust_n);
+        let mut env = RecoveryEnv::new(airframe, health, scale, config.envs, config.episode_steps, initial, env_seed)?;
+        env.reward = config.reward;
         let policy_adam = Adam::new(agent.policy.params.len() + agent.log_std.len(), config.lr);
         let value_adam = Adam::new(agent.value.params.len(), config.lr);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -312,6 +312,18 @@ impl Autopilot {
         }
     }
 
+    /// Take over a vehicle that is already flying and hold `setpoint`
+    /// (evaluations that start in the air, as the paper's do).
+    pub fn engage_in_flight(&mut self, setpoint: PositionSetpoint) -> Result<(), FcError> {
+        if setpoint.position_ned_m.iter().any(|v| !v.is_finite()) || !setpoint.yaw_rad.is_finite() {
+            return Err(FcError::Invalid { what: "position target" });
+        }
+        self.mode = FlightMode::Hold;
+        self.target = setpoint;
+        self.yaw_sp_rad = setpoint.yaw_rad;
+        Ok(())
+    }
+
     /// One control period: normalized motor commands M1..M4.
     ///
     /// `on_ground`: the vehicle rests on the ground (the land detector's input).
