@@ -4,6 +4,7 @@
 //! MAVLink: world NED, body FRD, and a rotation `R` maps body → world.
 //! Units are in names (`thrust_n`, `rate_rad_s`, `dt_s`).
 
+pub mod actuation;
 pub mod airframe;
 pub mod control;
 pub mod frame;

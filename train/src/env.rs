@@ -15,11 +15,10 @@
 //! `episode_steps` and bootstrapped with the value function.
 
 use nalgebra::{UnitQuaternion, Vector3};
-use propguard_core::control::{allot, compose_motor_commands, pd_torque_body_n_m, PdGains, TorqueAllocator};
+pub use propguard_core::actuation::{pd_gains_for, ActionMap};
 use propguard_core::frame::tilt_rad;
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::{ObservationV1, LAYOUT_V1_LEN};
-use propguard_core::symmetry::Symmetry;
 use propguard_core::Airframe;
 use propguard_sitl::{BatchSim, BodyState, Contact, SimConfig};
 use rand::Rng;
@@ -70,103 +69,9 @@ pub enum InitialStates {
     Evaluation,
 }
 
-/// The PD gains used for a motor health: the paper's for four motors,
-/// roll/pitch only once a rotor is lost (the vehicle must then spin).
-pub fn pd_gains_for(health: MotorHealth) -> PdGains {
-    if health.working_count() == MOTOR_COUNT {
-        PdGains::PAPER
-    } else {
-        PdGains::PAPER.roll_pitch_only()
-    }
-}
-
 /// Where the paper's evaluation puts the target: 5 m above the ground.
 pub fn default_target() -> Vector3<f64> {
     Vector3::new(0.0, 0.0, -5.0)
-}
-
-/// The control signal of a policy action: shared by training, evaluation and
-/// (later) the daemon so that all three fly the same thing.
-#[derive(Debug, Clone)]
-pub struct ActionMap {
-    airframe: Airframe,
-    health: MotorHealth,
-    symmetry: Symmetry,
-    allocator: TorqueAllocator,
-    gains: PdGains,
-    /// Hover share of each working motor (N).
-    pub base_thrust_n: f64,
-    /// Thrust per unit of action (N).
-    pub action_scale_n: f64,
-}
-
-impl ActionMap {
-    /// Default thrust per unit of action, as a fraction of a motor's maximum.
-    pub const DEFAULT_ACTION_SCALE_FRACTION: f64 = 0.5;
-
-    /// The map for `airframe` flying on the motors of `health`, with the default action scale.
-    pub fn new(airframe: &Airframe, health: MotorHealth) -> ActionMap {
-        Self::with_scale(airframe, health, Self::DEFAULT_ACTION_SCALE_FRACTION * airframe.motor_max_thrust_n)
-    }
-
-    /// The map with `action_scale_n` newtons per unit of action.
-    pub fn with_scale(airframe: &Airframe, health: MotorHealth, action_scale_n: f64) -> ActionMap {
-        let axes = if health.working_count() == MOTOR_COUNT {
-            [true; 3]
-        } else {
-            [true, true, false]
-        };
-        ActionMap {
-            airframe: airframe.clone(),
-            health,
-            symmetry: Symmetry::IDENTITY,
-            allocator: TorqueAllocator::new(airframe, health, axes),
-            gains: pd_gains_for(health),
-            base_thrust_n: airframe.weight_n() / health.working_count() as f64,
-            action_scale_n,
-        }
-    }
-
-    /// Fly the real motor health `health` with a policy trained for
-    /// `canonical`, through the airframe symmetry that maps one onto the other.
-    pub fn for_case(
-        airframe: &Airframe,
-        health: MotorHealth,
-        canonical: MotorHealth,
-        action_scale_n: f64,
-    ) -> anyhow::Result<ActionMap> {
-        let symmetry = Symmetry::to_canonical(health, canonical)
-            .ok_or_else(|| anyhow::anyhow!("no symmetry maps motor health `{health}` onto the policy's `{canonical}`"))?;
-        Ok(ActionMap { symmetry, ..Self::with_scale(airframe, health, action_scale_n) })
-    }
-
-    /// Motor health flown (the real one).
-    pub fn health(&self) -> MotorHealth {
-        self.health
-    }
-
-    /// The observation the policy sees: the real one through the symmetry.
-    pub fn observe(&self, real: &ObservationV1) -> ObservationV1 {
-        self.symmetry.observation(real)
-    }
-
-    /// Normalized motor commands for `action` (one value per working motor).
-    /// A non-finite action is a stopped output (the caller decides; training never sees one).
-    pub fn commands(&self, body: &BodyState, action: &[f32]) -> [f64; MOTOR_COUNT] {
-        let a: Vec<f64> = action.iter().map(|&v| f64::from(v)).collect();
-        let canonical = self.symmetry.virtual_health(self.health);
-        let per_motor = self.symmetry.to_real(&allot(&a, canonical).unwrap_or([0.0; MOTOR_COUNT]));
-        let mut base = [0.0; MOTOR_COUNT];
-        for m in self.health.working() {
-            base[m.index()] = self.base_thrust_n + self.action_scale_n * per_motor[m.index()];
-        }
-        let r = body.rotation();
-        let omega_world = r * body.rate_body_rad_s;
-        let torque = pd_torque_body_n_m(&r, &omega_world, &self.gains);
-        compose_motor_commands(&self.airframe, &base, &torque, &self.allocator)
-            .map(|c| c.0)
-            .unwrap_or([0.0; MOTOR_COUNT])
-    }
 }
 
 /// What one step of every vehicle gave.
@@ -370,8 +275,9 @@ impl RecoveryEnv {
         let k = self.map.health().working_count();
         let commands: Vec<[f64; MOTOR_COUNT]> = (0..n)
             .map(|i| {
+                let b = self.batch.body(i);
                 self.map
-                    .commands(&self.batch.body(i), &actions[i * k..(i + 1) * k])
+                    .commands(&b.rotation(), &b.rate_body_rad_s, &actions[i * k..(i + 1) * k])
             })
             .collect();
         self.batch.step(&commands);

@@ -92,8 +92,14 @@ pub fn batch_observations(batch: &BatchSim, map: &ActionMap) -> Vec<f32> {
     let mut out = Vec::with_capacity(batch.len() * 18);
     for i in 0..batch.len() {
         let b = batch.body(i);
-        let o = ObservationV1::new(&b.rotation(), &b.position_ned_m, &target, &b.velocity_ned_m_s, &b.rate_body_rad_s)
-            .with_position_error_clamped(MAX_POSITION_ERROR_M);
+        let o = ObservationV1::new(
+            &b.rotation(),
+            &b.position_ned_m,
+            &target,
+            &b.velocity_ned_m_s,
+            &b.rate_body_rad_s,
+        )
+        .with_position_error_clamped(MAX_POSITION_ERROR_M);
         out.extend(map.observe(&o).0.iter().map(|&v| v as f32));
     }
     out
@@ -116,7 +122,10 @@ pub fn failure_rate(
     let policy = fly_batch(airframe, health, &starts, steps, |batch| {
         let actions = act(&batch_observations(batch, map));
         (0..batch.len())
-            .map(|i| map.commands(&batch.body(i), &actions[i * k..(i + 1) * k]))
+            .map(|i| {
+                let b = batch.body(i);
+                map.commands(&b.rotation(), &b.rate_body_rad_s, &actions[i * k..(i + 1) * k])
+            })
             .collect()
     })?;
     let target = default_target();
@@ -261,7 +270,7 @@ pub fn tracking(
         .with_position_error_clamped(MAX_POSITION_ERROR_M);
         let obs: Vec<f32> = map.observe(&o).0.iter().map(|&v| v as f32).collect();
         let action = act(&obs);
-        sim.step(&map.commands(&b, &action));
+        sim.step(&map.commands(&b.rotation(), &b.rate_body_rad_s, &action));
         let s = sim.state();
         trace(sim.time_s(), &s.position_ned_m, &target, s.rate_body_rad_s.z);
         match sim.contact() {

@@ -194,9 +194,16 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
         t.config.total_steps = args.steps;
         t
     } else {
+        let reward = propguard_train::env::RewardWeights {
+            position_per_m: args.position_cost,
+            ..Default::default()
+        };
         let config = PpoConfig {
             envs: args.envs,
             total_steps: args.steps,
+            init_log_std: args.init_log_std,
+            action_scale_fraction: args.action_scale,
+            reward,
             ..PpoConfig::default()
         };
         Trainer::new(&airframe, health, config, args.seed)?
@@ -330,10 +337,15 @@ fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
     );
     let policy = load_policy(args.policy.as_ref(), args.motors, health)?;
     let map = policy.action_map(&airframe, health)?;
-    let r =
-        propguard_train::eval::failure_rate(&airframe, health, &map, args.runs, args.seed, args.flight_s, |obs| {
-            policy.act(obs)
-        })?;
+    let r = propguard_train::eval::failure_rate(
+        &airframe,
+        health,
+        &map,
+        args.runs,
+        args.seed,
+        args.flight_s,
+        |obs| policy.act(obs),
+    )?;
     println!(
         "failure rate {:.1} % ({}/{}) with {} motors (failed {:?}); built-in FC alone {:.1} %; survivors' median error {:.2} m, yaw rate {:.1} rad/s",
         100.0 * r.failure_rate,

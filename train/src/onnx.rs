@@ -330,13 +330,18 @@ impl PolicyFile {
             .ok_or_else(|| anyhow::anyhow!("policy metadata has no action_scale_n"))?
             .parse()
             .map_err(|_| anyhow::anyhow!("policy metadata action_scale_n is not a number"))?;
-        anyhow::ensure!(scale.is_finite() && scale > 0.0, "policy metadata action_scale_n = {scale}");
+        anyhow::ensure!(
+            scale.is_finite() && scale > 0.0,
+            "policy metadata action_scale_n = {scale}"
+        );
         let canonical = self
             .meta("health_mask")
             .and_then(|m| m.parse::<u8>().ok())
             .and_then(propguard_core::motors::MotorHealth::from_mask)
             .ok_or_else(|| anyhow::anyhow!("policy metadata has no valid health_mask"))?;
-        crate::env::ActionMap::for_case(airframe, health, canonical, scale)
+        Ok(crate::env::ActionMap::for_case(
+            airframe, health, canonical, scale,
+        )?)
     }
 
     /// A metadata value.

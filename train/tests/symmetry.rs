@@ -12,17 +12,35 @@ use propguard_train::nn::Mlp;
 use rand::SeedableRng;
 
 fn fly(airframe: &Airframe, map: &ActionMap, policy: &Mlp, start: BodyState, steps: usize) -> Vec<BodyState> {
-    let failures = map.health().failed().map(|motor| Failure { t_s: 0.0, motor, thrust_scale: 0.0 }).collect();
-    let mut sim = Sim::new(SimConfig { failures, ..SimConfig::new(airframe.clone()) }).unwrap();
+    let failures = map
+        .health()
+        .failed()
+        .map(|motor| Failure {
+            t_s: 0.0,
+            motor,
+            thrust_scale: 0.0,
+        })
+        .collect();
+    let mut sim = Sim::new(SimConfig {
+        failures,
+        ..SimConfig::new(airframe.clone())
+    })
+    .unwrap();
     sim.set_state(start);
     let target = default_target();
     (0..steps)
         .map(|_| {
             let b = *sim.state();
-            let o = ObservationV1::new(&b.rotation(), &b.position_ned_m, &target, &b.velocity_ned_m_s, &b.rate_body_rad_s);
+            let o = ObservationV1::new(
+                &b.rotation(),
+                &b.position_ned_m,
+                &target,
+                &b.velocity_ned_m_s,
+                &b.rate_body_rad_s,
+            );
             let obs: Vec<f32> = map.observe(&o).0.iter().map(|&v| v as f32).collect();
             let action = policy.predict(&obs);
-            sim.step(&map.commands(&b, &action));
+            sim.step(&map.commands(&b.rotation(), &b.rate_body_rad_s, &action));
             *sim.state()
         })
         .collect()

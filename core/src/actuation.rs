@@ -1,0 +1,139 @@
+//! From a policy's outputs to motor commands: the control signal that
+//! training, evaluation and the daemon share, so that all three fly the same
+//! thing.
+//!
+//! `thrust = base + action_scale · allot(a) + allocate(PD torque)`, clamped to
+//! each working motor's range; failed motors get nothing. `base` is the share
+//! of the weight each working motor carries in a level hover. A policy
+//! trained for a canonical failure flies any symmetric one through
+//! [`Symmetry`] (observation in, motor values out).
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::airframe::Airframe;
+use crate::control::{allot, compose_motor_commands, pd_torque_body_n_m, PdGains, TorqueAllocator};
+use crate::motors::{MotorHealth, MOTOR_COUNT};
+use crate::observation::ObservationV1;
+use crate::symmetry::Symmetry;
+
+/// A motor-health case a policy cannot serve.
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
+pub enum ActuationError {
+    /// No airframe symmetry maps the real case onto the policy's.
+    #[error("no symmetry maps motor health `{health}` onto the policy's `{canonical}`")]
+    NoSymmetry {
+        /// The real health.
+        health: MotorHealth,
+        /// The policy's.
+        canonical: MotorHealth,
+    },
+}
+
+/// The PD gains used for a motor health: the paper's for four motors,
+/// roll/pitch only once a rotor is lost (the vehicle must then spin).
+pub fn pd_gains_for(health: MotorHealth) -> PdGains {
+    if health.working_count() == MOTOR_COUNT {
+        PdGains::PAPER
+    } else {
+        PdGains::PAPER.roll_pitch_only()
+    }
+}
+
+/// The control signal of a policy action: shared by training, evaluation and
+/// (later) the daemon so that all three fly the same thing.
+#[derive(Debug, Clone)]
+pub struct ActionMap {
+    airframe: Airframe,
+    health: MotorHealth,
+    symmetry: Symmetry,
+    allocator: TorqueAllocator,
+    gains: PdGains,
+    /// Hover share of each working motor (N).
+    pub base_thrust_n: f64,
+    /// Thrust per unit of action (N).
+    pub action_scale_n: f64,
+}
+
+impl ActionMap {
+    /// Default thrust per unit of action, as a fraction of a motor's maximum.
+    pub const DEFAULT_ACTION_SCALE_FRACTION: f64 = 0.5;
+
+    /// The map for `airframe` flying on the motors of `health`, with the default action scale.
+    pub fn new(airframe: &Airframe, health: MotorHealth) -> ActionMap {
+        Self::with_scale(
+            airframe,
+            health,
+            Self::DEFAULT_ACTION_SCALE_FRACTION * airframe.motor_max_thrust_n,
+        )
+    }
+
+    /// The map with `action_scale_n` newtons per unit of action.
+    pub fn with_scale(airframe: &Airframe, health: MotorHealth, action_scale_n: f64) -> ActionMap {
+        let axes = if health.working_count() == MOTOR_COUNT {
+            [true; 3]
+        } else {
+            [true, true, false]
+        };
+        ActionMap {
+            airframe: airframe.clone(),
+            health,
+            symmetry: Symmetry::IDENTITY,
+            allocator: TorqueAllocator::new(airframe, health, axes),
+            gains: pd_gains_for(health),
+            base_thrust_n: airframe.weight_n() / health.working_count() as f64,
+            action_scale_n,
+        }
+    }
+
+    /// Fly the real motor health `health` with a policy trained for
+    /// `canonical`, through the airframe symmetry that maps one onto the other.
+    pub fn for_case(
+        airframe: &Airframe,
+        health: MotorHealth,
+        canonical: MotorHealth,
+        action_scale_n: f64,
+    ) -> Result<ActionMap, ActuationError> {
+        let symmetry = Symmetry::to_canonical(health, canonical)
+            .ok_or(ActuationError::NoSymmetry { health, canonical })?;
+        Ok(ActionMap {
+            symmetry,
+            ..Self::with_scale(airframe, health, action_scale_n)
+        })
+    }
+
+    /// Motor health flown (the real one).
+    pub fn health(&self) -> MotorHealth {
+        self.health
+    }
+
+    /// The observation the policy sees: the real one through the symmetry.
+    pub fn observe(&self, real: &ObservationV1) -> ObservationV1 {
+        self.symmetry.observation(real)
+    }
+
+    /// Normalized motor commands for `action` (one value per working motor).
+    /// A non-finite action or state gives all-zero commands (motors off): callers
+    /// check their inputs first; nothing non-finite ever reaches a motor.
+    pub fn commands(
+        &self,
+        r_body_to_world: &Matrix3<f64>,
+        rate_body_rad_s: &Vector3<f64>,
+        action: &[f32],
+    ) -> [f64; MOTOR_COUNT] {
+        let a: Vec<f64> = action.iter().map(|&v| f64::from(v)).collect();
+        let canonical = self.symmetry.virtual_health(self.health);
+        let per_motor = self
+            .symmetry
+            .to_real(&allot(&a, canonical).unwrap_or([0.0; MOTOR_COUNT]));
+        let mut base = [0.0; MOTOR_COUNT];
+        for m in self.health.working() {
+            base[m.index()] = self.base_thrust_n + self.action_scale_n * per_motor[m.index()];
+        }
+        let r = r_body_to_world;
+        let omega_world = r * rate_body_rad_s;
+        let torque = pd_torque_body_n_m(r, &omega_world, &self.gains);
+        compose_motor_commands(&self.airframe, &base, &torque, &self.allocator)
+            .map(|c| c.0)
+            .unwrap_or([0.0; MOTOR_COUNT])
+    }
+}
