@@ -16,6 +16,12 @@ use crate::motors::{MotorHealth, MOTOR_COUNT};
 use crate::observation::ObservationV1;
 use crate::symmetry::Symmetry;
 
+/// Largest per-axis position error a policy is shown (m): the ±3σ bound of
+/// its training starts. A far target is approached at the edge of the
+/// trained states instead of beyond them (see
+/// [`ObservationV1::with_position_error_clamped`]).
+pub const POLICY_POSITION_ERROR_CLAMP_M: f64 = 3.0;
+
 /// A motor-health case a policy cannot serve.
 #[derive(Debug, Clone, thiserror::Error, PartialEq)]
 pub enum ActuationError {

@@ -221,8 +221,8 @@ pub struct Tracking {
     pub final_err_m: f64,
 }
 
-/// Largest per-axis error a policy is shown (m): the ±3σ bound of its training starts.
-pub const MAX_POSITION_ERROR_M: f64 = 3.0;
+/// Largest per-axis error a policy is shown (m).
+pub const MAX_POSITION_ERROR_M: f64 = propguard_core::actuation::POLICY_POSITION_ERROR_CLAMP_M;
 
 /// The paper's step scenario: take off from the ground to 5 m, at t = 10 s
 /// the target steps +1 m in Y; errors are measured from the step to t = 20 s
