@@ -31,21 +31,34 @@ pub struct Symmetry {
 
 impl Symmetry {
     /// Do nothing.
-    pub const IDENTITY: Symmetry = Symmetry { w: [1.0, 1.0, 1.0], perm: [Motor::M1, Motor::M2, Motor::M3, Motor::M4] };
+    pub const IDENTITY: Symmetry = Symmetry {
+        w: [1.0, 1.0, 1.0],
+        perm: [Motor::M1, Motor::M2, Motor::M3, Motor::M4],
+    };
     /// Half turn about z.
-    pub const HALF_TURN: Symmetry =
-        Symmetry { w: [-1.0, -1.0, 1.0], perm: [Motor::M2, Motor::M1, Motor::M4, Motor::M3] };
+    pub const HALF_TURN: Symmetry = Symmetry {
+        w: [-1.0, -1.0, 1.0],
+        perm: [Motor::M2, Motor::M1, Motor::M4, Motor::M3],
+    };
     /// Reflection y → −y.
-    pub const MIRROR_Y: Symmetry = Symmetry { w: [1.0, -1.0, 1.0], perm: [Motor::M3, Motor::M4, Motor::M1, Motor::M2] };
+    pub const MIRROR_Y: Symmetry = Symmetry {
+        w: [1.0, -1.0, 1.0],
+        perm: [Motor::M3, Motor::M4, Motor::M1, Motor::M2],
+    };
     /// Reflection x → −x.
-    pub const MIRROR_X: Symmetry = Symmetry { w: [-1.0, 1.0, 1.0], perm: [Motor::M4, Motor::M3, Motor::M2, Motor::M1] };
+    pub const MIRROR_X: Symmetry = Symmetry {
+        w: [-1.0, 1.0, 1.0],
+        perm: [Motor::M4, Motor::M3, Motor::M2, Motor::M1],
+    };
     /// All four.
     pub const ALL: [Symmetry; 4] = [Self::IDENTITY, Self::HALF_TURN, Self::MIRROR_Y, Self::MIRROR_X];
 
     /// The symmetry under which the real `health` looks like `canonical`
     /// (e.g. M3 failed → canonical M1 failed), if there is one.
     pub fn to_canonical(health: MotorHealth, canonical: MotorHealth) -> Option<Symmetry> {
-        Self::ALL.into_iter().find(|s| s.virtual_health(health) == canonical)
+        Self::ALL
+            .into_iter()
+            .find(|s| s.virtual_health(health) == canonical)
     }
 
     /// How the real `health` looks in the virtual frame.
@@ -132,10 +145,14 @@ mod tests {
             assert_eq!(s.real_motor(Motor::M1), m);
         }
         let pair = m1.with_failed(Motor::M2);
-        let other = MotorHealth::ALL_WORKING.with_failed(Motor::M3).with_failed(Motor::M4);
+        let other = MotorHealth::ALL_WORKING
+            .with_failed(Motor::M3)
+            .with_failed(Motor::M4);
         assert!(Symmetry::to_canonical(other, pair).is_some());
         // Adjacent pairs are not served (and are not controllable in the literature).
-        let adjacent = MotorHealth::ALL_WORKING.with_failed(Motor::M1).with_failed(Motor::M3);
+        let adjacent = MotorHealth::ALL_WORKING
+            .with_failed(Motor::M1)
+            .with_failed(Motor::M3);
         assert!(Symmetry::to_canonical(adjacent, pair).is_none());
     }
 

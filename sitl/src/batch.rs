@@ -55,7 +55,13 @@ impl BatchSim {
         let shared = Shared::new(config)?;
         let body = BodyState::on_ground();
         let extras = (0..count)
-            .map(|i| Extras::new(&shared, Self::vehicle_seed(config.seed, i), config.failures.clone()))
+            .map(|i| {
+                Extras::new(
+                    &shared,
+                    Self::vehicle_seed(config.seed, i),
+                    config.failures.clone(),
+                )
+            })
             .collect();
         Ok(BatchSim {
             shared,
@@ -99,7 +105,11 @@ impl BatchSim {
         self.attitude[i] = body.attitude;
         self.rate_body_rad_s[i] = body.rate_body_rad_s;
         self.motor_thrust_n[i] = body.motor_thrust_n;
-        self.contact[i] = if body.position_ned_m.z >= 0.0 { Contact::Landed } else { Contact::Airborne };
+        self.contact[i] = if body.position_ned_m.z >= 0.0 {
+            Contact::Landed
+        } else {
+            Contact::Airborne
+        };
     }
 
     /// Restart vehicle `i`: new body, fresh random streams, only `failures`

@@ -47,7 +47,10 @@ pub struct BenchResult {
 }
 
 fn hovering(a: &Airframe, i: usize) -> BodyState {
-    let mut s = BodyState::hovering(Vector3::new(0.0, 0.0, -50.0 - i as f64 * 1e-3), a.hover_thrust_per_motor_n());
+    let mut s = BodyState::hovering(
+        Vector3::new(0.0, 0.0, -50.0 - i as f64 * 1e-3),
+        a.hover_thrust_per_motor_n(),
+    );
     s.rate_body_rad_s = Vector3::new(0.1, -0.1, 0.2);
     s
 }
@@ -55,10 +58,16 @@ fn hovering(a: &Airframe, i: usize) -> BodyState {
 /// Measure both figures.
 pub fn measure(args: &BenchArgs) -> anyhow::Result<BenchResult> {
     anyhow::ensure!(args.vehicles > 0, "--vehicles must be > 0");
-    anyhow::ensure!(args.seconds.is_finite() && args.seconds > 0.0, "--seconds must be > 0");
+    anyhow::ensure!(
+        args.seconds.is_finite() && args.seconds > 0.0,
+        "--seconds must be > 0"
+    );
     let airframe = Airframe::resolve(&args.airframe)?;
     // Wind on, so the benchmark pays for the gust process too.
-    let config = SimConfig { wind: Some(WindConfig::default()), ..SimConfig::new(airframe.clone()) };
+    let config = SimConfig {
+        wind: Some(WindConfig::default()),
+        ..SimConfig::new(airframe.clone())
+    };
     let hover = airframe.hover_thrust_per_motor_n() / airframe.motor_max_thrust_n;
     let command = [hover * 1.01, hover * 0.99, hover, hover];
     let control_steps = (args.seconds * f64::from(config.control_hz)).ceil() as usize;

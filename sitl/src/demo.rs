@@ -71,15 +71,25 @@ pub struct DemoResult {
 
 /// Fly the demo and report.
 pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
-    anyhow::ensure!(args.fail_at_s.is_finite() && args.fail_at_s > 0.0, "--fail-at-s must be > 0");
-    anyhow::ensure!(args.duration_s.is_finite() && args.duration_s > args.fail_at_s, "--duration-s must exceed --fail-at-s");
+    anyhow::ensure!(
+        args.fail_at_s.is_finite() && args.fail_at_s > 0.0,
+        "--fail-at-s must be > 0"
+    );
+    anyhow::ensure!(
+        args.duration_s.is_finite() && args.duration_s > args.fail_at_s,
+        "--duration-s must exceed --fail-at-s"
+    );
     let airframe = Airframe::resolve(&args.airframe)?;
     let motor = Motor::from_number(args.motor).ok_or_else(|| anyhow::anyhow!("--motor must be 1..4"))?;
     let config = SimConfig {
         seed: args.seed,
         noise: args.disturbances.then(SensorNoise::default),
         wind: args.disturbances.then(WindConfig::default),
-        failures: vec![Failure { t_s: args.fail_at_s, motor, thrust_scale: 0.0 }],
+        failures: vec![Failure {
+            t_s: args.fail_at_s,
+            motor,
+            thrust_scale: 0.0,
+        }],
         ..SimConfig::new(airframe.clone())
     };
     let mut sim = Sim::new(config)?;
@@ -90,7 +100,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     };
     ap.arm(&sim.measure())?;
     ap.takeoff(args.altitude_m)?;
-    println!("armed; taking off to {} m on airframe `{}`", args.altitude_m, airframe.name);
+    println!(
+        "armed; taking off to {} m on airframe `{}`",
+        args.altitude_m, airframe.name
+    );
     let target = Vector3::new(0.0, 0.0, -args.altitude_m);
     let mut hover_max_err_m: f64 = 0.0;
     let mut max_tilt_rad: f64 = 0.0;
@@ -131,7 +144,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         impact_speed_m_s,
         max_tilt_after_failure_deg: max_tilt_rad.to_degrees(),
     };
-    println!("hover before the failure: max error {:.3} m", result.hover_max_err_m);
+    println!(
+        "hover before the failure: max error {:.3} m",
+        result.hover_max_err_m
+    );
     match (time_to_impact_s, impact_speed_m_s) {
         (Some(t), Some(v)) => println!(
             "without fault-tolerant control the vehicle hit the ground {t:.2} s after losing {motor}, at {v:.1} m/s (max tilt {:.0}°)",

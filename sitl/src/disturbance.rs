@@ -26,7 +26,12 @@ pub struct SensorNoise {
 impl Default for SensorNoise {
     /// 0.5° attitude, 0.02 rad/s gyro, 2 cm position, 3 cm/s velocity.
     fn default() -> Self {
-        SensorNoise { attitude_rad: 0.5_f64.to_radians(), rate_rad_s: 0.02, position_m: 0.02, velocity_m_s: 0.03 }
+        SensorNoise {
+            attitude_rad: 0.5_f64.to_radians(),
+            rate_rad_s: 0.02,
+            position_m: 0.02,
+            velocity_m_s: 0.03,
+        }
     }
 }
 
@@ -44,7 +49,11 @@ pub struct WindConfig {
 impl Default for WindConfig {
     /// 2 m/s gusts with a 1 s correlation time, no steady wind.
     fn default() -> Self {
-        WindConfig { mean_ned_m_s: Vector3::zeros(), gust_std_m_s: 2.0, gust_time_s: 1.0 }
+        WindConfig {
+            mean_ned_m_s: Vector3::zeros(),
+            gust_std_m_s: 2.0,
+            gust_time_s: 1.0,
+        }
     }
 }
 
@@ -55,7 +64,12 @@ pub fn gaussian3(rng: &mut ChaCha8Rng, std: f64) -> Vector3<f64> {
 }
 
 /// Advance the gust part of `wind` by `dt_s` and return the total wind.
-pub fn step_wind(config: &WindConfig, gust_ned_m_s: &mut Vector3<f64>, dt_s: f64, rng: &mut ChaCha8Rng) -> Vector3<f64> {
+pub fn step_wind(
+    config: &WindConfig,
+    gust_ned_m_s: &mut Vector3<f64>,
+    dt_s: f64,
+    rng: &mut ChaCha8Rng,
+) -> Vector3<f64> {
     let a = (-dt_s / config.gust_time_s).exp();
     let kick = config.gust_std_m_s * (1.0 - a * a).sqrt();
     *gust_ned_m_s = *gust_ned_m_s * a + gaussian3(rng, kick);

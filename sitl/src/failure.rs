@@ -37,12 +37,19 @@ impl FromStr for Failure {
 
     /// Parses `t=12.5,motor=3` or `t=12.5,motor=3,thrust=0.3`.
     fn from_str(spec: &str) -> Result<Failure, FailureSpecError> {
-        let bad = |reason: String| FailureSpecError::Malformed { spec: spec.to_string(), reason };
+        let bad = |reason: String| FailureSpecError::Malformed {
+            spec: spec.to_string(),
+            reason,
+        };
         let (mut t_s, mut motor, mut thrust_scale) = (None, None, 0.0);
         for part in spec.split(',') {
-            let (key, value) = part.split_once('=').ok_or_else(|| bad(format!("`{part}` is not key=value")))?;
-            let number: f64 =
-                value.trim().parse().map_err(|_| bad(format!("`{}` is not a number", value.trim())))?;
+            let (key, value) = part
+                .split_once('=')
+                .ok_or_else(|| bad(format!("`{part}` is not key=value")))?;
+            let number: f64 = value
+                .trim()
+                .parse()
+                .map_err(|_| bad(format!("`{}` is not a number", value.trim())))?;
             match key.trim() {
                 "t" if number.is_finite() && number >= 0.0 => t_s = Some(number),
                 "t" => return Err(bad("t must be ≥ 0".into())),
@@ -114,10 +121,25 @@ mod tests {
     #[test]
     fn parses_the_cli_forms() {
         let f: Failure = "t=12.5,motor=3".parse().unwrap();
-        assert_eq!(f, Failure { t_s: 12.5, motor: Motor::M3, thrust_scale: 0.0 });
+        assert_eq!(
+            f,
+            Failure {
+                t_s: 12.5,
+                motor: Motor::M3,
+                thrust_scale: 0.0
+            }
+        );
         let f: Failure = "t=1, motor=1, thrust=0.3".parse().unwrap();
         assert_eq!(f.thrust_scale, 0.3);
-        for bad in ["t=1", "motor=2", "t=1,motor=5", "t=-1,motor=1", "t=1,motor=1,thrust=2", "x=1", "t=a,motor=1"] {
+        for bad in [
+            "t=1",
+            "motor=2",
+            "t=1,motor=5",
+            "t=-1,motor=1",
+            "t=1,motor=1,thrust=2",
+            "x=1",
+            "t=a,motor=1",
+        ] {
             assert!(bad.parse::<Failure>().is_err(), "{bad}");
         }
     }
@@ -125,8 +147,16 @@ mod tests {
     #[test]
     fn applies_in_time_order_and_keeps_the_worst() {
         let mut s = FailureSchedule::new(vec![
-            Failure { t_s: 2.0, motor: Motor::M1, thrust_scale: 0.0 },
-            Failure { t_s: 1.0, motor: Motor::M1, thrust_scale: 0.5 },
+            Failure {
+                t_s: 2.0,
+                motor: Motor::M1,
+                thrust_scale: 0.0,
+            },
+            Failure {
+                t_s: 1.0,
+                motor: Motor::M1,
+                thrust_scale: 0.5,
+            },
         ]);
         let mut h = [1.0; 4];
         assert!(s.apply_due(0.5, &mut h).is_none());

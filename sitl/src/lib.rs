@@ -13,6 +13,7 @@ pub mod disturbance;
 pub mod failure;
 pub mod fc;
 pub mod physics;
+pub mod server;
 pub mod sim;
 pub mod truth_log;
 

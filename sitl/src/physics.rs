@@ -111,7 +111,11 @@ impl BodyState {
 
     /// Hovering level at `position_ned_m` with each motor at `thrust_n`.
     pub fn hovering(position_ned_m: Vector3<f64>, thrust_n: f64) -> BodyState {
-        BodyState { position_ned_m, motor_thrust_n: [thrust_n; MOTOR_COUNT], ..BodyState::on_ground() }
+        BodyState {
+            position_ned_m,
+            motor_thrust_n: [thrust_n; MOTOR_COUNT],
+            ..BodyState::on_ground()
+        }
     }
 
     /// Body → world rotation matrix.
@@ -242,7 +246,11 @@ fn touch_ground(p: &PhysicsParams, s: &mut BodyState, contact: &mut Contact, t_s
     let tilt_rad = propguard_core::frame::tilt_rad(&s.rotation());
     s.position_ned_m.z = 0.0;
     if speed_m_s > p.max_landing_speed_m_s || tilt_rad > p.max_landing_tilt_rad {
-        *contact = Contact::Crashed { t_s, speed_m_s, tilt_rad };
+        *contact = Contact::Crashed {
+            t_s,
+            speed_m_s,
+            tilt_rad,
+        };
     } else {
         *contact = Contact::Landed;
         // Settle on the legs: level, keep heading.

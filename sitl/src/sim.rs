@@ -37,7 +37,15 @@ pub struct SimConfig {
 impl SimConfig {
     /// 400 Hz physics, 100 Hz control, no noise, no wind, no failures.
     pub fn new(airframe: Airframe) -> SimConfig {
-        SimConfig { airframe, physics_hz: 400, control_hz: 100, seed: 0, noise: None, wind: None, failures: vec![] }
+        SimConfig {
+            airframe,
+            physics_hz: 400,
+            control_hz: 100,
+            seed: 0,
+            noise: None,
+            wind: None,
+            failures: vec![],
+        }
     }
 }
 
@@ -90,10 +98,14 @@ impl Shared {
         config.airframe.validate()?;
         let (physics_hz, control_hz) = (config.physics_hz, config.control_hz);
         if control_hz == 0 || physics_hz < 400 || physics_hz % control_hz != 0 {
-            return Err(SimError::Rates { physics_hz, control_hz });
+            return Err(SimError::Rates {
+                physics_hz,
+                control_hz,
+            });
         }
         if let Some(w) = &config.wind {
-            if !(w.gust_time_s > 0.0 && w.gust_std_m_s >= 0.0 && w.mean_ned_m_s.iter().all(|v| v.is_finite())) {
+            if !(w.gust_time_s > 0.0 && w.gust_std_m_s >= 0.0 && w.mean_ned_m_s.iter().all(|v| v.is_finite()))
+            {
                 return Err(SimError::Wind);
             }
         }
@@ -136,7 +148,9 @@ impl Extras {
     }
 
     pub(crate) fn health(&self) -> MotorHealth {
-        let mask = (0..MOTOR_COUNT).filter(|&i| self.health_scale[i] > 0.0).fold(0u8, |m, i| m | 1 << i);
+        let mask = (0..MOTOR_COUNT)
+            .filter(|&i| self.health_scale[i] > 0.0)
+            .fold(0u8, |m, i| m | 1 << i);
         MotorHealth::from_mask(mask).unwrap_or_default()
     }
 }
@@ -154,13 +168,26 @@ pub(crate) fn substep(
 ) -> Option<Failure> {
     if let Some(w) = &shared.wind {
         if *steps % u64::from(shared.substeps) == 0 {
-            extras.wind_ned_m_s = step_wind(w, &mut extras.gust_ned_m_s, shared.control_dt_s, &mut extras.wind_rng);
+            extras.wind_ned_m_s = step_wind(
+                w,
+                &mut extras.gust_ned_m_s,
+                shared.control_dt_s,
+                &mut extras.wind_rng,
+            );
         }
     }
     *steps += 1;
     let t_s = *steps as f64 * shared.params.dt_s;
     let applied = extras.failures.apply_due(t_s, &mut extras.health_scale);
-    physics::step(&shared.params, body, contact, command, &extras.health_scale, &extras.wind_ned_m_s, t_s);
+    physics::step(
+        &shared.params,
+        body,
+        contact,
+        command,
+        &extras.health_scale,
+        &extras.wind_ned_m_s,
+        t_s,
+    );
     applied
 }
 
@@ -231,7 +258,11 @@ impl Sim {
 
     /// Put the vehicle in `body`, airborne unless it is on the ground.
     pub fn set_state(&mut self, body: BodyState) {
-        self.contact = if body.position_ned_m.z >= 0.0 { Contact::Landed } else { Contact::Airborne };
+        self.contact = if body.position_ned_m.z >= 0.0 {
+            Contact::Landed
+        } else {
+            Contact::Airborne
+        };
         self.body = body;
     }
 
@@ -244,14 +275,28 @@ impl Sim {
     /// clamped into [0, 1]; NaN is treated as 0). Returns a failure that happened.
     pub fn step(&mut self, command: &[f64; MOTOR_COUNT]) -> Option<Failure> {
         self.last_command = command.map(physics::sanitize_command);
-        advance(&self.shared, &mut self.body, &mut self.contact, &mut self.extras, &mut self.steps, command)
+        advance(
+            &self.shared,
+            &mut self.body,
+            &mut self.contact,
+            &mut self.extras,
+            &mut self.steps,
+            command,
+        )
     }
 
     /// Advance one physics step only (for per-step truth logs); `step` is
     /// the same as `substeps` of these.
     pub fn physics_step(&mut self, command: &[f64; MOTOR_COUNT]) -> Option<Failure> {
         self.last_command = command.map(physics::sanitize_command);
-        substep(&self.shared, &mut self.body, &mut self.contact, &mut self.extras, &mut self.steps, command)
+        substep(
+            &self.shared,
+            &mut self.body,
+            &mut self.contact,
+            &mut self.extras,
+            &mut self.steps,
+            command,
+        )
     }
 
     /// Physics steps per control period.

@@ -13,7 +13,10 @@ fn hover_command(a: &Airframe) -> [f64; 4] {
 
 fn hovering_sim(a: Airframe, altitude_m: f64) -> Sim {
     let mut sim = Sim::new(SimConfig::new(a.clone())).unwrap();
-    sim.set_state(BodyState::hovering(Vector3::new(0.0, 0.0, -altitude_m), a.hover_thrust_per_motor_n()));
+    sim.set_state(BodyState::hovering(
+        Vector3::new(0.0, 0.0, -altitude_m),
+        a.hover_thrust_per_motor_n(),
+    ));
     sim
 }
 
@@ -26,7 +29,11 @@ fn hover_equilibrium_is_m_g_over_4_per_motor() {
         sim.step(&hover_command(&a));
     }
     let s = sim.state();
-    assert!((s.position_ned_m - Vector3::new(0.0, 0.0, -5.0)).norm() < 1e-9, "{:?}", s.position_ned_m);
+    assert!(
+        (s.position_ned_m - Vector3::new(0.0, 0.0, -5.0)).norm() < 1e-9,
+        "{:?}",
+        s.position_ned_m
+    );
     assert!(s.rate_body_rad_s.norm() < 1e-12);
     // 10 % less thrust than m·g/4 and the vehicle sinks.
     let mut sim = hovering_sim(a.clone(), 5.0);
@@ -48,7 +55,10 @@ fn free_fall_without_drag_follows_half_g_t_squared_and_conserves_energy() {
     let t = sim.time_s();
     let s = sim.state();
     let fallen = s.position_ned_m.z + 100.0;
-    assert!((fallen - 0.5 * GRAVITY_M_S2 * t * t).abs() < 0.03 * fallen, "{fallen} m in {t} s");
+    assert!(
+        (fallen - 0.5 * GRAVITY_M_S2 * t * t).abs() < 0.03 * fallen,
+        "{fallen} m in {t} s"
+    );
     assert!((s.velocity_ned_m_s.z - GRAVITY_M_S2 * t).abs() < 1e-9);
     // Potential energy lost equals kinetic energy gained (to the integrator's order).
     let ke = 0.5 * a.mass_kg * s.velocity_ned_m_s.norm_squared();
@@ -90,7 +100,11 @@ fn tumbling_without_drag_conserves_angular_momentum_and_energy() {
     a.rotational_drag_n_m_s_rad = 0.0;
     a.inertia_kg_m2 = [7e-3, 9e-3, 12e-3];
     let inertia = Vector3::from(a.inertia_kg_m2);
-    let mut sim = Sim::new(SimConfig { physics_hz: 2000, ..SimConfig::new(a) }).unwrap();
+    let mut sim = Sim::new(SimConfig {
+        physics_hz: 2000,
+        ..SimConfig::new(a)
+    })
+    .unwrap();
     let mut s = BodyState::hovering(Vector3::new(0.0, 0.0, -1e4), 0.0);
     s.rate_body_rad_s = Vector3::new(3.0, 0.5, 2.0);
     sim.set_state(s);
@@ -167,7 +181,11 @@ fn unbalanced_rotor_momentum_precesses_a_rolling_body() {
 #[test]
 fn motor_lag_reaches_63_percent_after_one_time_constant() {
     let a = Airframe::paper();
-    let mut sim = Sim::new(SimConfig { physics_hz: 1000, ..SimConfig::new(a.clone()) }).unwrap();
+    let mut sim = Sim::new(SimConfig {
+        physics_hz: 1000,
+        ..SimConfig::new(a.clone())
+    })
+    .unwrap();
     sim.set_state(BodyState::hovering(Vector3::new(0.0, 0.0, -100.0), 0.0));
     let steps = (a.motor_time_constant_s * 1000.0).round() as usize;
     for _ in 0..steps {
@@ -191,7 +209,11 @@ fn motor_lag_reaches_63_percent_after_one_time_constant() {
 fn a_failed_motor_makes_no_thrust_and_no_torque() {
     let a = Airframe::paper();
     let mut sim = hovering_sim(a.clone(), 50.0);
-    sim.inject(Failure { t_s: 0.1, motor: Motor::M1, thrust_scale: 0.0 });
+    sim.inject(Failure {
+        t_s: 0.1,
+        motor: Motor::M1,
+        thrust_scale: 0.0,
+    });
     let mut seen = None;
     for _ in 0..20 {
         seen = sim.step(&hover_command(&a)).or(seen);
@@ -204,7 +226,11 @@ fn a_failed_motor_makes_no_thrust_and_no_torque() {
     assert!(w.x > 0.0 && w.y < 0.0 && w.z < 0.0, "{w:?}");
     // Partial loss keeps a fraction.
     let mut sim = hovering_sim(a.clone(), 50.0);
-    sim.inject(Failure { t_s: 0.0, motor: Motor::M3, thrust_scale: 0.5 });
+    sim.inject(Failure {
+        t_s: 0.0,
+        motor: Motor::M3,
+        thrust_scale: 0.5,
+    });
     sim.step(&hover_command(&a));
     let t = sim.produced_thrust_n();
     assert!((t[2] - 0.5 * t[0]).abs() < 1e-12);
@@ -228,7 +254,10 @@ fn resting_on_the_ground_is_not_a_crash_and_dropping_from_5m_is() {
         Contact::Crashed { speed_m_s, t_s, .. } => {
             // Below the drag-free √(2gh) (drag and the motors' spin-down), well above a landing.
             let drag_free = (2.0 * GRAVITY_M_S2 * 5.0).sqrt();
-            assert!(speed_m_s < drag_free && speed_m_s > 0.85 * drag_free, "{speed_m_s}");
+            assert!(
+                speed_m_s < drag_free && speed_m_s > 0.85 * drag_free,
+                "{speed_m_s}"
+            );
             assert!(t_s > 0.9 && t_s < 1.1, "{t_s}");
         }
         other => panic!("expected a crash, got {other:?}"),
@@ -258,7 +287,11 @@ fn noisy_windy_config(seed: u64) -> SimConfig {
         seed,
         noise: Some(SensorNoise::default()),
         wind: Some(WindConfig::default()),
-        failures: vec![Failure { t_s: 0.37, motor: Motor::M2, thrust_scale: 0.2 }],
+        failures: vec![Failure {
+            t_s: 0.37,
+            motor: Motor::M2,
+            thrust_scale: 0.2,
+        }],
         ..SimConfig::new(Airframe::paper())
     }
 }
@@ -293,7 +326,10 @@ fn batch_agrees_with_single_vehicle_bit_for_bit() {
     let n = 300; // more than one rayon task
     let mut batch = BatchSim::new(&config, n).unwrap();
     let start = |i: usize| {
-        let mut s = BodyState::hovering(Vector3::new(i as f64, -(i as f64) * 0.5, -10.0 - i as f64 * 0.1), 1.0);
+        let mut s = BodyState::hovering(
+            Vector3::new(i as f64, -(i as f64) * 0.5, -10.0 - i as f64 * 0.1),
+            1.0,
+        );
         s.attitude = UnitQuaternion::from_euler_angles(0.01 * i as f64, -0.02, 0.3);
         s.rate_body_rad_s = Vector3::new(0.1, 0.0, 0.01 * i as f64);
         s
@@ -307,7 +343,11 @@ fn batch_agrees_with_single_vehicle_bit_for_bit() {
     }
     let mut singles: Vec<Sim> = (0..n)
         .map(|i| {
-            let mut s = Sim::new(SimConfig { seed: BatchSim::vehicle_seed(42, i), ..config.clone() }).unwrap();
+            let mut s = Sim::new(SimConfig {
+                seed: BatchSim::vehicle_seed(42, i),
+                ..config.clone()
+            })
+            .unwrap();
             s.set_state(start(i));
             s
         })
@@ -330,7 +370,11 @@ fn batch_agrees_with_single_vehicle_bit_for_bit() {
 #[test]
 fn bad_rates_are_rejected() {
     for (physics_hz, control_hz) in [(200, 100), (400, 0), (450, 100)] {
-        let err = Sim::new(SimConfig { physics_hz, control_hz, ..SimConfig::new(Airframe::paper()) });
+        let err = Sim::new(SimConfig {
+            physics_hz,
+            control_hz,
+            ..SimConfig::new(Airframe::paper())
+        });
         assert!(err.is_err(), "{physics_hz}/{control_hz}");
     }
 }

@@ -26,6 +26,8 @@ enum Command {
     Policy(PolicyArgs),
     /// Write a trained agent (`*.agent.json`) as an ONNX policy with its metadata.
     Export(ExportArgs),
+    /// Plot a learning curve CSV (written by `policy`) as PNG.
+    Curve(CurveArgs),
     /// Evaluation campaigns; each prints JSON last and writes it to --out.
     #[command(subcommand)]
     Eval(EvalCommand),
@@ -59,6 +61,19 @@ struct TrackingArgs {
     /// Also write the JSON here (and the trajectory CSV beside it).
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+struct CurveArgs {
+    /// The `*.curve.csv`.
+    #[arg(long)]
+    csv: PathBuf,
+    /// Working motors (for the title).
+    #[arg(long)]
+    motors: usize,
+    /// PNG to write.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Debug, clap::Args)]
@@ -247,37 +262,7 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             std::fs::write(&tmp, serde_json::to_vec(&ckpt)?)?;
             std::fs::rename(&tmp, &ckpt_path)?;
             write_curve_csv(&curve_path, &trainer.curve)?;
-            let c = &trainer.curve;
-            let pts = |f: fn(&propguard_train::ppo::UpdateStats) -> f64| -> Vec<(f64, f64)> {
-                c.iter().map(|s| (s.env_steps as f64 / 1e6, f(s))).collect()
-            };
-            let panels = [
-                Panel {
-                    title: format!("PPO, {} motors: episode survival", health.working_count()),
-                    x_label: "environment steps (M)".into(),
-                    y_label: "fraction".into(),
-                    series: vec![Series {
-                        name: "survival".into(),
-                        points: pts(|s| s.survival),
-                    }],
-                },
-                Panel {
-                    title: "curriculum and exploration".into(),
-                    x_label: "environment steps (M)".into(),
-                    y_label: "".into(),
-                    series: vec![
-                        Series {
-                            name: "max initial angle / 180°".into(),
-                            points: pts(|s| s.max_angle_deg / 180.0),
-                        },
-                        Series {
-                            name: "action std".into(),
-                            points: pts(|s| s.action_std),
-                        },
-                    ],
-                },
-            ];
-            if let Err(e) = line_plots(&args.out.with_extension("curve.png"), &panels) {
+            if let Err(e) = plot_curve(&args.out.with_extension("curve.png"), health.working_count(), &trainer.curve) {
                 eprintln!("warning: no learning-curve plot: {e}");
             }
         }
@@ -475,10 +460,74 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The learning curve as a PNG: survival, curriculum angle and action std against steps.
+fn plot_curve(path: &std::path::Path, motors: usize, c: &[propguard_train::ppo::UpdateStats]) -> anyhow::Result<()> {
+    let c = c;
+    let pts = |f: fn(&propguard_train::ppo::UpdateStats) -> f64| -> Vec<(f64, f64)> {
+        c.iter().map(|s| (s.env_steps as f64 / 1e6, f(s))).collect()
+    };
+    let panels = [
+        Panel {
+            title: format!("PPO, {} motors: episode survival", motors),
+            x_label: "environment steps (M)".into(),
+            y_label: "fraction".into(),
+            series: vec![Series {
+        name: "survival".into(),
+        points: pts(|s| s.survival),
+            }],
+        },
+        Panel {
+            title: "curriculum and exploration".into(),
+            x_label: "environment steps (M)".into(),
+            y_label: "".into(),
+            series: vec![
+        Series {
+            name: "max initial angle / 180°".into(),
+            points: pts(|s| s.max_angle_deg / 180.0),
+        },
+        Series {
+            name: "action std".into(),
+            points: pts(|s| s.action_std),
+        },
+            ],
+        },
+    ];
+    line_plots(path, &panels)
+}
+
+/// Re-plot a learning curve from its CSV.
+fn curve(args: &CurveArgs) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&args.csv).with_context(|| format!("{}", args.csv.display()))?;
+    let mut rows = Vec::new();
+    for (n, line) in text.lines().enumerate().skip(1) {
+        let v: Vec<f64> = line.split(',').map(|x| x.parse::<f64>()).collect::<Result<_, _>>()
+            .with_context(|| format!("{} line {}: not numbers", args.csv.display(), n + 1))?;
+        anyhow::ensure!(v.len() >= 12, "{} line {}: expected 12 columns", args.csv.display(), n + 1);
+        rows.push(propguard_train::ppo::UpdateStats {
+            update: v[0] as usize,
+            env_steps: v[1] as u64,
+            wall_s: v[2],
+            survival: v[3],
+            episodes: v[4] as usize,
+            mean_reward: v[5],
+            max_angle_deg: v[6],
+            action_std: v[7],
+            approx_kl: v[8],
+            value_loss: v[9],
+            rollout_s: v[10],
+            update_s: v[11],
+        });
+    }
+    plot_curve(&args.out, args.motors, &rows)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Policy(args) => train_policy(&args),
         Command::Export(args) => export(&args),
+        Command::Curve(args) => curve(&args),
         Command::Eval(EvalCommand::FailureRate(args)) => eval_failure_rate(&args),
         Command::Eval(EvalCommand::Tracking(args)) => eval_tracking(&args),
     }

@@ -316,7 +316,9 @@ impl Autopilot {
     /// (evaluations that start in the air, as the paper's do).
     pub fn engage_in_flight(&mut self, setpoint: PositionSetpoint) -> Result<(), FcError> {
         if setpoint.position_ned_m.iter().any(|v| !v.is_finite()) || !setpoint.yaw_rad.is_finite() {
-            return Err(FcError::Invalid { what: "position target" });
+            return Err(FcError::Invalid {
+                what: "position target",
+            });
         }
         self.mode = FlightMode::Hold;
         self.target = setpoint;
@@ -441,6 +443,12 @@ impl Autopilot {
             yaw_rad: yaw,
         };
         self.yaw_sp_rad = yaw;
+    }
+
+    /// Forget the integrators and filters: for when the controller takes the
+    /// motors back after someone else flew them (an actuator override).
+    pub fn reset_integrators(&mut self) {
+        self.reset_controllers();
     }
 
     fn reset_controllers(&mut self) {

@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The policies' evaluation campaign (not part of the test run): the paper's
+# failure rate over 500 random SO(3) starts for every failure case, and the
+# step-tracking scenario, each writing JSON + PNG under out/eval/.
+# Seeds differ from every training seed.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release -q -p propguard-train
+T=target/release/propguard-train
+mkdir -p out/eval
+RUNS=${RUNS:-500}
+$T eval failure-rate --motors 4 --runs "$RUNS" --seed 1001 --out out/eval/failure_rate_4.json | tail -n 2 | head -n 1
+for m in 1 2 3 4; do
+  $T eval failure-rate --motors 3 --failed "$m" --runs "$RUNS" --seed 1001 --out "out/eval/failure_rate_3_m$m.json" | tail -n 2 | head -n 1
+done
+for pair in 1,2 3,4; do
+  $T eval failure-rate --motors 2 --failed "$pair" --runs "$RUNS" --seed 1001 --out "out/eval/failure_rate_2_m${pair/,/}.json" | tail -n 2 | head -n 1
+done
+$T eval tracking --motors 4 --seed 1002 --out out/eval/tracking_4.json | tail -n 2 | head -n 1
+$T eval tracking --motors 3 --failed 1 --seed 1002 --out out/eval/tracking_3_m1.json | tail -n 2 | head -n 1
+$T eval tracking --motors 2 --failed 1,2 --seed 1002 --out out/eval/tracking_2_m12.json | tail -n 2 | head -n 1
