@@ -17,6 +17,8 @@ pub struct Config {
 impl Config {
     /// Configuration for an airframe preset or TOML file.
     pub fn for_airframe(name_or_path: &str) -> Result<Config, propguard_core::AirframeError> {
-        Ok(Config { airframe: Airframe::resolve(name_or_path)? })
+        Ok(Config {
+            airframe: Airframe::resolve(name_or_path)?,
+        })
     }
 }

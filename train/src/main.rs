@@ -262,7 +262,11 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             std::fs::write(&tmp, serde_json::to_vec(&ckpt)?)?;
             std::fs::rename(&tmp, &ckpt_path)?;
             write_curve_csv(&curve_path, &trainer.curve)?;
-            if let Err(e) = plot_curve(&args.out.with_extension("curve.png"), health.working_count(), &trainer.curve) {
+            if let Err(e) = plot_curve(
+                &args.out.with_extension("curve.png"),
+                health.working_count(),
+                &trainer.curve,
+            ) {
                 eprintln!("warning: no learning-curve plot: {e}");
             }
         }
@@ -461,7 +465,11 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
 }
 
 /// The learning curve as a PNG: survival, curriculum angle and action std against steps.
-fn plot_curve(path: &std::path::Path, motors: usize, c: &[propguard_train::ppo::UpdateStats]) -> anyhow::Result<()> {
+fn plot_curve(
+    path: &std::path::Path,
+    motors: usize,
+    c: &[propguard_train::ppo::UpdateStats],
+) -> anyhow::Result<()> {
     let c = c;
     let pts = |f: fn(&propguard_train::ppo::UpdateStats) -> f64| -> Vec<(f64, f64)> {
         c.iter().map(|s| (s.env_steps as f64 / 1e6, f(s))).collect()
@@ -472,8 +480,8 @@ fn plot_curve(path: &std::path::Path, motors: usize, c: &[propguard_train::ppo::
             x_label: "environment steps (M)".into(),
             y_label: "fraction".into(),
             series: vec![Series {
-        name: "survival".into(),
-        points: pts(|s| s.survival),
+                name: "survival".into(),
+                points: pts(|s| s.survival),
             }],
         },
         Panel {
@@ -481,14 +489,14 @@ fn plot_curve(path: &std::path::Path, motors: usize, c: &[propguard_train::ppo::
             x_label: "environment steps (M)".into(),
             y_label: "".into(),
             series: vec![
-        Series {
-            name: "max initial angle / 180°".into(),
-            points: pts(|s| s.max_angle_deg / 180.0),
-        },
-        Series {
-            name: "action std".into(),
-            points: pts(|s| s.action_std),
-        },
+                Series {
+                    name: "max initial angle / 180°".into(),
+                    points: pts(|s| s.max_angle_deg / 180.0),
+                },
+                Series {
+                    name: "action std".into(),
+                    points: pts(|s| s.action_std),
+                },
             ],
         },
     ];
@@ -500,9 +508,17 @@ fn curve(args: &CurveArgs) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(&args.csv).with_context(|| format!("{}", args.csv.display()))?;
     let mut rows = Vec::new();
     for (n, line) in text.lines().enumerate().skip(1) {
-        let v: Vec<f64> = line.split(',').map(|x| x.parse::<f64>()).collect::<Result<_, _>>()
+        let v: Vec<f64> = line
+            .split(',')
+            .map(|x| x.parse::<f64>())
+            .collect::<Result<_, _>>()
             .with_context(|| format!("{} line {}: not numbers", args.csv.display(), n + 1))?;
-        anyhow::ensure!(v.len() >= 12, "{} line {}: expected 12 columns", args.csv.display(), n + 1);
+        anyhow::ensure!(
+            v.len() >= 12,
+            "{} line {}: expected 12 columns",
+            args.csv.display(),
+            n + 1
+        );
         rows.push(propguard_train::ppo::UpdateStats {
             update: v[0] as usize,
             env_steps: v[1] as u64,

@@ -404,8 +404,18 @@ impl Trainer {
         };
         // The environment's random streams continue from where a resumed run stopped.
         let env_seed = seed.wrapping_add(updates as u64 * 0x9E37);
-        let scale = agent.action_scale_n.unwrap_or(default_action_scale_fraction() * airframe.motor_max_thrust_n);
-        let mut env = RecoveryEnv::new(airframe, health, scale, config.envs, config.episode_steps, initial, env_seed)?;
+        let scale = agent
+            .action_scale_n
+            .unwrap_or(default_action_scale_fraction() * airframe.motor_max_thrust_n);
+        let mut env = RecoveryEnv::new(
+            airframe,
+            health,
+            scale,
+            config.envs,
+            config.episode_steps,
+            initial,
+            env_seed,
+        )?;
         env.reward = config.reward;
         let policy_adam = Adam::new(agent.policy.params.len() + agent.log_std.len(), config.lr);
         let value_adam = Adam::new(agent.value.params.len(), config.lr);
