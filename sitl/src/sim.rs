@@ -167,7 +167,7 @@ pub(crate) fn substep(
     command: &[f64; MOTOR_COUNT],
 ) -> Option<Failure> {
     if let Some(w) = &shared.wind {
-        if *steps % u64::from(shared.substeps) == 0 {
+        if steps.is_multiple_of(u64::from(shared.substeps)) {
             extras.wind_ned_m_s = step_wind(
                 w,
                 &mut extras.gust_ned_m_s,

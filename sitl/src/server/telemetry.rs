@@ -340,7 +340,7 @@ pub fn statustext(severity: dialect::MavSeverity, text: &str, id: u16) -> Vec<Ma
         out.push(chunk(&bytes[start..end], id, out.len() as u8));
         start = end;
     }
-    if bytes.len() % N == 0 && out.len() < 256 {
+    if bytes.len().is_multiple_of(N) && out.len() < 256 {
         out.push(chunk(&[], id, out.len() as u8));
     }
     out
