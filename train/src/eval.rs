@@ -167,7 +167,7 @@ pub fn failure_rate(
         .filter(|(_, t)| !t)
         .map(|(b, _)| b.rate_body_rad_s.z.abs())
         .collect();
-    let mut bins = vec![(0usize, 0usize, 0usize); 6];
+    let mut bins = [(0usize, 0usize, 0usize); 6];
     for ((s, (_, p)), (_, f)) in starts.iter().zip(&policy).zip(&baseline) {
         let bin = ((propguard_core::frame::tilt_rad(&s.rotation()).to_degrees() / 30.0) as usize).min(5);
         bins[bin].0 += 1;
