@@ -17,6 +17,7 @@
 //! - PPO update 0.92–0.93 s (≈ 72 %): ≈ 700 k sample-passes/s for policy +
 //!   value forward+backward+Adam, in line with DESIGN.md's 750 k for one
 //!   network — the update is the lever, the physics is not.
+//!
 //! So a 12 M-step 4-motor policy trains in ≈ 4.5 min, 40 M steps of the
 //! 3-motor policy in ≈ 15 min and 100 M steps of the 2-motor in ≈ 33 min.
 
