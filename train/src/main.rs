@@ -470,7 +470,6 @@ fn plot_curve(
     motors: usize,
     c: &[propguard_train::ppo::UpdateStats],
 ) -> anyhow::Result<()> {
-    let c = c;
     let pts = |f: fn(&propguard_train::ppo::UpdateStats) -> f64| -> Vec<(f64, f64)> {
         c.iter().map(|s| (s.env_steps as f64 / 1e6, f(s))).collect()
     };
