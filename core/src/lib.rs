@@ -7,6 +7,7 @@
 pub mod actuation;
 pub mod airframe;
 pub mod control;
+pub mod detect;
 pub mod frame;
 pub mod motors;
 pub mod observation;

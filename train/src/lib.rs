@@ -21,6 +21,7 @@
 //! So a 12 M-step 4-motor policy trains in ≈ 4.5 min, 40 M steps of the
 //! 3-motor policy in ≈ 15 min and 100 M steps of the 2-motor in ≈ 33 min.
 
+pub mod detection;
 pub mod env;
 pub mod eval;
 pub mod nn;

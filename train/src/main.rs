@@ -39,6 +39,8 @@ enum EvalCommand {
     FailureRate(FailureRateArgs),
     /// The paper's step scenario: take off to 5 m, +1 m step in Y at t = 10 s.
     Tracking(TrackingArgs),
+    /// Detection latency, misses, wrong motor, false alarms per hour.
+    Detection(propguard_train::detection::DetectionArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -545,5 +547,6 @@ fn main() -> anyhow::Result<()> {
         Command::Curve(args) => curve(&args),
         Command::Eval(EvalCommand::FailureRate(args)) => eval_failure_rate(&args),
         Command::Eval(EvalCommand::Tracking(args)) => eval_tracking(&args),
+        Command::Eval(EvalCommand::Detection(args)) => propguard_train::detection::run_detection_eval(&args),
     }
 }

@@ -1,0 +1,367 @@
+//! Identification, calibration and scoring of the residual detector over
+//! simulated flights (all flights in parallel with rayon, results in flight
+//! order, so a campaign is a pure function of its seeds).
+//!
+//! Calibration replays the debounce rule offline ([`Debouncer::held_score`]):
+//! each flight is flown once with the detector's raw evidence recorded, and
+//! for every tick count `k ∈ 1..=MAX_TICKS` the largest score that held `k`
+//! ticks in healthy flight is kept. The threshold for `k` is that maximum
+//! times a margin (> 1: zero false alarms on the calibration flights with
+//! room to spare); `k` is then chosen for the fewest misses and wrong motors,
+//! then the smallest median + p95 latency, on the calibration failures.
+//! Scoring flies other flights (another seed) with the online detector.
+
+use propguard_core::detect::{
+    AlignmentReport, DebounceConfig, Debouncer, Detector, Fault, Identified, Identifier, IdentifyConfig,
+    ResidualConfig, ResidualDetector, ResidualModel, Stage,
+};
+use propguard_core::motors::{Motor, MotorHealth};
+use rayon::prelude::*;
+
+use super::flights::{FlightSpec, Pilot, Scenario, StageKind, DETECT_WITHIN_S};
+
+/// Largest debounce tick count calibrated.
+pub const MAX_TICKS: usize = 6;
+/// Ticks after a fault that count as its window for accuracy (s).
+const ACCURACY_AFTER_S: f64 = 0.5;
+
+fn stage_of(scenario: &Scenario, spec: &FlightSpec) -> Stage {
+    match (scenario.stage, spec.first_failed) {
+        (StageKind::ThreeToTwo, Some(first_failed)) => Stage::ThreeToTwo { first_failed },
+        _ => Stage::FourToThree,
+    }
+}
+
+fn progress(n: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(n as u64)
+    };
+    if let Ok(style) =
+        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} {elapsed_precise} eta {eta}")
+    {
+        bar.set_style(style);
+    }
+    bar.set_message(what.to_string());
+    bar
+}
+
+/// Identify the model from healthy FC flights (pooled).
+pub fn identify(
+    scenario: &Scenario,
+    nominal: &ResidualModel,
+    specs: &[FlightSpec],
+    quiet: bool,
+) -> anyhow::Result<Identified> {
+    let config = IdentifyConfig::default();
+    let bar = progress(specs.len(), "identification flights", quiet);
+    let parts: Vec<anyhow::Result<Identifier>> = specs
+        .par_iter()
+        .map(|spec| {
+            let mut id = Identifier::new(nominal.clone(), config)?;
+            id.set_working(MotorHealth::ALL_WORKING);
+            scenario.fly(spec, &Pilot::Fc, |tick| {
+                id.push(&tick.input, tick.t);
+                true
+            })?;
+            bar.inc(1);
+            Ok(id)
+        })
+        .collect();
+    bar.finish_and_clear();
+    let mut pooled = Identifier::new(nominal.clone(), config)?;
+    for p in parts {
+        pooled.merge(&p?)?;
+    }
+    Ok(pooled.solve()?)
+}
+
+/// What calibration keeps of one flight.
+#[derive(Debug, Clone)]
+pub struct Trace {
+    /// Largest held score per tick count over healthy ticks.
+    pub healthy_max: [f64; MAX_TICKS],
+    /// Healthy airborne time observed (s).
+    pub healthy_s: f64,
+    /// For a failure flight: what followed the fault.
+    pub post: Option<PostFault>,
+}
+
+/// The evidence after a fault in a calibration flight.
+#[derive(Debug, Clone)]
+pub struct PostFault {
+    /// The motor lost.
+    pub motor: Motor,
+    /// When (s).
+    pub fault_t_s: f64,
+    /// Each evaluation within the detection window.
+    pub ticks: Vec<HeldTick>,
+}
+
+/// One evaluation after a fault.
+#[derive(Debug, Clone, Copy)]
+pub struct HeldTick {
+    /// Vehicle time (s).
+    pub t_s: f64,
+    /// Leading motor.
+    pub candidate: Option<Motor>,
+    /// Held score for 1..=MAX_TICKS ticks.
+    pub held: [f64; MAX_TICKS],
+}
+
+fn raw_config(window: usize) -> ResidualConfig {
+    ResidualConfig {
+        window_ticks: window,
+        debounce: DebounceConfig {
+            threshold: f64::MAX,
+            ticks: 1,
+        },
+        ..ResidualConfig::default()
+    }
+}
+
+/// Fly `specs` recording the detector's raw evidence.
+pub fn trace(
+    scenario: &Scenario,
+    model: &ResidualModel,
+    window: usize,
+    specs: &[FlightSpec],
+    quiet: bool,
+) -> anyhow::Result<Vec<Trace>> {
+    let bar = progress(specs.len(), "calibration flights", quiet);
+    let out = specs
+        .par_iter()
+        .map(|spec| {
+            let mut det = ResidualDetector::new(model.clone(), raw_config(window), stage_of(scenario, spec))?;
+            let mut last: Vec<(Option<Motor>, f64)> = Vec::with_capacity(MAX_TICKS);
+            let mut tr = Trace {
+                healthy_max: [0.0; MAX_TICKS],
+                healthy_s: 0.0,
+                post: spec.fault.map(|(t, m)| PostFault {
+                    motor: m,
+                    fault_t_s: t,
+                    ticks: Vec::new(),
+                }),
+            };
+            let fault_t = spec.fault.map(|f| f.0);
+            scenario.fly(spec, &scenario.pilot, |tick| {
+                let t_s = tick.t.as_secs_f64();
+                let healthy = fault_t.is_none_or(|f| t_s < f);
+                if healthy && tick.input.airborne {
+                    tr.healthy_s += 0.01;
+                }
+                det.update(&tick.input, tick.t);
+                let Some(ev) = det.last_evidence() else {
+                    if !tick.input.airborne {
+                        last.clear();
+                    }
+                    return fault_t.is_none_or(|f| t_s < f + DETECT_WITHIN_S);
+                };
+                if last.len() == MAX_TICKS {
+                    last.remove(0);
+                }
+                last.push((ev.candidate, ev.score));
+                let mut held = [0.0; MAX_TICKS];
+                for k in 1..=last.len() {
+                    held[k - 1] = Debouncer::held_score(&last[last.len() - k..]);
+                }
+                if healthy {
+                    for k in 0..MAX_TICKS {
+                        tr.healthy_max[k] = tr.healthy_max[k].max(held[k]);
+                    }
+                } else if let Some(post) = &mut tr.post {
+                    post.ticks.push(HeldTick {
+                        t_s,
+                        candidate: ev.candidate,
+                        held,
+                    });
+                }
+                fault_t.is_none_or(|f| t_s < f + DETECT_WITHIN_S)
+            })?;
+            bar.inc(1);
+            Ok(tr)
+        })
+        .collect::<anyhow::Result<Vec<Trace>>>();
+    bar.finish_and_clear();
+    out
+}
+
+/// The debounce chosen by calibration, with what it did there.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Choice {
+    /// Consecutive ticks.
+    pub ticks: u32,
+    /// Threshold on the score.
+    pub threshold: f64,
+    /// Largest healthy held score per tick count (1..=MAX_TICKS).
+    pub healthy_max_score: Vec<f64>,
+    /// Calibration latency median per tick count (s; NaN: none detected).
+    pub calibration_median_s: Vec<f64>,
+    /// Calibration misses + wrong motors per tick count.
+    pub calibration_errors: Vec<usize>,
+    /// Healthy calibration time (h).
+    pub calibration_healthy_hours: f64,
+    /// Calibration failure flights.
+    pub calibration_failures: usize,
+}
+
+/// Choose tick count and threshold from calibration traces.
+pub fn choose(traces: &[Trace], margin: f64) -> Choice {
+    let mut healthy_max = [0.0f64; MAX_TICKS];
+    for t in traces {
+        for k in 0..MAX_TICKS {
+            healthy_max[k] = healthy_max[k].max(t.healthy_max[k]);
+        }
+    }
+    let thresholds: Vec<f64> = healthy_max.iter().map(|m| (m * margin).max(10.0)).collect();
+    let mut medians = Vec::new();
+    let mut errors = Vec::new();
+    let mut best: Option<(usize, usize, f64)> = None;
+    for k in 0..MAX_TICKS {
+        let mut lat = Vec::new();
+        let mut err = 0;
+        for t in traces {
+            let Some(post) = &t.post else { continue };
+            match post.ticks.iter().find(|h| h.held[k] >= thresholds[k]) {
+                Some(h) if h.candidate == Some(post.motor) => lat.push(h.t_s - post.fault_t_s),
+                _ => err += 1,
+            }
+        }
+        let s = Stats::of(lat);
+        medians.push(s.median);
+        errors.push(err);
+        let key = s.median + s.p95;
+        let better = match best {
+            None => true,
+            Some((_, e, v)) => err < e || (err == e && key < v),
+        };
+        if better && key.is_finite() {
+            best = Some((k, err, key));
+        }
+    }
+    let k = best.map_or(2, |b| b.0);
+    Choice {
+        ticks: k as u32 + 1,
+        threshold: thresholds[k],
+        healthy_max_score: healthy_max.to_vec(),
+        calibration_median_s: medians,
+        calibration_errors: errors,
+        calibration_healthy_hours: traces.iter().map(|t| t.healthy_s).sum::<f64>() / 3600.0,
+        calibration_failures: traces.iter().filter(|t| t.post.is_some()).count(),
+    }
+}
+
+/// Median, p95 and max of a sample (NaN when empty).
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct Stats {
+    /// Median.
+    pub median: f64,
+    /// 95th percentile (nearest rank).
+    pub p95: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Stats {
+    /// Of `v`.
+    pub fn of(mut v: Vec<f64>) -> Stats {
+        if v.is_empty() {
+            return Stats {
+                median: f64::NAN,
+                p95: f64::NAN,
+                max: f64::NAN,
+            };
+        }
+        v.sort_by(f64::total_cmp);
+        let rank = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        Stats {
+            median: rank(0.5),
+            p95: rank(0.95),
+            max: v[v.len() - 1],
+        }
+    }
+}
+
+/// The outcome of one scored flight.
+#[derive(Debug, Clone)]
+pub struct Scored {
+    /// Failure flights: the motor lost and the detection (motor named, latency s).
+    pub failure: Option<(Motor, Option<(Motor, f64)>)>,
+    /// Command of the lost motor at the fault.
+    pub command_at_fault: f64,
+    /// False alarms (confirmed faults before any fault).
+    pub false_alarms: usize,
+    /// Healthy airborne time (s).
+    pub healthy_s: f64,
+    /// Ticks scored for accuracy, and those right.
+    pub ticks: (usize, usize),
+    /// The alignment report at the end.
+    pub alignment: AlignmentReport,
+}
+
+/// Fly `specs` with the online detector.
+pub fn score(
+    scenario: &Scenario,
+    model: &ResidualModel,
+    config: ResidualConfig,
+    specs: &[FlightSpec],
+    quiet: bool,
+) -> anyhow::Result<Vec<Scored>> {
+    let bar = progress(specs.len(), "evaluation flights", quiet);
+    let out = specs
+        .par_iter()
+        .map(|spec| {
+            let mut det = ResidualDetector::new(model.clone(), config, stage_of(scenario, spec))?;
+            let fault_t = spec.fault.map(|f| f.0);
+            let mut s = Scored {
+                failure: spec.fault.map(|(_, m)| (m, None)),
+                command_at_fault: f64::NAN,
+                false_alarms: 0,
+                healthy_s: 0.0,
+                ticks: (0, 0),
+                alignment: AlignmentReport::default(),
+            };
+            scenario.fly(spec, &scenario.pilot, |tick| {
+                let t_s = tick.t.as_secs_f64();
+                let faulty = fault_t.is_some_and(|f| t_s >= f);
+                if let Some((f, m)) = spec.fault {
+                    if s.command_at_fault.is_nan() && t_s + 0.01 > f {
+                        s.command_at_fault = tick.command[m.index()];
+                    }
+                }
+                if !faulty && tick.input.airborne {
+                    s.healthy_s += 0.01;
+                }
+                let v = det.update(&tick.input, tick.t);
+                let in_window = fault_t.is_none_or(|f| t_s < f + ACCURACY_AFTER_S);
+                if tick.input.airborne && in_window {
+                    let truth = match spec.fault {
+                        Some((_, m)) if faulty => v.stage.fault(m),
+                        _ => Fault::Healthy,
+                    };
+                    s.ticks.0 += 1;
+                    s.ticks.1 += usize::from(v.fault == truth);
+                }
+                if let Some(m) = v.fault.motor() {
+                    if let (true, Some(f)) = (faulty, fault_t) {
+                        if let Some((_, found @ None)) = &mut s.failure {
+                            let at = v.confirmed_at.map_or(t_s, |c| c.as_secs_f64());
+                            *found = Some((m, at - f));
+                        }
+                        // Latched: fly on only to the end of the accuracy window.
+                        return t_s < f + ACCURACY_AFTER_S;
+                    }
+                    s.false_alarms += 1;
+                    det.reset();
+                }
+                fault_t.is_none_or(|f| t_s < f + DETECT_WITHIN_S)
+            })?;
+            s.alignment = *det.alignment();
+            bar.inc(1);
+            Ok(s)
+        })
+        .collect::<anyhow::Result<Vec<Scored>>>();
+    bar.finish_and_clear();
+    out
+}

@@ -1,0 +1,393 @@
+//! The simulated flights of the detection evaluation, tick by tick.
+//!
+//! Every flight is its own [`Sim`] (its own seed, wind and per-motor
+//! efficiency), 400 Hz physics, 100 Hz telemetry with the default
+//! [`SensorNoise`] (attitude 0.5°, gyro 0.02 rad/s, position 2 cm, velocity
+//! 3 cm/s), gusts ([`WindConfig`], per flight a mean wind of 0–3 m/s and a
+//! gust strength of 0.5–2.5 m/s) and a motor-efficiency mismatch: each
+//! motor makes `U(1 − spread, 1 + spread)` of the thrust the airframe says
+//! (the airframe's maximum thrust × (1 + spread), then a permanent
+//! [`Failure`] with thrust scale `e/(1 + spread)` at t = 0).
+//!
+//! Who flies:
+//! - `fc` (stage 4→3 only): the built-in autopilot takes off from the ground
+//!   (to 4–6 m) and flies aggressive manoeuvres every 1.5–4 s from t = 2.5 s:
+//!   ±2 m horizontal steps, ±1.5 m vertical steps, ±90° yaw steps and
+//!   combinations. The detector sees the autopilot's commands.
+//! - `policy`: an ONNX policy ([`PolicyFile`]) through its [`ActionMap`]
+//!   from a hover 5 m up; four motors: ±1 m target steps every 2–4 s; three
+//!   motors (stage 3→2): the first motor is lost at t = 0 and the policy
+//!   holds the target. The detector sees the policy's commands.
+//!
+//! The detector's input is the measured body rate and the commands stamped
+//! with the measurement's vehicle time, shifted by `misalign_ticks` ticks
+//! (positive: commands stamped late), and `airborne` from ground contact;
+//! before `detector_on_s` it is fed `airborne = false`.
+
+use std::sync::Arc;
+
+use nalgebra::Vector3;
+use propguard_core::actuation::{ActionMap, POLICY_POSITION_ERROR_CLAMP_M};
+use propguard_core::detect::{CommandSample, GyroSample, ResidualInput, VehicleTime};
+use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
+use propguard_core::observation::ObservationV1;
+use propguard_core::Airframe;
+use propguard_sitl::disturbance::{SensorNoise, WindConfig};
+use propguard_sitl::fc::{Autopilot, PositionSetpoint};
+use propguard_sitl::{BatchSim, BodyState, Contact, Failure, Sim, SimConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::onnx::PolicyFile;
+
+/// Stage watched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StageKind {
+    /// Four motors; one fails.
+    FourToThree,
+    /// Three motors; the opposite of the first failure fails.
+    ThreeToTwo,
+}
+
+/// How a motor fails.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LossKind {
+    /// All thrust at once.
+    Total,
+    /// This fraction of the thrust stays.
+    Partial(f64),
+    /// All thrust, ramped down in 10 steps over this time (s).
+    Gradual(f64),
+}
+
+/// Who flies the vehicle.
+#[derive(Debug, Clone)]
+pub enum Pilot {
+    /// The built-in flight controller.
+    Fc,
+    /// An ONNX policy.
+    Policy(Arc<PolicyFile>),
+}
+
+/// Everything the flights of one campaign share.
+#[derive(Debug, Clone)]
+pub struct Scenario {
+    /// The airframe everyone believes in (FC gains, policy map, nominal model).
+    pub nominal: Airframe,
+    /// Stage.
+    pub stage: StageKind,
+    /// Pilot.
+    pub pilot: Pilot,
+    /// Failure kind.
+    pub loss: LossKind,
+    /// Command stamps shifted by this many 10 ms ticks.
+    pub misalign_ticks: i32,
+    /// The real vehicle's inertia relative to the nominal.
+    pub inertia_scale: f64,
+    /// The real vehicle's motor time constant (s), if not the nominal.
+    pub true_lag_s: Option<f64>,
+    /// Half-width of the per-motor efficiency spread.
+    pub efficiency_spread: f64,
+    /// Length of a healthy flight (s).
+    pub healthy_flight_s: f64,
+}
+
+/// One flight to fly.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlightSpec {
+    /// Seed of everything random in it.
+    pub seed: u64,
+    /// Flight time (s).
+    pub duration_s: f64,
+    /// Motor lost first before the flight's own events (stage 3→2).
+    pub first_failed: Option<Motor>,
+    /// The failure to detect, if any: (time s, motor).
+    pub fault: Option<(f64, Motor)>,
+    /// The detector is fed from this time on (s).
+    pub detector_on_s: f64,
+}
+
+/// Time after a fault within which a detection counts (s); later is a miss.
+pub const DETECT_WITHIN_S: f64 = 1.0;
+
+/// One telemetry tick.
+#[derive(Debug, Clone, Copy)]
+pub struct Tick {
+    /// Vehicle time.
+    pub t: VehicleTime,
+    /// The detector's input.
+    pub input: ResidualInput,
+    /// Commands applied this tick (normalized).
+    pub command: [f64; MOTOR_COUNT],
+}
+
+impl Scenario {
+    /// The real vehicle of a flight: nominal with the inertia and lag mismatch
+    /// and the maximum thrust raised by the efficiency spread.
+    fn true_airframe(&self) -> Airframe {
+        let mut a = self.nominal.clone();
+        a.inertia_kg_m2 = a.inertia_kg_m2.map(|i| i * self.inertia_scale);
+        if let Some(l) = self.true_lag_s {
+            a.motor_time_constant_s = l;
+        }
+        a.motor_max_thrust_n *= 1.0 + self.efficiency_spread;
+        a
+    }
+
+    /// The flight specs of a set: `failures` failure flights and enough
+    /// healthy ones for `healthy_hours`, all from `seed`.
+    pub fn specs(&self, seed: u64, failures: usize, healthy_hours: f64) -> Vec<FlightSpec> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x00DE_7EC7);
+        let mut out = Vec::new();
+        let (fault_from, fault_to, on_s) = match (&self.pilot, self.stage) {
+            (Pilot::Fc, _) => (3.0, 12.0, 0.0),
+            (Pilot::Policy(_), StageKind::FourToThree) => (2.0, 10.0, 1.0),
+            (Pilot::Policy(_), StageKind::ThreeToTwo) => (4.0, 12.0, 3.0),
+        };
+        let first = |rng: &mut ChaCha8Rng| match self.stage {
+            StageKind::FourToThree => None,
+            StageKind::ThreeToTwo => Some(Motor::ALL[rng.gen_range(0..MOTOR_COUNT)]),
+        };
+        for i in 0..failures {
+            let first_failed = first(&mut rng);
+            let t = rng.gen_range(fault_from..fault_to);
+            let motor =
+                first_failed.map_or_else(|| Motor::ALL[rng.gen_range(0..MOTOR_COUNT)], Motor::opposite);
+            out.push(FlightSpec {
+                seed: BatchSim::vehicle_seed(seed, i),
+                duration_s: t + DETECT_WITHIN_S + 0.05,
+                first_failed,
+                fault: Some((t, motor)),
+                detector_on_s: on_s,
+            });
+        }
+        let healthy = (healthy_hours * 3600.0 / self.healthy_flight_s).ceil() as usize;
+        for i in 0..healthy {
+            out.push(FlightSpec {
+                seed: BatchSim::vehicle_seed(seed, failures + i),
+                duration_s: self.healthy_flight_s,
+                first_failed: first(&mut rng),
+                fault: None,
+                detector_on_s: on_s,
+            });
+        }
+        out
+    }
+
+    /// Healthy four-motor flights under the FC from which the model is identified.
+    pub fn identification_specs(&self, seed: u64, flights: usize) -> Vec<FlightSpec> {
+        (0..flights)
+            .map(|i| FlightSpec {
+                seed: BatchSim::vehicle_seed(seed ^ 0x1D, i),
+                duration_s: self.healthy_flight_s,
+                first_failed: None,
+                fault: None,
+                detector_on_s: 0.0,
+            })
+            .collect()
+    }
+
+    /// Fly `spec`, calling `observe` every tick until it returns false or the
+    /// flight ends (time up, crash). `pilot` overrides the scenario's.
+    pub fn fly(
+        &self,
+        spec: &FlightSpec,
+        pilot: &Pilot,
+        mut observe: impl FnMut(&Tick) -> bool,
+    ) -> anyhow::Result<()> {
+        let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0xF11E);
+        let truth = self.true_airframe();
+        let spread = self.efficiency_spread;
+        let mut failures: Vec<Failure> = Motor::ALL
+            .iter()
+            .map(|&motor| Failure {
+                t_s: 0.0,
+                motor,
+                thrust_scale: rng.gen_range(1.0 - spread..=1.0 + spread) / (1.0 + spread),
+            })
+            .collect();
+        if let Some(m) = spec.first_failed {
+            failures.push(Failure {
+                t_s: 0.0,
+                motor: m,
+                thrust_scale: 0.0,
+            });
+        }
+        if let Some((t_s, motor)) = spec.fault {
+            match self.loss {
+                LossKind::Total => failures.push(Failure {
+                    t_s,
+                    motor,
+                    thrust_scale: 0.0,
+                }),
+                LossKind::Partial(keep) => failures.push(Failure {
+                    t_s,
+                    motor,
+                    thrust_scale: keep,
+                }),
+                LossKind::Gradual(over_s) => {
+                    for j in 1..=10 {
+                        let f = j as f64 / 10.0;
+                        failures.push(Failure {
+                            t_s: t_s + over_s * (f - 0.1),
+                            motor,
+                            thrust_scale: 1.0 - f,
+                        })
+                    }
+                }
+            }
+        }
+        let heading = rng.gen_range(0.0..std::f64::consts::TAU);
+        let speed = rng.gen_range(0.0..3.0);
+        let wind = WindConfig {
+            mean_ned_m_s: Vector3::new(speed * heading.cos(), speed * heading.sin(), 0.0),
+            gust_std_m_s: rng.gen_range(0.5..2.5),
+            gust_time_s: 1.0,
+        };
+        let config = SimConfig {
+            seed: spec.seed,
+            noise: Some(SensorNoise::default()),
+            wind: Some(wind),
+            failures,
+            ..SimConfig::new(truth)
+        };
+        let mut sim = Sim::new(config)?;
+        let ticks = (spec.duration_s * 100.0).round() as usize;
+        let misalign_us = i64::from(self.misalign_ticks) * 10_000;
+        let mut emit = |sim: &Sim, m: &propguard_sitl::sim::Measurement, command: [f64; MOTOR_COUNT]| {
+            let t = VehicleTime::from_us((m.t_s * 1e6).round() as u64);
+            let on = m.t_s >= spec.detector_on_s - 1e-9;
+            let stamp = (t.as_us() as i64 + misalign_us).max(0) as u64;
+            let q = m.attitude.quaternion();
+            let input = ResidualInput {
+                gyro: Some(GyroSample {
+                    t,
+                    rate_body_rad_s: m.rate_body_rad_s.into(),
+                }),
+                command: Some(CommandSample {
+                    t: VehicleTime::from_us(stamp),
+                    command,
+                }),
+                attitude: Some([q.w, q.i, q.j, q.k]),
+                airborne: on && sim.contact() == Contact::Airborne,
+            };
+            observe(&Tick { t, input, command })
+        };
+        match pilot {
+            Pilot::Fc => {
+                let mut ap = Autopilot::new(&self.nominal, sim.control_dt_s());
+                let m0 = sim.measure();
+                ap.update(&m0, true);
+                ap.arm(&m0).map_err(|e| anyhow::anyhow!("arm: {e}"))?;
+                let altitude = rng.gen_range(4.0..6.0);
+                ap.takeoff(altitude)
+                    .map_err(|e| anyhow::anyhow!("takeoff: {e}"))?;
+                let mut target = Vector3::new(0.0, 0.0, -altitude);
+                let mut yaw = ap.position_target().yaw_rad;
+                let mut next_s = rng.gen_range(2.5..4.0);
+                let mut m = m0;
+                for k in 0..ticks {
+                    if k > 0 {
+                        m = sim.measure();
+                    }
+                    if sim.contact().is_crashed() {
+                        break;
+                    }
+                    if m.t_s >= next_s {
+                        manoeuvre(&mut rng, &mut target, &mut yaw);
+                        // Refused only on the ground or disarmed: then the flight goes on as it is.
+                        let _ = ap.set_position_target(PositionSetpoint {
+                            position_ned_m: target,
+                            yaw_rad: yaw,
+                        });
+                        next_s += rng.gen_range(1.5..4.0);
+                    }
+                    let command = ap.update(&m, sim.contact() == Contact::Landed);
+                    if !emit(&sim, &m, command) {
+                        break;
+                    }
+                    sim.step(&command);
+                }
+            }
+            Pilot::Policy(policy) => {
+                let health = spec.first_failed.map_or(MotorHealth::ALL_WORKING, |m| {
+                    MotorHealth::ALL_WORKING.with_failed(m)
+                });
+                let map: ActionMap = policy.action_map(&self.nominal, health)?;
+                let home = Vector3::new(0.0, 0.0, -5.0);
+                let start = home + Vector3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.5..0.5), 0.0);
+                let hover_n = self.nominal.weight_n() / health.working_count() as f64;
+                sim.set_state(BodyState::hovering(start, hover_n));
+                let mut target = home;
+                let steps = health.working_count() == MOTOR_COUNT;
+                let mut next_s = rng.gen_range(2.0..4.0);
+                for _ in 0..ticks {
+                    let m = sim.measure();
+                    if sim.contact() != Contact::Airborne {
+                        break;
+                    }
+                    if steps && m.t_s >= next_s {
+                        let axis = rng.gen_range(0..3);
+                        let sign = if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+                        target = home;
+                        target[axis] += sign;
+                        next_s += rng.gen_range(2.0..4.0);
+                    }
+                    let r = *m.attitude.to_rotation_matrix().matrix();
+                    let obs = ObservationV1::new(
+                        &r,
+                        &m.position_ned_m,
+                        &target,
+                        &m.velocity_ned_m_s,
+                        &m.rate_body_rad_s,
+                    )
+                    .with_position_error_clamped(POLICY_POSITION_ERROR_CLAMP_M);
+                    let seen: Vec<f32> = map.observe(&obs).0.iter().map(|&v| v as f32).collect();
+                    let action = policy.act(&seen);
+                    let command = map.commands(&r, &m.rate_body_rad_s, &action);
+                    if !emit(&sim, &m, command) {
+                        break;
+                    }
+                    sim.step(&command);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A new aggressive setpoint: a ±2 m horizontal step, a ±1.5 m vertical
+/// step, a ±90° yaw step, or a horizontal step with a yaw step, inside a
+/// ±6 m box between 2.5 m and 8 m of altitude.
+fn manoeuvre(rng: &mut ChaCha8Rng, target: &mut Vector3<f64>, yaw: &mut f64) {
+    let sign = |rng: &mut ChaCha8Rng| if rng.gen_bool(0.5) { 1.0 } else { -1.0 };
+    let roll = rng.gen_range(0.0..1.0);
+    let horizontal = |rng: &mut ChaCha8Rng, target: &mut Vector3<f64>| {
+        let axis = rng.gen_range(0..2);
+        let mut step = 2.0 * sign(rng);
+        if (target[axis] + step).abs() > 6.0 {
+            step = -step;
+        }
+        target[axis] += step;
+    };
+    let turn = |rng: &mut ChaCha8Rng, yaw: &mut f64| {
+        *yaw = (*yaw + sign(rng) * std::f64::consts::FRAC_PI_2 + std::f64::consts::PI)
+            .rem_euclid(std::f64::consts::TAU)
+            - std::f64::consts::PI;
+    };
+    if roll < 0.4 {
+        horizontal(rng, target);
+    } else if roll < 0.6 {
+        let mut step = 1.5 * sign(rng);
+        let altitude = -target.z + step;
+        if !(2.5..=8.0).contains(&altitude) {
+            step = -step;
+        }
+        target.z -= step;
+    } else if roll < 0.85 {
+        turn(rng, yaw);
+    } else {
+        horizontal(rng, target);
+        turn(rng, yaw);
+    }
+}

@@ -1,0 +1,550 @@
+//! `eval detection`: how fast and how reliably a detector names a lost
+//! motor, and how often it cries wolf, over simulated flights
+//! (DESIGN.md "Evaluation protocol"; issue 8).
+//!
+//! Protocol:
+//! 1. Calibration set (seed `--calibration-seed`, by default derived from
+//!    `--seed` and never equal to it): healthy FC flights identify the
+//!    residual model (`--model identified`, the default; `nominal` uses the
+//!    airframe's values); then healthy and failure flights are flown with the
+//!    detector's raw evidence recorded, and the debounce (ticks, threshold)
+//!    is chosen for zero false alarms there ([`campaign::choose`]).
+//! 2. Evaluation set (`--seed`): `--flights` failure flights (a random motor,
+//!    at a random time in flight) and `--healthy-hours` of healthy flights
+//!    (60 s each), flown with the online detector. Latency = confirmed
+//!    verdict − fault time; a detection later than 1 s (or none before a
+//!    crash) is a miss; naming another motor is a wrong motor; every
+//!    confirmed verdict in healthy flight (healthy flights and the healthy
+//!    part of failure flights) is a false alarm (the detector is reset and
+//!    flies on). `window_accuracy` is the fraction of airborne ticks (healthy
+//!    flights whole, failure flights up to 0.5 s after the fault) at which
+//!    the debounced verdict equals the truth.
+//!
+//! Output: a human summary, then the JSON of DESIGN.md's contract as the last
+//! line of stdout (`{"latency_s": {"median","p95","max"}, "misses",
+//! "wrong_motor", "false_alarms", "healthy_hours", "false_alarms_per_hour",
+//! "window_accuracy", …}` — more keys follow the contract's), also written
+//! to `--out` with a PNG beside it.
+//!
+//! Scenario switches for the issue's robustness cases: `--loss
+//! total|partial|gradual` (partial keeps 50 %; gradual ramps to zero over
+//! 0.5 s), `--misalign-ticks N` (command stamps N ticks late; negative
+//! early), `--inertia-scale`, `--lag-s` (the real vehicle differs from the
+//! airframe), `--efficiency-spread` (±5 % per motor by default).
+
+pub mod campaign;
+pub mod flights;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use propguard_core::detect::{DebounceConfig, ResidualConfig, ResidualModel};
+use propguard_core::Airframe;
+use serde::Serialize;
+
+use campaign::{Choice, Scored, Stats};
+use flights::{LossKind, Pilot, Scenario, StageKind};
+
+/// `--stage`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum StageArg {
+    /// Four motors → three.
+    #[value(name = "4to3")]
+    FourToThree,
+    /// Three motors → two (the opposite of the first failure).
+    #[value(name = "3to2")]
+    ThreeToTwo,
+}
+
+/// `--regime`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum RegimeArg {
+    /// The built-in flight controller flies until the fault (on-fault mode).
+    Fc,
+    /// A policy flies from the start (paper mode; stage 3→2: the 3-motor policy).
+    Policy,
+}
+
+/// `--detector`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum DetectorArg {
+    /// The LSTM detectors (not trained yet).
+    Lstm,
+    /// The physics-residual detector.
+    Residual,
+    /// LSTM and residual fused (needs the LSTMs).
+    Fused,
+}
+
+/// `--model`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum ModelArg {
+    /// Identified from healthy calibration flights.
+    Identified,
+    /// The airframe's nominal values.
+    Nominal,
+}
+
+/// `--loss`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LossArg {
+    /// Total loss at once.
+    Total,
+    /// Half the thrust lost at once.
+    Partial,
+    /// All thrust lost over 0.5 s.
+    Gradual,
+}
+
+/// Arguments of `propguard-train eval detection`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DetectionArgs {
+    /// Stage: 4to3 or 3to2.
+    #[arg(long, value_enum, default_value = "4to3")]
+    pub stage: StageArg,
+    /// Who flies: fc (built-in autopilot, stage 4to3) or policy.
+    #[arg(long, value_enum, default_value = "fc")]
+    pub regime: RegimeArg,
+    /// Detector: residual (lstm and fused need the LSTM detectors).
+    #[arg(long, value_enum, default_value = "residual")]
+    pub detector: DetectorArg,
+    /// Failure flights evaluated.
+    #[arg(long, default_value_t = 1000)]
+    pub flights: usize,
+    /// Healthy flight hours evaluated (in 60 s flights, besides the healthy part of failure flights).
+    #[arg(long, default_value_t = 10.0)]
+    pub healthy_hours: f64,
+    /// Seed of the evaluation flights (never a calibration seed).
+    #[arg(long, default_value_t = 2001)]
+    pub seed: u64,
+    /// Seed of the identification and calibration flights (default: derived from --seed).
+    #[arg(long)]
+    pub calibration_seed: Option<u64>,
+    /// Calibration failure flights (default: half of --flights, at least 100).
+    #[arg(long)]
+    pub calibration_flights: Option<usize>,
+    /// Calibration healthy hours (default: --healthy-hours).
+    #[arg(long)]
+    pub calibration_hours: Option<f64>,
+    /// Healthy FC flights (60 s) the model is identified from.
+    #[arg(long, default_value_t = 10)]
+    pub identification_flights: usize,
+    /// Residual model: identified (default) or nominal.
+    #[arg(long, value_enum, default_value = "identified")]
+    pub model: ModelArg,
+    /// Threshold = largest healthy calibration score × this.
+    #[arg(long, default_value_t = 1.25)]
+    pub threshold_margin: f64,
+    /// Least-squares window (ticks).
+    #[arg(long, default_value_t = 6)]
+    pub window: usize,
+    /// Leave the rotor-momentum terms out of the model.
+    #[arg(long)]
+    pub no_rotor_terms: bool,
+    /// Failure kind.
+    #[arg(long, value_enum, default_value = "total")]
+    pub loss: LossArg,
+    /// Command stamps this many 10 ms ticks late (negative: early).
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
+    pub misalign_ticks: i32,
+    /// The real vehicle's inertia relative to the airframe's.
+    #[arg(long, default_value_t = 1.0)]
+    pub inertia_scale: f64,
+    /// The real vehicle's motor time constant (s) (default: the airframe's).
+    #[arg(long)]
+    pub lag_s: Option<f64>,
+    /// Per-motor efficiency spread (±, fraction).
+    #[arg(long, default_value_t = 0.05)]
+    pub efficiency_spread: f64,
+    /// Policy ONNX for --regime policy (default onnx/policy_4.onnx or onnx/policy_3.onnx).
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// Airframe preset or TOML file.
+    #[arg(long, default_value = "paper")]
+    pub airframe: String,
+    /// Also write the JSON here (and a PNG beside it).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// No progress bars.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Latency statistics (s).
+#[derive(Debug, Clone, Serialize)]
+pub struct LatencyS {
+    /// Median.
+    pub median: f64,
+    /// 95th percentile.
+    pub p95: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+/// The JSON of `eval detection` (the contract's keys first).
+#[derive(Debug, Clone, Serialize)]
+pub struct DetectionResult {
+    /// Latency of correct detections (s).
+    pub latency_s: LatencyS,
+    /// Failures not detected within 1 s.
+    pub misses: usize,
+    /// Failures attributed to another motor.
+    pub wrong_motor: usize,
+    /// Confirmed verdicts in healthy flight.
+    pub false_alarms: usize,
+    /// Healthy airborne time evaluated (h).
+    pub healthy_hours: f64,
+    /// false_alarms / healthy_hours.
+    pub false_alarms_per_hour: f64,
+    /// Fraction of scored ticks with the right debounced verdict.
+    pub window_accuracy: f64,
+    /// Stage, regime, detector, model.
+    pub stage: &'static str,
+    /// Who flew.
+    pub regime: &'static str,
+    /// Which detector.
+    pub detector: &'static str,
+    /// identified | nominal.
+    pub model: &'static str,
+    /// Failure flights.
+    pub flights: usize,
+    /// Correct detections.
+    pub detected: usize,
+    /// Evaluation seed.
+    pub seed: u64,
+    /// Calibration seed.
+    pub calibration_seed: u64,
+    /// Debounce chosen.
+    pub threshold: f64,
+    /// Debounce ticks chosen.
+    pub debounce_ticks: u32,
+    /// Window (ticks).
+    pub window_ticks: usize,
+    /// Latency of failures while the lost motor was commanded below 15 % (the slow tail).
+    pub low_command_latency_s: LatencyS,
+    /// How many such failures.
+    pub low_command_failures: usize,
+    /// Scenario.
+    pub scenario: serde_json::Value,
+    /// Identification and alignment.
+    pub identification: serde_json::Value,
+    /// Alignment of the streams as the detector saw them.
+    pub alignment: serde_json::Value,
+    /// Calibration details.
+    pub calibration: Choice,
+    /// Wall time (s).
+    pub wall_s: f64,
+}
+
+fn latency(s: Stats) -> LatencyS {
+    LatencyS {
+        median: s.median,
+        p95: s.p95,
+        max: s.max,
+    }
+}
+
+/// Run `eval detection`: prints a summary and the JSON last.
+pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
+    let started = Instant::now();
+    match args.detector {
+        DetectorArg::Residual => {}
+        DetectorArg::Lstm | DetectorArg::Fused => anyhow::bail!(
+            "--detector {:?}: not available yet — the LSTM detectors are not trained (detector issue); \
+             use --detector residual",
+            args.detector
+        ),
+    }
+    anyhow::ensure!(
+        args.flights > 0 || args.healthy_hours > 0.0,
+        "nothing to evaluate: --flights 0 and --healthy-hours 0"
+    );
+    anyhow::ensure!(
+        args.healthy_hours.is_finite() && args.healthy_hours >= 0.0,
+        "--healthy-hours must be ≥ 0"
+    );
+    anyhow::ensure!(args.threshold_margin >= 1.0, "--threshold-margin must be ≥ 1");
+    anyhow::ensure!(
+        args.inertia_scale.is_finite() && args.inertia_scale > 0.0,
+        "--inertia-scale must be > 0"
+    );
+    anyhow::ensure!(
+        (0.0..0.5).contains(&args.efficiency_spread),
+        "--efficiency-spread must be in [0, 0.5)"
+    );
+    if let Some(l) = args.lag_s {
+        anyhow::ensure!(l.is_finite() && l > 0.0, "--lag-s must be > 0");
+    }
+    let airframe = Airframe::resolve(&args.airframe)?;
+    let stage = match args.stage {
+        StageArg::FourToThree => StageKind::FourToThree,
+        StageArg::ThreeToTwo => StageKind::ThreeToTwo,
+    };
+    let pilot = match (args.regime, stage) {
+        (RegimeArg::Fc, StageKind::FourToThree) => Pilot::Fc,
+        (RegimeArg::Fc, StageKind::ThreeToTwo) => anyhow::bail!(
+            "--stage 3to2 --regime fc: the built-in flight controller cannot fly on three motors; \
+             use --regime policy (the 3-motor policy flies after the first failure)"
+        ),
+        (RegimeArg::Policy, _) => {
+            let motors = if stage == StageKind::FourToThree { 4 } else { 3 };
+            let path = args
+                .policy
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(format!("onnx/policy_{motors}.onnx")));
+            let policy = crate::onnx::PolicyFile::read(&path).with_context(|| {
+                format!(
+                    "--regime policy needs a {motors}-motor policy (not available yet?); give --policy FILE"
+                )
+            })?;
+            anyhow::ensure!(
+                policy.mlp.outputs() == motors,
+                "{}: {} outputs, not a {motors}-motor policy",
+                path.display(),
+                policy.mlp.outputs()
+            );
+            Pilot::Policy(Arc::new(policy))
+        }
+    };
+    let calibration_seed = args.calibration_seed.unwrap_or(args.seed ^ 0xCA11_B8A7_E5EE_D000);
+    anyhow::ensure!(
+        calibration_seed != args.seed,
+        "--calibration-seed must differ from --seed (evaluation seeds are never calibration seeds)"
+    );
+    let loss = match args.loss {
+        LossArg::Total => LossKind::Total,
+        LossArg::Partial => LossKind::Partial(0.5),
+        LossArg::Gradual => LossKind::Gradual(0.5),
+    };
+    let scenario = Scenario {
+        nominal: airframe.clone(),
+        stage,
+        pilot,
+        loss,
+        misalign_ticks: args.misalign_ticks,
+        inertia_scale: args.inertia_scale,
+        true_lag_s: args.lag_s,
+        efficiency_spread: args.efficiency_spread,
+        healthy_flight_s: 60.0,
+    };
+    let quiet = args.quiet;
+
+    // 1. The model.
+    let mut nominal = ResidualModel::from_airframe(&airframe, 0.02, 0.01);
+    nominal.rotor_terms = !args.no_rotor_terms;
+    let (model, identification) = match args.model {
+        ModelArg::Nominal => (nominal.clone(), serde_json::json!({"model": "nominal"})),
+        ModelArg::Identified => {
+            let specs = scenario.identification_specs(calibration_seed, args.identification_flights.max(1));
+            let id = campaign::identify(&scenario, &nominal, &specs, quiet)?;
+            let true_delay_s = -0.01 * f64::from(args.misalign_ticks);
+            let json = serde_json::json!({
+                "model": "identified",
+                "flights": specs.len(),
+                "samples": id.samples,
+                "lag_s": id.lag_s,
+                "delay_s": id.delay_s,
+                "true_delay_s": true_delay_s,
+                "alignment_error_s": id.delay_s - true_delay_s,
+                "inertia_kg_m2": id.inertia_kg_m2,
+                "true_inertia_kg_m2": airframe.inertia_kg_m2.map(|i| i * args.inertia_scale),
+                "fit_rms_rad_s2": id.fit_rms_rad_s2,
+                "nominal_rms_rad_s2": id.nominal_rms_rad_s2,
+                "clamped": id.clamped,
+                "at_grid_edge": id.at_grid_edge,
+            });
+            (id.model, json)
+        }
+    };
+
+    // 2. Calibration.
+    let cal_flights = args.calibration_flights.unwrap_or((args.flights / 2).max(100));
+    let cal_hours = args.calibration_hours.unwrap_or(args.healthy_hours);
+    let cal_specs = scenario.specs(calibration_seed, cal_flights, cal_hours);
+    let traces = campaign::trace(&scenario, &model, args.window, &cal_specs, quiet)?;
+    let choice = campaign::choose(&traces, args.threshold_margin);
+    drop(traces);
+
+    // 3. Evaluation.
+    let config = ResidualConfig {
+        window_ticks: args.window,
+        debounce: DebounceConfig {
+            threshold: choice.threshold,
+            ticks: choice.ticks,
+        },
+        ..ResidualConfig::default()
+    };
+    let specs = scenario.specs(args.seed, args.flights, args.healthy_hours);
+    let scored = campaign::score(&scenario, &model, config, &specs, quiet)?;
+    let result = summarize(
+        args,
+        &scenario,
+        &scored,
+        choice,
+        identification,
+        calibration_seed,
+        started,
+    );
+
+    println!(
+        "residual detector {} ({}): latency median {:.1} ms, p95 {:.1} ms, max {:.1} ms over {}/{} failures; \
+         {} misses, {} wrong motor; {} false alarms in {:.2} healthy h ({:.3}/h); threshold {:.1} held {} ticks",
+        result.stage,
+        result.regime,
+        1e3 * result.latency_s.median,
+        1e3 * result.latency_s.p95,
+        1e3 * result.latency_s.max,
+        result.detected,
+        result.flights,
+        result.misses,
+        result.wrong_motor,
+        result.false_alarms,
+        result.healthy_hours,
+        result.false_alarms_per_hour,
+        result.threshold,
+        result.debounce_ticks,
+    );
+    let json = serde_json::to_string(&result)?;
+    if let Some(out) = &args.out {
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        std::fs::write(out, format!("{json}\n")).with_context(|| format!("{}", out.display()))?;
+        plot(&out.with_extension("png"), &scored);
+    }
+    println!("{json}");
+    Ok(())
+}
+
+fn summarize(
+    args: &DetectionArgs,
+    scenario: &Scenario,
+    scored: &[Scored],
+    choice: Choice,
+    identification: serde_json::Value,
+    calibration_seed: u64,
+    started: Instant,
+) -> DetectionResult {
+    let mut latencies = Vec::new();
+    let mut low = Vec::new();
+    let (mut misses, mut wrong, mut low_count) = (0, 0, 0);
+    for s in scored {
+        let Some((motor, found)) = s.failure else { continue };
+        let is_low = s.command_at_fault < 0.15;
+        low_count += usize::from(is_low);
+        match found {
+            Some((m, l)) if m == motor => {
+                latencies.push(l);
+                if is_low {
+                    low.push(l);
+                }
+            }
+            Some(_) => wrong += 1,
+            None => misses += 1,
+        }
+    }
+    let false_alarms: usize = scored.iter().map(|s| s.false_alarms).sum();
+    let healthy_hours = scored.iter().map(|s| s.healthy_s).sum::<f64>() / 3600.0;
+    let (ticks, right) = scored
+        .iter()
+        .fold((0, 0), |a, s| (a.0 + s.ticks.0, a.1 + s.ticks.1));
+    let sum = |f: fn(&Scored) -> u64| scored.iter().map(f).sum::<u64>();
+    let alignment = serde_json::json!({
+        "command_delay_s": scored.first().map(|s| s.alignment.command_delay_s),
+        "intervals_evaluated": sum(|s| s.alignment.intervals_evaluated),
+        "intervals_held": sum(|s| s.alignment.intervals_held),
+        "intervals_skipped_gap": sum(|s| s.alignment.intervals_skipped_gap),
+        "intervals_skipped_stale": sum(|s| s.alignment.intervals_skipped_stale),
+        "samples_dropped": sum(|s| s.alignment.samples_dropped),
+        "max_abs_skew_s": scored.iter().map(|s| s.alignment.max_abs_skew_s).fold(0.0, f64::max),
+        "interval_max_s": scored.iter().map(|s| s.alignment.interval_max_s).fold(0.0, f64::max),
+    });
+    let detected = latencies.len();
+    DetectionResult {
+        latency_s: latency(Stats::of(latencies)),
+        misses,
+        wrong_motor: wrong,
+        false_alarms,
+        healthy_hours,
+        false_alarms_per_hour: if healthy_hours > 0.0 {
+            false_alarms as f64 / healthy_hours
+        } else {
+            f64::NAN
+        },
+        window_accuracy: if ticks > 0 {
+            right as f64 / ticks as f64
+        } else {
+            f64::NAN
+        },
+        stage: match args.stage {
+            StageArg::FourToThree => "4to3",
+            StageArg::ThreeToTwo => "3to2",
+        },
+        regime: match args.regime {
+            RegimeArg::Fc => "fc",
+            RegimeArg::Policy => "policy",
+        },
+        detector: "residual",
+        model: match args.model {
+            ModelArg::Identified => "identified",
+            ModelArg::Nominal => "nominal",
+        },
+        flights: args.flights,
+        detected,
+        seed: args.seed,
+        calibration_seed,
+        threshold: choice.threshold,
+        debounce_ticks: choice.ticks,
+        window_ticks: args.window,
+        low_command_latency_s: latency(Stats::of(low)),
+        low_command_failures: low_count,
+        scenario: serde_json::json!({
+            "airframe": scenario.nominal.name,
+            "loss": format!("{:?}", scenario.loss),
+            "misalign_ticks": scenario.misalign_ticks,
+            "inertia_scale": scenario.inertia_scale,
+            "lag_s": scenario.true_lag_s,
+            "efficiency_spread": scenario.efficiency_spread,
+            "rotor_terms": !args.no_rotor_terms,
+            "noise": "attitude 0.5°, gyro 0.02 rad/s, position 2 cm, velocity 3 cm/s",
+            "wind": "mean 0–3 m/s, gusts 0.5–2.5 m/s (1 s)",
+        }),
+        identification,
+        alignment,
+        calibration: choice,
+        wall_s: started.elapsed().as_secs_f64(),
+    }
+}
+
+/// Detected fraction against latency (a CDF), beside the JSON.
+fn plot(path: &std::path::Path, scored: &[Scored]) {
+    let mut l: Vec<f64> = scored
+        .iter()
+        .filter_map(|s| match s.failure {
+            Some((m, Some((n, l)))) if m == n => Some(1e3 * l),
+            _ => None,
+        })
+        .collect();
+    let failures = scored.iter().filter(|s| s.failure.is_some()).count().max(1);
+    l.sort_by(f64::total_cmp);
+    let points: Vec<(f64, f64)> = l
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| (v, (i + 1) as f64 / failures as f64))
+        .collect();
+    let panel = crate::plot::Panel {
+        title: "residual detector: failures detected within a latency".into(),
+        x_label: "latency (ms)".into(),
+        y_label: "fraction of failures".into(),
+        series: vec![crate::plot::Series {
+            name: "detected".into(),
+            points,
+        }],
+    };
+    match crate::plot::line_plots(path, &[panel]) {
+        Ok(()) => eprintln!("plot: {}", path.display()),
+        Err(e) => eprintln!("warning: no plot {}: {e}", path.display()),
+    }
+}
