@@ -1,22 +1,21 @@
 //! Thin binary: parse flags, build the configuration, hand over to the library.
 
 use clap::Parser;
-
-/// PropGuard daemon (skeleton: validates its configuration and exits).
-#[derive(Debug, Parser)]
-#[command(version, about)]
-struct Cli {
-    /// Airframe preset (`paper`, `mueller2014`) or TOML file.
-    #[arg(long, default_value = "paper")]
-    airframe: String,
-}
+use propguard::cli::{Cli, Command};
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
-        .init();
-    let cli = Cli::parse();
-    let config = propguard::Config::for_airframe(&cli.airframe)?;
-    tracing::info!(airframe = %config.airframe.name, "configuration valid");
-    Ok(())
+    match Cli::parse().command {
+        Command::Run(args) => {
+            let config = args.to_config()?;
+            propguard::cli::init_tracing(config.log.format);
+            let runtime = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()?;
+            runtime.block_on(async {
+                let shutdown = propguard::cli::shutdown_on_signals();
+                propguard::run(config, shutdown).await.map(|_| ())
+            })
+        }
+        Command::Bench(args) => propguard::bench::main(&args),
+    }
 }

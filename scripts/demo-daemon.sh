@@ -1,0 +1,134 @@
+#!/usr/bin/env bash
+# The full-system demo: propguard-sitl (a PX4-like autopilot on MAVLink), the
+# propguard daemon next to it, and a pymavlink mission client that arms, takes
+# off to 5 m and fails motor 1 at t = 10 s (MAV_CMD_INJECT_FAILURE). The
+# daemon detects the loss and flies the 3-motor policy. Prints a short story
+# (fault time, detection latency, error after recovery, survived).
+#
+#   scripts/demo-daemon.sh                 # 5x real time, motor 1
+#   SPEED=1 MOTOR=3 scripts/demo-daemon.sh # real time, motor 3
+#   NO_DAEMON=1 scripts/demo-daemon.sh     # the same flight without PropGuard (crashes)
+#
+# Files: out/demo-daemon/{truth.csv,sitl.json,daemon.log,record.jsonl}.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SPEED=${SPEED:-5}
+MOTOR=${MOTOR:-1}
+DURATION=${DURATION:-30}
+PORT=${PORT:-14540}
+out=out/demo-daemon
+mkdir -p "$out"
+
+cargo build --release -p propguard-sitl --bin propguard-sitl -p propguard --bin propguard >&2
+py=$(scripts/python-env.sh --tests-only)
+export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$(scripts/ort-path.sh)}
+
+cat > "$out/propguard.toml" <<EOF
+[link]
+connect = "udp:127.0.0.1:$PORT"
+# The SITL (like PX4's UDP server mode) streams to whoever spoke last: take it back fast.
+reclaim_after_ms = 3
+[models]
+dir = "onnx"
+[log]
+format = "json"
+record = "$out/record.jsonl"
+EOF
+
+pids=()
+cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
+trap cleanup EXIT
+
+target/release/propguard-sitl --listen "udp:127.0.0.1:$PORT" --speed "$SPEED" \
+  --allow-failure-injection --log "$out/truth.csv" --duration-s "$DURATION" --exit-on-crash \
+  > "$out/sitl.json" 2> "$out/sitl.log" &
+sitl=$!
+pids+=("$sitl")
+sleep 0.5
+if [[ -z "${NO_DAEMON:-}" ]]; then
+  target/release/propguard run --config "$out/propguard.toml" 2> "$out/daemon.log" &
+  pids+=("$!")
+  sleep 1
+fi
+
+MAVLINK20=1 "$py" - "$PORT" "$MOTOR" "$SPEED" <<'PY'
+import sys, time
+from pymavlink import mavutil
+port, motor, speed = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+m = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
+
+def say():
+    m.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+def command(cmd, *p):
+    p = list(p) + [0.0] * (7 - len(p))
+    for _ in range(5):
+        m.mav.command_long_send(1, 1, cmd, 0, *p)
+        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=1.0)
+        if ack is not None and ack.command == cmd:
+            return ack.result
+    return None
+
+def vehicle():
+    """(vehicle time s, altitude m): speak, then read (the SITL answers its last peer)."""
+    while m.recv_match(blocking=False) is not None:
+        pass
+    say()
+    pos = m.recv_match(type="LOCAL_POSITION_NED", blocking=True, timeout=1.0)
+    return (pos.time_boot_ms / 1e3, -pos.z) if pos else None
+
+say()
+assert command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0, "arm refused"
+assert command(mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0) == 0, "takeoff refused"
+print("mission: armed, taking off to 5 m", file=sys.stderr)
+while True:
+    time.sleep(0.2 / speed)
+    v = vehicle()
+    if v and v[0] >= 10.0 and v[1] > 4.5:
+        break
+m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_INJECT_FAILURE, 0,
+                        mavutil.mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavutil.mavlink.FAILURE_TYPE_OFF,
+                        motor, 0, 0, 0, 0)
+print(f"mission: motor {motor} failed at t = {v[0]:.2f} s", file=sys.stderr)
+PY
+
+wait "$sitl" || true
+pids=("${pids[@]:1}")
+cleanup
+sleep 0.2
+
+"$py" - "$out" <<'PY'
+import csv, json, math, sys
+out = sys.argv[1]
+rows = list(csv.DictReader(open(f"{out}/truth.csv")))
+summary = json.loads(open(f"{out}/sitl.json").read().strip().splitlines()[-1])
+fault = next((float(r["t_s"]) for r in rows if r["health_mask"] != "15"), None)
+detect = None
+try:
+    for line in open(f"{out}/daemon.log"):
+        try:
+            e = json.loads(line)
+        except ValueError:
+            continue
+        f = e.get("fields", {})
+        if f.get("event") == "fault" and detect is None:
+            detect = (f["t_s"], f["motor"], f["probability"])
+except FileNotFoundError:
+    pass
+end = float(rows[-1]["t_s"])
+errs = [math.dist((float(r["x_m"]), float(r["y_m"]), float(r["z_m"])), (0, 0, -5))
+        for r in rows if fault is not None and float(r["t_s"]) >= fault + 2.0]
+print(f"motor failure at t = {fault:.2f} s" if fault is not None else "no failure happened")
+if detect:
+    print(f"PropGuard detected M{detect[1]} at t = {detect[0]:.2f} s "
+          f"(latency {1e3 * (detect[0] - fault):.0f} ms, p = {detect[2]:.2f}) and took over")
+else:
+    print("PropGuard did not take over" if fault is not None else "")
+if errs:
+    print(f"position error from 2 s after the failure to t = {end:.1f} s: max {max(errs):.2f} m, "
+          f"final {errs[-1]:.2f} m")
+print("SURVIVED" if not summary["crashed"] else f"CRASHED at t = {summary['crash']['t_s']:.2f} s")
+print(json.dumps({"fault_t_s": fault, "detected_t_s": detect and detect[0],
+                  "latency_s": detect and fault and detect[0] - fault,
+                  "max_error_after_m": max(errs) if errs else None, "survived": not summary["crashed"]}))
+PY

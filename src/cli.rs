@@ -1,0 +1,134 @@
+//! Command-line flags and their translation into a validated [`Config`]
+//! (flags override the TOML file; every error names the field or flag).
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+use tokio_util::sync::CancellationToken;
+
+use crate::config::{AfterFault, ConfigError, EngageMode, FileConfig, LogFormat};
+use crate::Config;
+
+/// PropGuard: propeller-failure detection and recovery for quadrotors.
+#[derive(Debug, Parser)]
+#[command(version, about)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the daemon next to a flight controller (or propguard-sitl).
+    Run(RunArgs),
+    /// Measure the decision-core tick (incl. policy inference); prints JSON.
+    Bench(crate::bench::BenchArgs),
+}
+
+/// Flags of `propguard run`.
+#[derive(Debug, Clone, Args)]
+pub struct RunArgs {
+    /// Autopilot address, e.g. `udp:127.0.0.1:14540` (overrides link.connect).
+    #[arg(long, value_name = "udp:HOST:PORT")]
+    pub connect: Option<String>,
+    /// TOML configuration file.
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// When to take the motors (overrides supervisor.engage).
+    #[arg(long, value_enum)]
+    pub engage: Option<EngageMode>,
+    /// What to fly after a fault (overrides supervisor.after_fault).
+    #[arg(long, value_enum)]
+    pub after_fault: Option<AfterFault>,
+    /// Folder of the ONNX policies (overrides models.dir).
+    #[arg(long, value_name = "DIR")]
+    pub models: Option<PathBuf>,
+    /// ONNX Runtime shared library (overrides models.ort_lib; default ORT_DYLIB_PATH).
+    #[arg(long, value_name = "FILE")]
+    pub ort_lib: Option<PathBuf>,
+    /// Airframe preset or TOML file (overrides airframe).
+    #[arg(long)]
+    pub airframe: Option<String>,
+    /// Log format (overrides log.format).
+    #[arg(long, value_enum)]
+    pub log_format: Option<LogFormat>,
+    /// Decision record, JSON lines (overrides log.record).
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<PathBuf>,
+}
+
+impl RunArgs {
+    /// File (if any) overlaid by flags, validated.
+    pub fn to_config(&self) -> Result<Config, ConfigError> {
+        let mut f = match &self.config {
+            Some(p) => FileConfig::read(p)?,
+            None => FileConfig::default(),
+        };
+        if let Some(c) = &self.connect {
+            f.link.connect = c.clone();
+        }
+        if let Some(e) = self.engage {
+            f.supervisor.engage = e;
+        }
+        if let Some(a) = self.after_fault {
+            f.supervisor.after_fault = a;
+        }
+        if let Some(m) = &self.models {
+            f.models.dir = m.clone();
+        }
+        if let Some(l) = &self.ort_lib {
+            f.models.ort_lib = Some(l.clone());
+        }
+        if let Some(a) = &self.airframe {
+            f.airframe = Some(a.clone());
+        }
+        if let Some(l) = self.log_format {
+            f.log.format = l;
+        }
+        if let Some(r) = &self.record {
+            f.log.record = Some(r.clone());
+        }
+        f.validate()
+    }
+}
+
+/// Install the `tracing` subscriber (RUST_LOG filters; default `info`).
+pub fn init_tracing(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Json => builder.json().try_init(),
+        LogFormat::Pretty => builder.try_init(),
+    };
+}
+
+/// A token cancelled on SIGINT or SIGTERM (needs a tokio runtime).
+pub fn shutdown_on_signals() -> CancellationToken {
+    let token = CancellationToken::new();
+    let t = token.clone();
+    tokio::spawn(async move {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{signal, SignalKind};
+            match signal(SignalKind::terminate()) {
+                Ok(mut term) => tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {},
+                    _ = term.recv() => {},
+                },
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                }
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = tokio::signal::ctrl_c().await;
+        tracing::info!("shutdown requested");
+        t.cancel();
+    });
+    token
+}

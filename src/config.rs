@@ -1,0 +1,424 @@
+//! The daemon's typed configuration: a TOML file (every key optional, with
+//! the defaults below) overlaid by command-line flags, validated once at
+//! start-up. Every error names the field (`link.connect`, `models.dir`, …)
+//! so that a bad value is refused before any MAVLink traffic.
+
+use std::path::{Path, PathBuf};
+
+use propguard_core::Airframe;
+use serde::Deserialize;
+
+/// When the daemon takes the motors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum EngageMode {
+    /// The flight controller flies until a fault is confirmed (default).
+    OnFault,
+    /// The paper's mode: the 4-motor policy flies from take-off.
+    Always,
+}
+
+/// What the daemon flies towards once it has the motors after a fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum AfterFault {
+    /// Hold the autopilot's last position target (or the position at takeover).
+    Hold,
+    /// Descend at `supervisor.land_speed_m_s` and cut the motors on the ground.
+    Land,
+    /// Keep following the autopilot's position target as it changes.
+    Follow,
+}
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum LogFormat {
+    /// One JSON object per line.
+    Json,
+    /// Human-readable.
+    Pretty,
+}
+
+/// A configuration value that cannot be used: which field, and why.
+#[derive(Debug, thiserror::Error)]
+#[error("config `{field}`: {reason}")]
+pub struct ConfigError {
+    /// Dotted TOML path of the field (or `--flag`).
+    pub field: String,
+    /// What is wrong.
+    pub reason: String,
+}
+
+impl ConfigError {
+    /// An error of `field`.
+    pub fn new(field: impl Into<String>, reason: impl Into<String>) -> ConfigError {
+        ConfigError {
+            field: field.into(),
+            reason: reason.into(),
+        }
+    }
+}
+
+/// `[link]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinkConfig {
+    /// Autopilot address, `udp:HOST:PORT` (the daemon sends to it first).
+    pub connect: String,
+    /// Autopilot MAVLink system id accepted (1..=255).
+    pub autopilot_system_id: u8,
+    /// Autopilot component id accepted.
+    pub autopilot_component_id: u8,
+    /// Our system id (normally the autopilot's: a companion shares its vehicle's id).
+    pub system_id: u8,
+    /// Our component id (MAV_COMP_ID_ONBOARD_COMPUTER = 191).
+    pub component_id: u8,
+    /// Every receive waits at most this long (ms).
+    pub recv_timeout_ms: u64,
+    /// No telemetry for this long (wall ms) = link lost: stop overriding.
+    pub link_timeout_ms: u64,
+    /// No telemetry for this long (wall ms): send a HEARTBEAT so that an
+    /// autopilot answering only its last peer (PX4 udp server mode, the SITL)
+    /// streams to us again.
+    pub reclaim_after_ms: u64,
+    /// Telemetry rate requested with MAV_CMD_SET_MESSAGE_INTERVAL (Hz).
+    pub stream_hz: f64,
+}
+
+impl Default for LinkConfig {
+    fn default() -> Self {
+        LinkConfig {
+            connect: "udp:127.0.0.1:14540".into(),
+            autopilot_system_id: 1,
+            autopilot_component_id: 1,
+            system_id: 1,
+            component_id: 191,
+            recv_timeout_ms: 20,
+            link_timeout_ms: 500,
+            reclaim_after_ms: 15,
+            stream_hz: 100.0,
+        }
+    }
+}
+
+/// `[models]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelsConfig {
+    /// Folder with `policy_4.onnx`, `policy_3.onnx`, `policy_2.onnx`.
+    pub dir: PathBuf,
+    /// Overrides of the file names (relative to `dir` or absolute).
+    pub policy_4: Option<PathBuf>,
+    /// 3-motor policy file.
+    pub policy_3: Option<PathBuf>,
+    /// 2-motor policy file.
+    pub policy_2: Option<PathBuf>,
+    /// ONNX Runtime shared library (else `ORT_DYLIB_PATH`).
+    pub ort_lib: Option<PathBuf>,
+}
+
+impl Default for ModelsConfig {
+    fn default() -> Self {
+        ModelsConfig {
+            dir: PathBuf::from("onnx"),
+            policy_4: None,
+            policy_3: None,
+            policy_2: None,
+            ort_lib: None,
+        }
+    }
+}
+
+impl ModelsConfig {
+    /// The file of the `motors`-motor policy.
+    pub fn policy_path(&self, motors: usize) -> PathBuf {
+        let given = match motors {
+            4 => self.policy_4.as_ref(),
+            3 => self.policy_3.as_ref(),
+            _ => self.policy_2.as_ref(),
+        };
+        match given {
+            Some(p) if p.is_absolute() => p.clone(),
+            Some(p) => self.dir.join(p),
+            None => self.dir.join(format!("policy_{motors}.onnx")),
+        }
+    }
+}
+
+/// `[supervisor]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorConfig {
+    /// When to take the motors.
+    pub engage: EngageMode,
+    /// What to fly towards after a fault.
+    pub after_fault: AfterFault,
+    /// A state older than this (vehicle ms) is stale and never used.
+    pub stale_after_ms: u64,
+    /// `always` mode takes over above this height (m).
+    pub always_engage_height_m: f64,
+    /// Landing descent speed (m/s).
+    pub land_speed_m_s: f64,
+    /// Residual detector threshold (twice the log-likelihood ratio).
+    pub residual_threshold: f64,
+    /// Evaluations the threshold must hold to confirm a fault.
+    pub residual_ticks: u32,
+    /// Gyro noise assumed by the residual model (rad/s).
+    pub gyro_noise_rad_s: f64,
+    /// Latency compensation (vehicle ms): a command computed from the state at
+    /// `t` reaches the motors one control period later, so the policy is shown
+    /// the state predicted this far ahead. 0 disables it.
+    pub predict_ms: u64,
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        SupervisorConfig {
+            engage: EngageMode::OnFault,
+            after_fault: AfterFault::Hold,
+            stale_after_ms: 50,
+            always_engage_height_m: 1.0,
+            land_speed_m_s: 0.5,
+            residual_threshold: 40.0,
+            residual_ticks: 3,
+            gyro_noise_rad_s: 0.02,
+            predict_ms: 10,
+        }
+    }
+}
+
+/// `[log]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Output format.
+    pub format: LogFormat,
+    /// Decision record, one JSON object per line.
+    pub record: Option<PathBuf>,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        LogConfig {
+            format: LogFormat::Pretty,
+            record: None,
+        }
+    }
+}
+
+/// The TOML file as written.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FileConfig {
+    /// Airframe preset or TOML file.
+    pub airframe: Option<String>,
+    /// `[link]`.
+    pub link: LinkConfig,
+    /// `[models]`.
+    pub models: ModelsConfig,
+    /// `[supervisor]`.
+    pub supervisor: SupervisorConfig,
+    /// `[log]`.
+    pub log: LogConfig,
+}
+
+/// Validated configuration.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// The vehicle's physical parameters.
+    pub airframe: Airframe,
+    /// Autopilot address.
+    pub connect: std::net::SocketAddr,
+    /// `[link]`.
+    pub link: LinkConfig,
+    /// `[models]`.
+    pub models: ModelsConfig,
+    /// `[supervisor]`.
+    pub supervisor: SupervisorConfig,
+    /// `[log]`.
+    pub log: LogConfig,
+}
+
+impl Config {
+    /// Configuration for an airframe preset or TOML file, every other value default.
+    pub fn for_airframe(name_or_path: &str) -> Result<Config, ConfigError> {
+        FileConfig {
+            airframe: Some(name_or_path.into()),
+            ..FileConfig::default()
+        }
+        .validate()
+    }
+
+    /// Parse and validate a TOML text.
+    pub fn from_toml_str(text: &str) -> Result<Config, ConfigError> {
+        FileConfig::parse(text)?.validate()
+    }
+}
+
+impl FileConfig {
+    /// Parse TOML (unknown keys are errors).
+    pub fn parse(text: &str) -> Result<FileConfig, ConfigError> {
+        toml::from_str(text).map_err(|e| {
+            let field = e
+                .span()
+                .map(|s| format!("at byte {}", s.start))
+                .unwrap_or_else(|| "file".into());
+            ConfigError::new(field, e.message().to_string())
+        })
+    }
+
+    /// Read a TOML file.
+    pub fn read(path: &Path) -> Result<FileConfig, ConfigError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ConfigError::new("--config", format!("{}: {e}", path.display())))?;
+        FileConfig::parse(&text)
+            .map_err(|e| ConfigError::new(e.field, format!("{}: {}", path.display(), e.reason)))
+    }
+
+    /// Check every value.
+    pub fn validate(self) -> Result<Config, ConfigError> {
+        let airframe_name = self.airframe.clone().unwrap_or_else(|| "paper".into());
+        let airframe =
+            Airframe::resolve(&airframe_name).map_err(|e| ConfigError::new("airframe", e.to_string()))?;
+        let connect = parse_udp(&self.link.connect).map_err(|r| ConfigError::new("link.connect", r))?;
+        let l = &self.link;
+        if l.autopilot_system_id == 0 {
+            return Err(ConfigError::new("link.autopilot_system_id", "must be 1..=255"));
+        }
+        if l.system_id == 0 {
+            return Err(ConfigError::new("link.system_id", "must be 1..=255"));
+        }
+        for (field, v, lo, hi) in [
+            ("link.recv_timeout_ms", l.recv_timeout_ms, 1, 1000),
+            ("link.link_timeout_ms", l.link_timeout_ms, 10, 60_000),
+            ("link.reclaim_after_ms", l.reclaim_after_ms, 1, 10_000),
+            (
+                "supervisor.stale_after_ms",
+                self.supervisor.stale_after_ms,
+                10,
+                1000,
+            ),
+            ("supervisor.predict_ms", self.supervisor.predict_ms, 0, 100),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return Err(ConfigError::new(field, format!("{v} is outside {lo}..={hi}")));
+            }
+        }
+        if !(l.stream_hz.is_finite() && (10.0..=400.0).contains(&l.stream_hz)) {
+            return Err(ConfigError::new("link.stream_hz", "must be 10..=400 Hz"));
+        }
+        let s = &self.supervisor;
+        for (field, v, lo, hi) in [
+            (
+                "supervisor.always_engage_height_m",
+                s.always_engage_height_m,
+                0.1,
+                100.0,
+            ),
+            ("supervisor.land_speed_m_s", s.land_speed_m_s, 0.05, 3.0),
+            ("supervisor.residual_threshold", s.residual_threshold, 1.0, 1e6),
+            ("supervisor.gyro_noise_rad_s", s.gyro_noise_rad_s, 1e-4, 1.0),
+        ] {
+            if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(ConfigError::new(field, format!("{v} is outside {lo}..={hi}")));
+            }
+        }
+        if !(1..=100).contains(&s.residual_ticks) {
+            return Err(ConfigError::new("supervisor.residual_ticks", "must be 1..=100"));
+        }
+        if !self.models.dir.is_dir() {
+            return Err(ConfigError::new(
+                "models.dir",
+                format!("{} is not a folder", self.models.dir.display()),
+            ));
+        }
+        Ok(Config {
+            airframe,
+            connect,
+            link: self.link,
+            models: self.models,
+            supervisor: self.supervisor,
+            log: self.log,
+        })
+    }
+}
+
+/// `udp:HOST:PORT` (or `udpout:`) → a socket address.
+pub fn parse_udp(text: &str) -> Result<std::net::SocketAddr, String> {
+    use std::net::ToSocketAddrs;
+    let rest = text
+        .strip_prefix("udpout:")
+        .or_else(|| text.strip_prefix("udp:"))
+        .ok_or_else(|| format!("`{text}`: expected udp:HOST:PORT"))?;
+    let (host, port) = rest
+        .rsplit_once(':')
+        .ok_or_else(|| format!("`{text}`: expected udp:HOST:PORT"))?;
+    let port: u16 = port
+        .parse()
+        .map_err(|_| format!("`{text}`: port must be 1..65535"))?;
+    if port == 0 {
+        return Err(format!("`{text}`: port 0 cannot be sent to"));
+    }
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    (host, port)
+        .to_socket_addrs()
+        .map_err(|e| format!("`{text}`: {e}"))?
+        .next()
+        .ok_or_else(|| format!("`{text}`: resolves to no address"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_validate() {
+        let c = Config::from_toml_str("[models]\ndir = \"src\"\n").unwrap();
+        assert_eq!(c.connect.port(), 14540);
+        assert_eq!(c.supervisor.engage, EngageMode::OnFault);
+        assert_eq!(c.models.policy_path(3), PathBuf::from("src/policy_3.onnx"));
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let cases = [
+            (
+                "[link]\nconnect = \"tcp:1.2.3.4:5\"\n[models]\ndir=\"src\"",
+                "link.connect",
+            ),
+            ("[link]\nstream_hz = 1.0\n[models]\ndir=\"src\"", "link.stream_hz"),
+            (
+                "[supervisor]\nland_speed_m_s = -1.0\n[models]\ndir=\"src\"",
+                "supervisor.land_speed_m_s",
+            ),
+            ("[models]\ndir = \"/nonexistent\"", "models.dir"),
+            ("airframe = \"nope\"\n[models]\ndir=\"src\"", "airframe"),
+        ];
+        for (text, field) in cases {
+            let e = Config::from_toml_str(text).unwrap_err();
+            assert_eq!(e.field, field, "{text}: {e}");
+        }
+        let e = Config::from_toml_str("[link]\nbogus = 1").unwrap_err();
+        assert!(e.reason.contains("bogus"), "{e}");
+    }
+
+    #[test]
+    fn the_example_config_parses() {
+        let text =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/propguard.toml")).unwrap();
+        let f = FileConfig::parse(&text).unwrap();
+        assert_eq!(f.models.dir, PathBuf::from("/opt/propguard/onnx"));
+        assert_eq!(f.supervisor.predict_ms, 10);
+    }
+
+    #[test]
+    fn engage_and_after_fault_parse() {
+        let c = Config::from_toml_str(
+            "[supervisor]\nengage = \"always\"\nafter_fault = \"land\"\n[models]\ndir=\"src\"",
+        )
+        .unwrap();
+        assert_eq!(c.supervisor.engage, EngageMode::Always);
+        assert_eq!(c.supervisor.after_fault, AfterFault::Land);
+    }
+}

@@ -1,0 +1,387 @@
+//! The supervisor: an explicit state machine over motor health, and the
+//! per-tick decision (detector → transition → policy → motor commands).
+//!
+//! ```text
+//! Monitoring(4) ──fault Mk──► Engaged(3, Mk) ──fault opposite──► Engaged(2, pair)
+//!      │  (engage = always, airborne)                                │
+//!      └────────────► Engaged(4)         any: model error ──► Released(reason)
+//! ```
+//! Synchronous and deterministic: time is the vehicle time passed to
+//! [`Core::tick`]. Promises: stale state never feeds the detector or a
+//! policy, and produces no command (the autopilot's override timeout then
+//! takes the motors back); every command is finite and in [0, 1] (else the
+//! core releases the motors and says why); each transition is one [`Event`].
+
+use nalgebra::Vector3;
+use propguard_core::actuation::{ActionMap, POLICY_POSITION_ERROR_CLAMP_M};
+use propguard_core::detect::{CommandSample, Fault, GyroSample, ResidualInput, VehicleTime, Verdict};
+use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
+use propguard_core::observation::{ObservationV1, LAYOUT_V1_LEN};
+use propguard_core::Airframe;
+
+use super::detector::{DetectorInput, FaultDetector};
+use super::state::{Staleness, StateAssembler, Telemetry, VehicleState};
+use crate::config::{AfterFault, EngageMode, SupervisorConfig};
+use crate::policy::Policies;
+
+/// Height above which the detector runs (m): below it ground contact is not in the model.
+const MIN_DETECT_HEIGHT_M: f64 = 0.3;
+
+/// Supervisor state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mode {
+    /// The autopilot flies; detectors watch.
+    Monitoring,
+    /// The daemon flies the motors of `health`.
+    Engaged {
+        /// Working motors.
+        health: MotorHealth,
+        /// Since when.
+        since: VehicleTime,
+    },
+    /// The daemon stopped overriding for good (its own failure); the autopilot has the motors.
+    Released,
+}
+
+impl Mode {
+    /// Short name for logs.
+    pub fn name(&self) -> String {
+        match self {
+            Mode::Monitoring => "monitoring(4)".into(),
+            Mode::Engaged { health, .. } => format!("engaged({}, {health})", health.working_count()),
+            Mode::Released => "released".into(),
+        }
+    }
+}
+
+/// Something worth one log event and one STATUSTEXT.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Event {
+    /// A detector confirmed a motor loss.
+    Fault {
+        /// When confirmed (vehicle time).
+        t: VehicleTime,
+        /// The motor.
+        motor: Motor,
+        /// Posterior probability.
+        probability: f64,
+        /// Confirmation − first threshold crossing (s).
+        latency_s: f64,
+        /// Which detector.
+        detector: &'static str,
+    },
+    /// The daemon took (or changed) the motors.
+    Engaged {
+        /// When.
+        t: VehicleTime,
+        /// Motors flown.
+        health: MotorHealth,
+        /// Target flown to (NED m).
+        target_ned_m: [f64; 3],
+    },
+    /// A confirmed case no loaded policy serves.
+    Unserved {
+        /// When.
+        t: VehicleTime,
+        /// The health.
+        health: MotorHealth,
+    },
+    /// The daemon stopped overriding for good.
+    Released {
+        /// When.
+        t: VehicleTime,
+        /// Why.
+        reason: String,
+    },
+    /// State went stale while engaged: no command until it is fresh again.
+    Stale {
+        /// When.
+        t: VehicleTime,
+        /// Which part.
+        what: Staleness,
+    },
+}
+
+impl Event {
+    /// Severity (MAV_SEVERITY numbers: 2 critical, 4 warning, 6 info) and text for the ground.
+    pub fn statustext(&self) -> (u8, String) {
+        match self {
+            Event::Fault {
+                motor,
+                probability,
+                latency_s,
+                ..
+            } => (
+                2,
+                format!(
+                    "PropGuard: {motor} lost (p={probability:.2}, {:.0} ms)",
+                    latency_s * 1e3
+                ),
+            ),
+            Event::Engaged { health, .. } => (
+                2,
+                format!("PropGuard: flying {} motors ({health})", health.working_count()),
+            ),
+            Event::Unserved { health, .. } => (2, format!("PropGuard: no policy for {health}")),
+            Event::Released { reason, .. } => (2, format!("PropGuard: released motors: {reason}")),
+            Event::Stale { what, .. } => (4, format!("PropGuard: stale {what:?}, not commanding")),
+        }
+    }
+}
+
+/// What one tick decided.
+#[derive(Debug, Clone, Default)]
+pub struct TickOutput {
+    /// Motor commands M1..M4 to send (None: do not override this tick).
+    pub command: Option<[f32; MOTOR_COUNT]>,
+    /// Transitions and faults.
+    pub events: Vec<Event>,
+    /// The detector's verdict, if it ran.
+    pub verdict: Option<Verdict>,
+}
+
+/// The decision core.
+#[derive(Debug)]
+pub struct Core {
+    airframe: Airframe,
+    config: SupervisorConfig,
+    /// The state assembler (fed by [`Core::push`]).
+    pub assembler: StateAssembler,
+    detector: Box<dyn FaultDetector>,
+    policies: Policies,
+    mode: Mode,
+    map: Option<ActionMap>,
+    target: Option<(Vector3<f64>, VehicleTime)>,
+    stale_reported: bool,
+    /// Confirmed faults so far.
+    pub faults: Vec<Event>,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Ticks skipped for stale state.
+    pub stale_ticks: u64,
+}
+
+impl Core {
+    /// A core in Monitoring.
+    pub fn new(
+        airframe: Airframe,
+        config: SupervisorConfig,
+        detector: Box<dyn FaultDetector>,
+        policies: Policies,
+    ) -> Core {
+        Core {
+            airframe,
+            assembler: StateAssembler::new(config.stale_after_ms),
+            config,
+            detector,
+            policies,
+            mode: Mode::Monitoring,
+            map: None,
+            target: None,
+            stale_reported: false,
+            faults: Vec::new(),
+            ticks: 0,
+            stale_ticks: 0,
+        }
+    }
+
+    /// Current mode.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// Take one telemetry sample; returns the vehicle time of a new attitude (time to tick).
+    pub fn push(&mut self, sample: &Telemetry) -> Option<VehicleTime> {
+        self.assembler.push(sample)
+    }
+
+    /// Stop overriding for good (link lost, shutdown) and say why.
+    pub fn release(&mut self, now: VehicleTime, reason: &str) -> Option<Event> {
+        if matches!(self.mode, Mode::Engaged { .. }) {
+            self.mode = Mode::Released;
+            self.map = None;
+            return Some(Event::Released {
+                t: now,
+                reason: reason.into(),
+            });
+        }
+        None
+    }
+
+    /// One decision at vehicle time `now`.
+    pub fn tick(&mut self, now: VehicleTime) -> TickOutput {
+        self.ticks += 1;
+        let mut out = TickOutput::default();
+        let state = match self.assembler.state(now) {
+            Ok(s) => s,
+            Err(what) => {
+                self.stale_ticks += 1;
+                self.assembler.pending_gyro = None;
+                self.assembler.pending_command = None;
+                if matches!(self.mode, Mode::Engaged { .. }) && !self.stale_reported {
+                    self.stale_reported = true;
+                    out.events.push(Event::Stale { t: now, what });
+                }
+                return out;
+            }
+        };
+        self.stale_reported = false;
+        let airborne = self.assembler.airborne(&state, MIN_DETECT_HEIGHT_M);
+        let gyro = self.assembler.pending_gyro.take();
+        let command = self.assembler.pending_command.take();
+        let input = DetectorInput {
+            residual: ResidualInput {
+                gyro: gyro.map(|(t, r)| GyroSample {
+                    t,
+                    rate_body_rad_s: r,
+                }),
+                command: command.map(|(t, c)| CommandSample { t, command: c }),
+                attitude: Some(state.q_wxyz),
+                airborne,
+            },
+            observation: None,
+        };
+        let verdict = self.detector.update(&input, now);
+        out.verdict = Some(verdict);
+        self.on_verdict(&verdict, &state, &mut out.events);
+        if self.mode == Mode::Monitoring
+            && self.config.engage == EngageMode::Always
+            && airborne
+            && -state.position_ned_m.z >= self.config.always_engage_height_m
+        {
+            self.engage(MotorHealth::ALL_WORKING, &state, &mut out.events);
+        }
+        if let Mode::Engaged { .. } = self.mode {
+            match self.command(&state) {
+                Ok(c) => out.command = Some(c),
+                Err(reason) => out.events.extend(self.release(now, &reason)),
+            }
+        }
+        self.faults.extend(
+            out.events
+                .iter()
+                .filter(|e| matches!(e, Event::Fault { .. }))
+                .cloned(),
+        );
+        out
+    }
+
+    fn on_verdict(&mut self, v: &Verdict, state: &VehicleState, events: &mut Vec<Event>) {
+        let Some(motor) = v.fault.motor() else { return };
+        let health = match self.mode {
+            Mode::Monitoring => MotorHealth::ALL_WORKING,
+            Mode::Engaged { health, .. } => health,
+            Mode::Released => return,
+        };
+        if !health.is_working(motor) {
+            return; // already known
+        }
+        let latency_s = match (v.confirmed_at, v.first_exceeded) {
+            (Some(c), Some(f)) => c.secs_since(f),
+            _ => 0.0,
+        };
+        events.push(Event::Fault {
+            t: v.confirmed_at.unwrap_or(state.t),
+            motor,
+            probability: v.probability,
+            latency_s,
+            detector: self.detector.name(),
+        });
+        if let Fault::MotorLost(m) = v.fault {
+            self.detector.enter_three_to_two(m);
+        }
+        let new_health = health.with_failed(motor);
+        self.engage(new_health, state, events);
+    }
+
+    fn engage(&mut self, health: MotorHealth, state: &VehicleState, events: &mut Vec<Event>) {
+        let map = self
+            .policies
+            .get_mut(health.working_count())
+            .map(|p| p.info().action_map(&self.airframe, health));
+        match map {
+            Some(Ok(map)) => {
+                let target = self.choose_target(state, true);
+                self.target = Some((target, state.t));
+                self.map = Some(map);
+                self.mode = Mode::Engaged {
+                    health,
+                    since: state.t,
+                };
+                events.push(Event::Engaged {
+                    t: state.t,
+                    health,
+                    target_ned_m: target.into(),
+                });
+            }
+            _ => {
+                events.push(Event::Unserved { t: state.t, health });
+                let reason = format!("no policy serves {health}");
+                events.extend(self.release(state.t, &reason));
+            }
+        }
+    }
+
+    fn choose_target(&self, state: &VehicleState, engaging: bool) -> Vector3<f64> {
+        let autopilot = self.assembler.position_target;
+        let follow = self.config.engage == EngageMode::Always
+            && matches!(self.mode, Mode::Engaged { health, .. } if health == MotorHealth::ALL_WORKING);
+        match (self.config.after_fault, engaging) {
+            _ if follow && !engaging => autopilot.unwrap_or(state.position_ned_m),
+            (AfterFault::Follow, false) => autopilot
+                .or(self.target.map(|t| t.0))
+                .unwrap_or(state.position_ned_m),
+            (_, true) => autopilot.unwrap_or(state.position_ned_m),
+            (AfterFault::Hold, false) => self.target.map_or(state.position_ned_m, |t| t.0),
+            (AfterFault::Land, false) => {
+                let (t0, since) = self.target.unwrap_or((state.position_ned_m, state.t));
+                let z = (t0.z + self.config.land_speed_m_s * state.t.secs_since(since)).min(0.0);
+                Vector3::new(t0.x, t0.y, z)
+            }
+        }
+    }
+
+    fn command(&mut self, state: &VehicleState) -> Result<[f32; MOTOR_COUNT], String> {
+        let target = self.choose_target(state, false);
+        let Some(map) = self.map.as_ref() else {
+            return Err("no control map".into());
+        };
+        let landing = self.config.after_fault == AfterFault::Land && target.z >= 0.0;
+        if landing && -state.position_ned_m.z < 0.1 && state.velocity_ned_m_s.norm() < 0.5 {
+            return Ok([0.0; MOTOR_COUNT]); // on the ground: motors off
+        }
+        // The command computed now acts from the next control step: fly the
+        // state predicted `predict_ms` ahead (constant body rate and velocity).
+        let dt = self.config.predict_ms as f64 * 1e-3;
+        let r = state.r_body_to_world * *nalgebra::Rotation3::new(state.rate_body_rad_s * dt).matrix();
+        let p = state.position_ned_m + state.velocity_ned_m_s * dt;
+        let obs = ObservationV1::new(&r, &p, &target, &state.velocity_ned_m_s, &state.rate_body_rad_s)
+            .with_position_error_clamped(POLICY_POSITION_ERROR_CLAMP_M);
+        if !obs.is_finite() {
+            return Err("non-finite observation".into());
+        }
+        let seen = map.observe(&obs);
+        let mut x = [0.0f32; LAYOUT_V1_LEN];
+        for (d, s) in x.iter_mut().zip(seen.0.iter()) {
+            *d = *s as f32;
+        }
+        let k = map.health().working_count();
+        let policy = self
+            .policies
+            .get_mut(k)
+            .ok_or_else(|| format!("no {k}-motor policy"))?;
+        let mut action = [0.0f32; MOTOR_COUNT];
+        policy
+            .act(&x, &mut action[..k])
+            .map_err(|e| format!("policy: {e}"))?;
+        // ActionMap turns a non-finite action into "motors off": refuse it here instead.
+        if action[..k].iter().any(|a| !a.is_finite()) {
+            return Err(format!("non-finite policy action {:?}", &action[..k]));
+        }
+        let c = map.commands(&r, &state.rate_body_rad_s, &action[..k]);
+        if c.iter().any(|v| !v.is_finite() || !(0.0..=1.0).contains(v)) {
+            return Err(format!("command out of range {c:?}"));
+        }
+        Ok(c.map(|v| v as f32))
+    }
+}

@@ -1,0 +1,268 @@
+//! The decision core driven directly with injected vehicle time: a scripted
+//! detector and a constant policy stand in for the models (the real ONNX
+//! policies fly in tests/daemon_sitl.rs), so that each transition, guard
+//! and staleness rule is checked exactly.
+
+use propguard_core::detect::{Fault, Stage, VehicleTime, Verdict};
+use propguard_core::motors::{Motor, MotorHealth};
+use propguard_core::observation::LAYOUT_V1_LEN;
+use propguard_core::Airframe;
+
+use super::detector::{DetectorInput, FaultDetector};
+use super::state::Telemetry;
+use super::supervisor::{Core, Event, Mode};
+use crate::config::{EngageMode, SupervisorConfig};
+use crate::policy::{ModelError, Policies, PolicyInfo, PolicyModel};
+
+/// Confirms `fault` from vehicle time `at` on; counts the inputs it saw.
+#[derive(Debug)]
+struct Scripted {
+    script: Vec<(VehicleTime, Fault)>,
+    stage: Stage,
+    seen: std::sync::Arc<std::sync::atomic::AtomicU64>,
+}
+
+impl FaultDetector for Scripted {
+    fn name(&self) -> &'static str {
+        "scripted"
+    }
+    fn stage(&self) -> Stage {
+        self.stage
+    }
+    fn update(&mut self, _input: &DetectorInput, now: VehicleTime) -> Verdict {
+        self.seen.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let mut v = Verdict::idle(self.stage, 40.0, 3);
+        v.evaluated = true;
+        if let Some((at, f)) = self.script.iter().rev().find(|(at, _)| *at <= now) {
+            v.fault = *f;
+            v.candidate = *f;
+            v.probability = 0.99;
+            v.confirmed_at = Some(*at);
+            v.first_exceeded = Some(VehicleTime::from_us(at.as_us() - 20_000));
+        }
+        v
+    }
+    fn enter_three_to_two(&mut self, first_failed: Motor) {
+        self.stage = Stage::ThreeToTwo { first_failed };
+    }
+}
+
+/// Always the same action (or NaN).
+#[derive(Debug)]
+struct Constant {
+    info: PolicyInfo,
+    value: f32,
+}
+
+impl PolicyModel for Constant {
+    fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+    fn act(&mut self, _obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
+        out.fill(self.value);
+        Ok(())
+    }
+}
+
+fn policy(canonical: MotorHealth, value: f32) -> Box<dyn PolicyModel> {
+    Box::new(Constant {
+        info: PolicyInfo {
+            path: "test".into(),
+            motors: canonical.working_count(),
+            canonical,
+            action_scale_n: 2.25,
+            airframe: "paper".into(),
+            commit: None,
+        },
+        value,
+    })
+}
+
+fn m1() -> MotorHealth {
+    MotorHealth::ALL_WORKING.with_failed(Motor::M1)
+}
+
+fn core(
+    engage: EngageMode,
+    script: Vec<(VehicleTime, Fault)>,
+    value: f32,
+) -> (Core, std::sync::Arc<std::sync::atomic::AtomicU64>) {
+    let seen = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let detector = Scripted {
+        script,
+        stage: Stage::FourToThree,
+        seen: seen.clone(),
+    };
+    let policies = Policies {
+        four: Some(policy(MotorHealth::ALL_WORKING, value)),
+        three: Some(policy(m1(), value)),
+        two: Some(policy(m1().with_failed(Motor::M2), value)),
+    };
+    let config = SupervisorConfig {
+        engage,
+        ..SupervisorConfig::default()
+    };
+    let mut c = Core::new(Airframe::paper(), config, Box::new(detector), policies);
+    c.push(&Telemetry::Status {
+        armed: Some(true),
+        in_air: Some(true),
+    });
+    (c, seen)
+}
+
+/// Hover telemetry at `ms`.
+fn feed(c: &mut Core, ms: u64, with_position: bool) -> Option<VehicleTime> {
+    let t = VehicleTime::from_ms(ms);
+    let tick = c.push(&Telemetry::Attitude {
+        t,
+        q_wxyz: [1.0, 0.0, 0.0, 0.0],
+        rate_body_rad_s: [0.0, 0.0, 0.0],
+    });
+    if with_position {
+        c.push(&Telemetry::Position {
+            t,
+            position_ned_m: [0.0, 0.0, -5.0],
+            velocity_ned_m_s: [0.0; 3],
+        });
+    }
+    c.push(&Telemetry::MotorOutputs {
+        t,
+        command: [0.45; 4],
+    });
+    tick
+}
+
+#[test]
+fn on_fault_mode_leaves_the_motors_to_the_autopilot_until_a_fault() {
+    let (mut c, _) = core(EngageMode::OnFault, vec![], 0.0);
+    for ms in (10..2000).step_by(10) {
+        let t = feed(&mut c, ms, true).unwrap();
+        let out = c.tick(t);
+        assert!(out.command.is_none() && out.events.is_empty());
+    }
+    assert_eq!(c.mode(), Mode::Monitoring);
+}
+
+#[test]
+fn single_then_opposite_failure_walks_four_three_two() {
+    let script = vec![
+        (VehicleTime::from_ms(1000), Fault::MotorLost(Motor::M3)),
+        (VehicleTime::from_ms(2000), Fault::OppositeLost(Motor::M4)),
+    ];
+    let (mut c, _) = core(EngageMode::OnFault, script, 0.0);
+    let mut events = vec![];
+    let mut first_command_ms = None;
+    for ms in (10..=3000).step_by(10) {
+        let t = feed(&mut c, ms, true).unwrap();
+        let out = c.tick(t);
+        if let Some(cmd) = out.command {
+            first_command_ms.get_or_insert(ms);
+            let health = match c.mode() {
+                Mode::Engaged { health, .. } => health,
+                m => panic!("commands outside Engaged: {m:?}"),
+            };
+            for m in health.failed() {
+                assert_eq!(cmd[m.index()], 0.0, "failed {m} commanded at {ms} ms");
+            }
+            assert!(cmd.iter().all(|v| v.is_finite() && (0.0..=1.0).contains(v)));
+        }
+        events.extend(out.events);
+    }
+    assert_eq!(first_command_ms, Some(1000), "engages on the confirming tick");
+    let kinds: Vec<String> = events
+        .iter()
+        .map(|e| match e {
+            Event::Fault { motor, .. } => format!("fault {motor}"),
+            Event::Engaged { health, .. } => format!("engaged {}", health.working_count()),
+            other => format!("{other:?}"),
+        })
+        .collect();
+    assert_eq!(kinds, ["fault M3", "engaged 3", "fault M4", "engaged 2"]);
+    let pair = MotorHealth::ALL_WORKING
+        .with_failed(Motor::M3)
+        .with_failed(Motor::M4);
+    assert!(matches!(c.mode(), Mode::Engaged { health, .. } if health == pair));
+    match &events[0] {
+        Event::Fault { latency_s, .. } => assert!((latency_s - 0.02).abs() < 1e-9),
+        e => panic!("{e:?}"),
+    }
+}
+
+#[test]
+fn always_mode_flies_the_four_motor_policy_once_airborne() {
+    let (mut c, _) = core(EngageMode::Always, vec![], 0.0);
+    let t = feed(&mut c, 10, true).unwrap();
+    let out = c.tick(t);
+    assert!(matches!(c.mode(), Mode::Engaged { health, .. } if health == MotorHealth::ALL_WORKING));
+    let cmd = out.command.expect("command");
+    // Zero action, level and still: every motor at hover.
+    let hover = (Airframe::paper().hover_thrust_per_motor_n() / Airframe::paper().motor_max_thrust_n) as f32;
+    for v in cmd {
+        assert!((v - hover).abs() < 1e-6, "{cmd:?} vs {hover}");
+    }
+}
+
+#[test]
+fn stale_state_feeds_nothing_and_commands_nothing() {
+    let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
+    let (mut c, seen) = core(EngageMode::OnFault, script, 0.0);
+    for ms in (10..=200).step_by(10) {
+        let t = feed(&mut c, ms, true).unwrap();
+        c.tick(t);
+    }
+    assert!(matches!(c.mode(), Mode::Engaged { .. }));
+    let before = seen.load(std::sync::atomic::Ordering::Relaxed);
+    // Position stops: after 50 ms it is stale.
+    let mut stale_events = 0;
+    for ms in (210..=400).step_by(10) {
+        let t = feed(&mut c, ms, false).unwrap();
+        let out = c.tick(t);
+        stale_events += out
+            .events
+            .iter()
+            .filter(|e| matches!(e, Event::Stale { .. }))
+            .count();
+        if ms > 250 {
+            assert!(out.command.is_none(), "command from stale state at {ms} ms");
+        }
+    }
+    assert_eq!(stale_events, 1, "stale is said once");
+    let after = seen.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(after - before, 5, "detector fed only while fresh (210..=250 ms)");
+    // Fresh again: commands resume.
+    let t = feed(&mut c, 410, true).unwrap();
+    assert!(c.tick(t).command.is_some());
+}
+
+#[test]
+fn a_non_finite_policy_output_releases_the_motors() {
+    let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M2))];
+    let (mut c, _) = core(EngageMode::OnFault, script, f32::NAN);
+    let mut released = false;
+    for ms in (10..=300).step_by(10) {
+        let t = feed(&mut c, ms, true).unwrap();
+        let out = c.tick(t);
+        assert!(out.command.is_none(), "NaN reached a command at {ms} ms");
+        released |= out.events.iter().any(|e| matches!(e, Event::Released { .. }));
+    }
+    assert!(released);
+    assert_eq!(c.mode(), Mode::Released);
+}
+
+#[test]
+fn non_finite_telemetry_never_becomes_state() {
+    let (mut c, _) = core(EngageMode::Always, vec![], 0.0);
+    c.push(&Telemetry::Attitude {
+        t: VehicleTime::from_ms(10),
+        q_wxyz: [f64::NAN, 0.0, 0.0, 0.0],
+        rate_body_rad_s: [0.0; 3],
+    });
+    c.push(&Telemetry::Position {
+        t: VehicleTime::from_ms(10),
+        position_ned_m: [0.0, 0.0, -5.0],
+        velocity_ned_m_s: [0.0; 3],
+    });
+    let out = c.tick(VehicleTime::from_ms(10));
+    assert!(out.command.is_none());
+    assert_eq!(c.assembler.rejected_non_finite, 1);
+}

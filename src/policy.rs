@@ -1,0 +1,320 @@
+//! Recovery policies: ONNX MLPs run through ONNX Runtime (`ort`, loaded
+//! dynamically from the pinned onnxruntime 1.32.0 wheel or `ORT_DYLIB_PATH`).
+//!
+//! Contract of a policy file (written by `propguard-train export`): input
+//! `obs [N,18]` (layout v1, physical units; normalization is in the graph),
+//! output `action [N,k]`, metadata `kind = policy`, `observation_layout = v1`,
+//! `motors = k`, `health_mask` (the canonical failure it was trained for),
+//! `airframe`, `action_scale_n`, `base_thrust_n`. [`OnnxPolicy::load`]
+//! refuses a file whose shapes or metadata disagree with what the daemon
+//! expects, with an error naming the field — before any MAVLink traffic.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use propguard_core::actuation::ActionMap;
+use propguard_core::motors::MotorHealth;
+use propguard_core::observation::{LAYOUT_V1_ID, LAYOUT_V1_LEN};
+use propguard_core::Airframe;
+
+/// A model that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// ONNX Runtime could not be loaded.
+    #[error("ONNX Runtime `{path}`: {reason} (set ORT_DYLIB_PATH or models.ort_lib; scripts/ort-path.sh prints it)")]
+    Runtime {
+        /// The library tried.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// The file is missing or not a model.
+    #[error("model {path}: {reason}")]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        reason: String,
+    },
+    /// A metadata field or shape disagrees with what is expected.
+    #[error("model {path}: `{field}` is {found}, expected {expected}")]
+    Mismatch {
+        /// The file.
+        path: PathBuf,
+        /// Which field (metadata key, `input`, `output`).
+        field: String,
+        /// What the file says.
+        found: String,
+        /// What the daemon needs.
+        expected: String,
+    },
+    /// Inference failed or produced non-finite numbers.
+    #[error("inference: {0}")]
+    Inference(String),
+}
+
+/// What a policy is, from its metadata.
+#[derive(Debug, Clone)]
+pub struct PolicyInfo {
+    /// The file it came from.
+    pub path: PathBuf,
+    /// Working motors it flies.
+    pub motors: usize,
+    /// The failure it was trained for.
+    pub canonical: MotorHealth,
+    /// Thrust per unit action (N).
+    pub action_scale_n: f64,
+    /// Airframe name it was trained on.
+    pub airframe: String,
+    /// Training commit, if recorded.
+    pub commit: Option<String>,
+}
+
+impl PolicyInfo {
+    /// The control map of this policy flying the real motor health `health`.
+    pub fn action_map(&self, airframe: &Airframe, health: MotorHealth) -> Result<ActionMap, ModelError> {
+        ActionMap::for_case(airframe, health, self.canonical, self.action_scale_n).map_err(|e| {
+            ModelError::Mismatch {
+                path: self.path.clone(),
+                field: "health_mask".into(),
+                found: format!("{}", self.canonical),
+                expected: format!("a case symmetric to {health} ({e})"),
+            }
+        })
+    }
+}
+
+/// A policy the decision core can evaluate once per tick.
+pub trait PolicyModel: Send + std::fmt::Debug {
+    /// Its metadata.
+    fn info(&self) -> &PolicyInfo;
+    /// Mean action for one observation (as the policy sees it); `out.len()` = motors.
+    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError>;
+}
+
+static RUNTIME: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
+
+/// Load ONNX Runtime once per process from `lib`, or `ORT_DYLIB_PATH`.
+pub fn init_runtime(lib: Option<&Path>) -> Result<ort::environment::Environment, ModelError> {
+    if let Some(Ok(env)) = RUNTIME.get() {
+        return Ok(env.clone());
+    }
+    let path = lib
+        .map(Path::to_path_buf)
+        .or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from))
+        .ok_or_else(|| ModelError::Runtime {
+            path: PathBuf::new(),
+            reason: "no library given".into(),
+        })?;
+    let result = RUNTIME.get_or_init(|| {
+        if !path.is_file() {
+            return Err(format!("{} does not exist", path.display()));
+        }
+        let builder = ort::init_from(&path).map_err(|e| e.to_string())?;
+        builder.with_name("propguard").build().map_err(|e| e.to_string())
+    });
+    result
+        .clone()
+        .map_err(|reason| ModelError::Runtime { path, reason })
+}
+
+/// A policy in ONNX Runtime (one intra-op thread: batch 1 is latency-bound).
+#[derive(Debug)]
+pub struct OnnxPolicy {
+    session: ort::session::Session,
+    info: PolicyInfo,
+}
+
+fn dims_of(outlet: &ort::value::Outlet) -> Option<Vec<i64>> {
+    outlet.dtype().tensor_shape().map(|s| s.iter().copied().collect())
+}
+
+impl OnnxPolicy {
+    /// Load `path` and check it is a `motors`-motor layout-v1 policy for `airframe`.
+    pub fn load(path: &Path, motors: usize, airframe: &Airframe) -> Result<OnnxPolicy, ModelError> {
+        let file_err = |reason: String| ModelError::File {
+            path: path.to_path_buf(),
+            reason,
+        };
+        let mismatch = |field: &str, found: String, expected: String| ModelError::Mismatch {
+            path: path.to_path_buf(),
+            field: field.into(),
+            found,
+            expected,
+        };
+        if !path.is_file() {
+            return Err(file_err("no such file".into()));
+        }
+        let env = init_runtime(None)?;
+        let session = ort::session::Session::builder(&env)
+            .and_then(|b| b.with_intra_threads(1).map_err(Into::into))
+            .and_then(|mut b| b.commit_from_file(path))
+            .map_err(|e| file_err(e.to_string()))?;
+        let meta = session.metadata().map_err(|e| file_err(e.to_string()))?;
+        let get = |key: &str| meta.custom(key);
+        let want = |key: &str, expected: &str| -> Result<(), ModelError> {
+            match get(key) {
+                Some(v) if v == expected => Ok(()),
+                other => Err(mismatch(
+                    key,
+                    other.unwrap_or_else(|| "missing".into()),
+                    expected.into(),
+                )),
+            }
+        };
+        want("kind", "policy")?;
+        want("observation_layout", LAYOUT_V1_ID)?;
+        want("motors", &motors.to_string())?;
+        want("airframe", &airframe.name)?;
+        let canonical = get("health_mask")
+            .and_then(|m| m.parse::<u8>().ok())
+            .and_then(MotorHealth::from_mask)
+            .filter(|h| h.working_count() == motors)
+            .ok_or_else(|| {
+                mismatch(
+                    "health_mask",
+                    get("health_mask").unwrap_or_else(|| "missing".into()),
+                    format!("a mask with {motors} working motors"),
+                )
+            })?;
+        let action_scale_n = get("action_scale_n")
+            .and_then(|v| v.parse::<f64>().ok())
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .ok_or_else(|| {
+                mismatch(
+                    "action_scale_n",
+                    get("action_scale_n").unwrap_or_else(|| "missing".into()),
+                    "a positive number".into(),
+                )
+            })?;
+        let expected_base = airframe.weight_n() / motors as f64;
+        if let Some(base) = get("base_thrust_n").and_then(|v| v.parse::<f64>().ok()) {
+            if (base - expected_base).abs() > 1e-6 * expected_base.max(1.0) {
+                return Err(mismatch(
+                    "base_thrust_n",
+                    base.to_string(),
+                    format!("{expected_base} (airframe {})", airframe.name),
+                ));
+            }
+        }
+        let commit = get("commit");
+        drop(meta);
+        let inputs = session.inputs();
+        let outputs = session.outputs();
+        let input_ok = inputs.len() == 1
+            && inputs[0].name() == "obs"
+            && dims_of(&inputs[0]).is_some_and(|d| d.len() == 2 && d[1] == LAYOUT_V1_LEN as i64);
+        if !input_ok {
+            return Err(mismatch(
+                "input",
+                format!(
+                    "{:?}",
+                    inputs
+                        .iter()
+                        .map(|i| (i.name().to_string(), dims_of(i)))
+                        .collect::<Vec<_>>()
+                ),
+                format!("one input `obs` [N,{LAYOUT_V1_LEN}]"),
+            ));
+        }
+        let output_ok = outputs.len() == 1
+            && outputs[0].name() == "action"
+            && dims_of(&outputs[0]).is_some_and(|d| d.len() == 2 && d[1] == motors as i64);
+        if !output_ok {
+            return Err(mismatch(
+                "output",
+                format!(
+                    "{:?}",
+                    outputs
+                        .iter()
+                        .map(|o| (o.name().to_string(), dims_of(o)))
+                        .collect::<Vec<_>>()
+                ),
+                format!("one output `action` [N,{motors}]"),
+            ));
+        }
+        let info = PolicyInfo {
+            path: path.to_path_buf(),
+            motors,
+            canonical,
+            action_scale_n,
+            airframe: airframe.name.clone(),
+            commit,
+        };
+        // Prove the map exists for the canonical case (it always does; a bad mask fails here).
+        info.action_map(airframe, canonical)?;
+        Ok(OnnxPolicy { session, info })
+    }
+}
+
+impl PolicyModel for OnnxPolicy {
+    fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+
+    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
+        let err = |e: ort::Error| ModelError::Inference(e.to_string());
+        let input =
+            ort::value::TensorRef::from_array_view(([1usize, LAYOUT_V1_LEN], &obs[..])).map_err(err)?;
+        let outputs = self.session.run(ort::inputs!["obs" => input]).map_err(err)?;
+        let (_, values) = outputs["action"].try_extract_tensor::<f32>().map_err(err)?;
+        if values.len() != out.len() {
+            return Err(ModelError::Inference(format!(
+                "{} outputs, expected {}",
+                values.len(),
+                out.len()
+            )));
+        }
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(ModelError::Inference("non-finite action".into()));
+        }
+        out.copy_from_slice(values);
+        Ok(())
+    }
+}
+
+/// The policies the daemon flies: one per motor count.
+#[derive(Debug, Default)]
+pub struct Policies {
+    /// 4-motor policy (needed for `always` mode).
+    pub four: Option<Box<dyn PolicyModel>>,
+    /// 3-motor policy (serves any single failure).
+    pub three: Option<Box<dyn PolicyModel>>,
+    /// 2-motor policy (serves either opposing pair).
+    pub two: Option<Box<dyn PolicyModel>>,
+}
+
+impl Policies {
+    /// The policy for `motors` working motors.
+    pub fn get_mut(&mut self, motors: usize) -> Option<&mut Box<dyn PolicyModel>> {
+        match motors {
+            4 => self.four.as_mut(),
+            3 => self.three.as_mut(),
+            2 => self.two.as_mut(),
+            _ => None,
+        }
+    }
+
+    /// Load the policies of `models`: the 3-motor one is required, the 4-motor
+    /// one when `need_four` (engage `always`), the 2-motor one if present.
+    pub fn load(
+        models: &crate::config::ModelsConfig,
+        airframe: &Airframe,
+        need_four: bool,
+    ) -> Result<Policies, ModelError> {
+        init_runtime(models.ort_lib.as_deref())?;
+        let load = |motors: usize, required: bool| -> Result<Option<Box<dyn PolicyModel>>, ModelError> {
+            let path = models.policy_path(motors);
+            if !required && !path.exists() {
+                tracing::warn!(path = %path.display(), motors, "no policy file: this case is not served");
+                return Ok(None);
+            }
+            Ok(Some(Box::new(OnnxPolicy::load(&path, motors, airframe)?)))
+        };
+        Ok(Policies {
+            four: load(4, need_four)?,
+            three: load(3, true)?,
+            two: load(2, false)?,
+        })
+    }
+}

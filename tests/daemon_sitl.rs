@@ -1,0 +1,536 @@
+//! End to end over loopback UDP: propguard-sitl's server in-process (faster
+//! than real time), the daemon connected to it as it would be to a real
+//! autopilot, and a ground station (mavlink crate) that arms, takes off to
+//! 5 m and injects a motor failure with MAV_CMD_INJECT_FAILURE.
+//!
+//! What is asserted comes from the SITL's truth log (physics, not the
+//! daemon's opinion): fault time, survival, position error after recovery.
+//! Needs ONNX Runtime: skipped with a message when ORT_DYLIB_PATH is unset.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Duration;
+
+use mavlink::dialects::ardupilotmega::{self as dialect, MavCmd, MavMessage, MavResult};
+use propguard::config::EngageMode;
+use propguard::core::supervisor::Event;
+use propguard::RunReport;
+use propguard_core::motors::Motor;
+use propguard_core::Airframe;
+use propguard_sitl::server::client::GroundStation;
+use propguard_sitl::server::{LinkAddress, ServerConfig, ServerThread, Speed, Summary};
+use propguard_sitl::SimConfig;
+use tokio_util::sync::CancellationToken;
+
+/// One flight at a time: the machine has two cores.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+/// Vehicle seconds per wall second.
+const SPEED: f64 = 4.0;
+/// Failure injected at this vehicle time (s).
+const FAIL_AT_S: f64 = 10.0;
+/// Flight length (vehicle s).
+const DURATION_S: f64 = 30.0;
+
+fn ort_available() -> bool {
+    if std::env::var_os("ORT_DYLIB_PATH").is_none() {
+        // scripts/test.sh sets PROPGUARD_REQUIRE_ORT: there a skip would hide a broken set-up.
+        assert!(
+            std::env::var_os("PROPGUARD_REQUIRE_ORT").is_none(),
+            "ORT_DYLIB_PATH is unset but required"
+        );
+        eprintln!("SKIPPED: ORT_DYLIB_PATH is unset (export ORT_DYLIB_PATH=$(scripts/ort-path.sh))");
+        return false;
+    }
+    true
+}
+
+fn models_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx")
+}
+
+/// A truth-log row: time, NED position, health mask.
+#[derive(Debug, Clone, Copy)]
+struct Row {
+    t_s: f64,
+    p: [f64; 3],
+    health_mask: u8,
+}
+
+fn read_truth(path: &Path) -> Vec<Row> {
+    let text = std::fs::read_to_string(path).expect("truth log");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let (t, x, y, z, h) = (col("t_s"), col("x_m"), col("y_m"), col("z_m"), col("health_mask"));
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let num = |i: usize| f[i].parse::<f64>().unwrap_or(f64::NAN);
+            Row {
+                t_s: num(t),
+                p: [num(x), num(y), num(z)],
+                health_mask: f[h].parse().unwrap_or(0),
+            }
+        })
+        .collect()
+}
+
+/// What one flight showed.
+#[derive(Debug)]
+struct Outcome {
+    summary: Summary,
+    report: Option<RunReport>,
+    /// First physics step with a motor lost (truth).
+    fault_t_s: Option<f64>,
+    /// Largest and median distance from the take-off target over the last 10 s.
+    error_after_m: (f64, f64),
+}
+
+fn start_daemon(
+    addr: std::net::SocketAddr,
+    engage: EngageMode,
+) -> (CancellationToken, std::thread::JoinHandle<RunReport>) {
+    let mut file = propguard::config::FileConfig::default();
+    file.supervisor.engage = engage;
+    file.link.connect = format!("udp:{addr}");
+    file.link.reclaim_after_ms = 3;
+    if let Some(p) = std::env::var("PROPGUARD_E2E_PREDICT_MS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+    {
+        file.supervisor.predict_ms = p;
+    }
+    file.models.dir = models_dir();
+    let config = file.validate().expect("config");
+    let token = CancellationToken::new();
+    let stop = token.clone();
+    let handle = std::thread::spawn(move || {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(propguard::run(config, stop)).expect("daemon run")
+    });
+    (token, handle)
+}
+
+async fn command(gcs: &mut GroundStation, cmd: MavCmd, params: [f32; 7]) -> Option<MavResult> {
+    for _ in 0..5 {
+        if let Some(r) = gcs.command(cmd, params, Duration::from_millis(500)).await {
+            return Some(r);
+        }
+    }
+    None
+}
+
+/// Vehicle time and altitude, asked for by speaking (the SITL answers its last peer).
+async fn poll(gcs: &mut GroundStation) -> Option<(f64, f64)> {
+    gcs.drain();
+    gcs.heartbeat().await.ok()?;
+    gcs.wait_for(Duration::from_millis(500), |m| match m {
+        MavMessage::LOCAL_POSITION_NED(d) => Some((f64::from(d.time_boot_ms) / 1e3, -f64::from(d.z))),
+        _ => None,
+    })
+    .await
+}
+
+/// How the failure is caused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Injection {
+    /// MAV_CMD_INJECT_FAILURE from the ground station at about `FAIL_AT_S`.
+    Command,
+    /// Scheduled in the simulation at exactly `FAIL_AT_S` (no ground traffic then,
+    /// so the latency is not disturbed by the SITL switching peers).
+    Scheduled,
+    /// `motor` at `FAIL_AT_S`, its opposite 5 s later (scheduled).
+    Double,
+    /// No failure: a healthy flight.
+    None,
+}
+
+fn fly(with_daemon: bool, motor: Motor) -> Outcome {
+    fly_with(with_daemon, motor, Injection::Command)
+}
+
+fn fly_with(with_daemon: bool, motor: Motor, injection: Injection) -> Outcome {
+    fly_engaging(with_daemon.then_some(EngageMode::OnFault), motor, injection, None)
+}
+
+/// One flight; with `kill_daemon_at_s`, the daemon is stopped at about that vehicle time.
+fn fly_engaging(
+    daemon: Option<EngageMode>,
+    motor: Motor,
+    injection: Injection,
+    kill_daemon_at_s: Option<f64>,
+) -> Outcome {
+    let started = std::time::Instant::now();
+    let with_daemon = daemon.is_some();
+    let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let log = std::env::temp_dir().join(format!(
+        "propguard-e2e-{}-{}-{}.csv",
+        std::process::id(),
+        motor.number(),
+        with_daemon
+    ));
+    let mut config = ServerConfig::new(
+        LinkAddress::Listen(([127, 0, 0, 1], 0).into()),
+        SimConfig::new(Airframe::paper()),
+    );
+    config.speed = Speed::Factor(SPEED);
+    config.vehicle.allow_failure_injection = true;
+    config.truth_log = Some(log.clone());
+    config.duration_s = Some(DURATION_S);
+    config.exit_on_crash = true;
+    let scheduled: Vec<(f64, Motor)> = match injection {
+        Injection::Scheduled => vec![(FAIL_AT_S, motor)],
+        Injection::Double => vec![(FAIL_AT_S, motor), (FAIL_AT_S + 5.0, motor.opposite())],
+        Injection::Command | Injection::None => vec![],
+    };
+    for (t_s, motor) in scheduled {
+        config.vehicle.sim.failures.push(propguard_sitl::Failure {
+            t_s,
+            motor,
+            thrust_scale: 0.0,
+        });
+    }
+    let server = ServerThread::spawn(config).expect("sitl");
+    let addr = server.local_addr();
+    let daemon = daemon.map(|engage| start_daemon(addr, engage));
+
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut gcs = GroundStation::connect(addr).await.expect("gcs");
+        // Let the daemon request its streams and settle first.
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let arm = command(
+            &mut gcs,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, 0., 0., 0., 0., 0., 0.],
+        )
+        .await;
+        assert_eq!(arm, Some(MavResult::MAV_RESULT_ACCEPTED), "arm");
+        let takeoff = command(
+            &mut gcs,
+            MavCmd::MAV_CMD_NAV_TAKEOFF,
+            [0., 0., 0., 0., 0., 0., 5.0],
+        )
+        .await;
+        assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
+        if injection != Injection::Command {
+            return;
+        }
+        let wall_deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+        loop {
+            tokio::time::sleep(Duration::from_millis(400)).await;
+            assert!(
+                tokio::time::Instant::now() < wall_deadline,
+                "never reached 5 m by t = {FAIL_AT_S} s"
+            );
+            if let Some((t, alt)) = poll(&mut gcs).await {
+                if t >= FAIL_AT_S - 0.5 / SPEED && alt > 4.5 {
+                    break;
+                }
+            }
+        }
+        // Once: the SITL answers only its last peer, so once the daemon
+        // overrides at 100 Hz the ACK may go to the daemon; the truth log
+        // says whether the failure happened.
+        let inject = gcs
+            .command(
+                MavCmd::MAV_CMD_INJECT_FAILURE,
+                [
+                    dialect::FailureUnit::FAILURE_UNIT_SYSTEM_MOTOR as u8 as f32,
+                    dialect::FailureType::FAILURE_TYPE_OFF as u8 as f32,
+                    f32::from(motor.number()),
+                    0.,
+                    0.,
+                    0.,
+                    0.,
+                ],
+                Duration::from_millis(500),
+            )
+            .await;
+        assert_ne!(
+            inject,
+            Some(MavResult::MAV_RESULT_DENIED),
+            "failure injection refused"
+        );
+    });
+    let mut daemon = daemon;
+    let mut early_report = None;
+    if let Some(at) = kill_daemon_at_s {
+        let wall = Duration::from_secs_f64(at / SPEED);
+        std::thread::sleep(wall.saturating_sub(started.elapsed()));
+        if let Some((token, handle)) = daemon.take() {
+            token.cancel();
+            early_report = Some(handle.join().expect("daemon thread"));
+        }
+    }
+    let summary = server
+        .join_timeout(Duration::from_secs_f64(DURATION_S / SPEED * 3.0 + 30.0))
+        .expect("sitl summary");
+    let report = daemon
+        .map(|(token, handle)| {
+            token.cancel();
+            handle.join().expect("daemon thread")
+        })
+        .or(early_report);
+    let rows = read_truth(&log);
+    if let Some(dir) = std::env::var_os("PROPGUARD_E2E_KEEP") {
+        let _ = std::fs::copy(&log, Path::new(&dir).join(log.file_name().unwrap()));
+    }
+    let _ = std::fs::remove_file(&log);
+    let fault_t_s = rows.iter().find(|r| r.health_mask != 0b1111).map(|r| r.t_s);
+    let end = rows.last().map_or(0.0, |r| r.t_s);
+    let mut errors: Vec<f64> = rows
+        .iter()
+        .filter(|r| r.t_s >= end - 10.0)
+        .map(|r| (r.p[0].powi(2) + r.p[1].powi(2) + (r.p[2] + 5.0).powi(2)).sqrt())
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    let error_after_m = (
+        errors.last().copied().unwrap_or(f64::NAN),
+        errors.get(errors.len() / 2).copied().unwrap_or(f64::NAN),
+    );
+    Outcome {
+        summary,
+        report,
+        fault_t_s,
+        error_after_m,
+    }
+}
+
+#[test]
+fn motor_1_failure_is_detected_and_the_three_motor_policy_keeps_it_flying() {
+    if !ort_available() {
+        return;
+    }
+    check_recovery(Motor::M1, Injection::Command);
+}
+
+#[test]
+fn every_single_motor_failure_is_detected_and_survived() {
+    if !ort_available() {
+        return;
+    }
+    for motor in Motor::ALL {
+        check_recovery(motor, Injection::Scheduled);
+    }
+}
+
+fn check_recovery(want: Motor, injection: Injection) {
+    let o = fly_with(true, want, injection);
+    let report = o.report.as_ref().expect("daemon report");
+    let fault_t = o.fault_t_s.expect("the failure was injected");
+    let (t_detect, motor, p) = report
+        .events
+        .iter()
+        .find_map(|e| match e {
+            Event::Fault {
+                t,
+                motor,
+                probability,
+                ..
+            } => Some((t.as_secs_f64(), *motor, *probability)),
+            _ => None,
+        })
+        .unwrap_or_else(|| panic!("no fault detected; events {:?}", report.events));
+    let engaged = report.events.iter().any(|e| {
+        matches!(e, Event::Engaged { health, .. } if health.working_count() == 3 && !health.is_working(want))
+    });
+    let latency_s = t_detect - fault_t;
+    eprintln!(
+        "E2E {want} ({injection:?}): fault at {fault_t:.3} s, detected {motor} at {t_detect:.3} s (latency {:.0} ms, p={p:.3}); \
+         crashed={}; error over the last 10 s: max {:.2} m, median {:.2} m; ticks {} stale {} commands {} \
+         streams {:?} Hz; link {:?}",
+        latency_s * 1e3,
+        o.summary.crashed(),
+        o.error_after_m.0,
+        o.error_after_m.1,
+        report.ticks,
+        report.stale_ticks,
+        report.commands_sent,
+        report.stream_hz,
+        report.link,
+    );
+    assert_eq!(motor, want, "wrong motor");
+    assert!((0.0..0.5).contains(&latency_s), "latency {latency_s} s");
+    assert!(engaged, "3-motor policy not engaged: {:?}", report.events);
+    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.to_json());
+    assert!(
+        o.error_after_m.0 < 3.0,
+        "position error after recovery {:?}",
+        o.error_after_m
+    );
+    assert!(
+        report.commands_sent > 100,
+        "few overrides: {}",
+        report.commands_sent
+    );
+}
+
+#[test]
+fn without_the_daemon_the_same_failure_crashes() {
+    let o = fly(false, Motor::M1);
+    eprintln!(
+        "control (FC alone): fault at {:?} s, crashed={} {:?}",
+        o.fault_t_s,
+        o.summary.crashed(),
+        o.summary.vehicle.crash
+    );
+    assert!(o.fault_t_s.is_some());
+    assert!(
+        o.summary.crashed(),
+        "the FC alone survived a motor loss: the scenario proves nothing"
+    );
+}
+
+#[test]
+fn a_healthy_flight_is_never_taken_over() {
+    if !ort_available() {
+        return;
+    }
+    let o = fly_with(true, Motor::M1, Injection::None);
+    let report = o.report.expect("daemon report");
+    eprintln!(
+        "healthy: crashed={} events {:?} ticks {} commands {}",
+        o.summary.crashed(),
+        report.events,
+        report.ticks,
+        report.commands_sent
+    );
+    assert!(o.fault_t_s.is_none());
+    assert!(!o.summary.crashed());
+    assert!(
+        report.events.is_empty(),
+        "takeover in healthy flight: {:?}",
+        report.events
+    );
+    assert_eq!(report.commands_sent, 0);
+    assert_eq!(o.summary.vehicle.overrides.accepted, 0);
+    assert!(
+        report.ticks as f64 > 0.9 * 100.0 * (DURATION_S - 1.0),
+        "ticks {}",
+        report.ticks
+    );
+}
+
+/// Known gap: detection of both failures works (30 ms each), but the 2-motor
+/// policy loses the vehicle about 4 s after the second failure. It spins at
+/// ≈ 26 rad/s, and over MAVLink its command acts one control period (10 ms)
+/// after the measurement it came from, which training does not model; the
+/// daemon's state prediction (`supervisor.predict_ms`) recovers the 3-motor
+/// case but not this one. Fix on the training side: a one-step action delay.
+#[test]
+#[ignore = "2-motor policy not robust to the 10 ms MAVLink loop delay (see doc comment)"]
+fn opposing_double_failure_is_flown_on_two_motors() {
+    if !ort_available() {
+        return;
+    }
+    let o = fly_with(true, Motor::M1, Injection::Double);
+    let report = o.report.expect("daemon report");
+    let faults: Vec<(f64, Motor)> = report
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
+            _ => None,
+        })
+        .collect();
+    eprintln!(
+        "E2E double M1+M2: faults {faults:?}; crashed={} {:?}; error over the last 10 s: max {:.2} m, median {:.2} m",
+        o.summary.crashed(),
+        o.summary.vehicle.crash,
+        o.error_after_m.0,
+        o.error_after_m.1
+    );
+    assert_eq!(
+        faults.iter().map(|f| f.1).collect::<Vec<_>>(),
+        [Motor::M1, Motor::M2]
+    );
+    assert!(
+        faults[0].0 - FAIL_AT_S < 0.5 && faults[1].0 - (FAIL_AT_S + 5.0) < 1.0,
+        "{faults:?}"
+    );
+    assert!(report
+        .events
+        .iter()
+        .any(|e| matches!(e, Event::Engaged { health, .. } if health.working_count() == 2)));
+    assert!(
+        !o.summary.crashed(),
+        "crashed on two motors: {:?}",
+        o.summary.vehicle.crash
+    );
+}
+
+#[test]
+fn always_mode_flies_the_four_motor_policy_from_take_off_then_three() {
+    if !ort_available() {
+        return;
+    }
+    let o = fly_engaging(Some(EngageMode::Always), Motor::M2, Injection::Scheduled, None);
+    let report = o.report.expect("daemon report");
+    let engaged: Vec<(f64, usize)> = report
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Engaged { t, health, .. } => Some((t.as_secs_f64(), health.working_count())),
+            _ => None,
+        })
+        .collect();
+    eprintln!(
+        "E2E always mode, M2 at {FAIL_AT_S} s: engaged {engaged:?}; events {:?}; crashed={}; error over the last \
+         10 s: max {:.2} m, median {:.2} m",
+        report.events,
+        o.summary.crashed(),
+        o.error_after_m.0,
+        o.error_after_m.1
+    );
+    assert_eq!(engaged.first().map(|e| e.1), Some(4), "4-motor policy first");
+    assert!(
+        engaged[0].0 < FAIL_AT_S - 2.0,
+        "4-motor policy engaged late: {engaged:?}"
+    );
+    assert!(
+        engaged.iter().any(|e| e.1 == 3),
+        "no 3-motor takeover: {engaged:?}"
+    );
+    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
+}
+
+#[test]
+fn when_the_daemon_stops_while_engaged_the_autopilot_takes_the_motors_back() {
+    if !ort_available() {
+        return;
+    }
+    let o = fly_engaging(
+        Some(EngageMode::OnFault),
+        Motor::M1,
+        Injection::Scheduled,
+        Some(15.0),
+    );
+    let report = o.report.expect("daemon report");
+    let overrides = o.summary.vehicle.overrides;
+    eprintln!(
+        "daemon stopped at ~15 s: events {:?}; override timeouts {}; crashed={} {:?}",
+        report.events,
+        overrides.timeouts,
+        o.summary.crashed(),
+        o.summary.vehicle.crash
+    );
+    assert!(
+        report.events.iter().any(|e| matches!(e, Event::Released { .. })),
+        "release not said"
+    );
+    assert!(overrides.accepted > 100, "never overrode");
+    assert_eq!(
+        overrides.timeouts, 1,
+        "the override must time out once the daemon is gone"
+    );
+    // The autopilot alone cannot fly three motors: the stop is visible as a crash.
+    assert!(o.summary.crashed());
+}

@@ -1,0 +1,83 @@
+//! The daemon's ONNX Runtime path against the trainer's reference
+//! (`propguard_train::onnx::PolicyFile::act`, the same weights evaluated in
+//! Rust), and the refusals of models that do not fit. Skipped with a message
+//! when ORT_DYLIB_PATH is unset.
+
+use std::path::{Path, PathBuf};
+
+use propguard::policy::{ModelError, OnnxPolicy, PolicyModel};
+use propguard_core::Airframe;
+
+fn ort() -> bool {
+    if std::env::var_os("ORT_DYLIB_PATH").is_none() {
+        // scripts/test.sh sets PROPGUARD_REQUIRE_ORT: there a skip would hide a broken set-up.
+        assert!(
+            std::env::var_os("PROPGUARD_REQUIRE_ORT").is_none(),
+            "ORT_DYLIB_PATH is unset but required"
+        );
+        eprintln!("SKIPPED: ORT_DYLIB_PATH is unset (export ORT_DYLIB_PATH=$(scripts/ort-path.sh))");
+        return false;
+    }
+    propguard::policy::init_runtime(None).expect("ONNX Runtime");
+    true
+}
+
+fn model(motors: usize) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("onnx/policy_{motors}.onnx"))
+}
+
+#[test]
+fn onnx_runtime_matches_the_reference_forward_pass() {
+    if !ort() {
+        return;
+    }
+    for motors in [4, 3, 2] {
+        let path = model(motors);
+        let mut policy = OnnxPolicy::load(&path, motors, &Airframe::paper()).expect("load");
+        let reference = propguard_train::onnx::PolicyFile::read(&path).expect("reference");
+        let mut worst = 0.0f32;
+        let mut seed = 12345u64;
+        for _ in 0..200 {
+            let mut obs = [0.0f32; 18];
+            for v in obs.iter_mut() {
+                seed = seed
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                *v = ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 4.0;
+            }
+            let mut got = vec![0.0f32; motors];
+            policy.act(&obs, &mut got).expect("act");
+            let want = reference.act(&obs);
+            assert_eq!(want.len(), motors);
+            for (a, b) in got.iter().zip(&want) {
+                worst = worst.max((a - b).abs());
+            }
+        }
+        eprintln!("policy_{motors}: max |ort − reference| = {worst:e}");
+        assert!(worst <= 1e-5, "policy_{motors}: {worst}");
+    }
+}
+
+#[test]
+fn models_that_do_not_fit_are_refused_naming_the_field() {
+    if !ort() {
+        return;
+    }
+    let err = OnnxPolicy::load(&model(4), 3, &Airframe::paper()).unwrap_err();
+    assert!(
+        matches!(&err, ModelError::Mismatch { field, .. } if field == "motors"),
+        "{err}"
+    );
+    let err = OnnxPolicy::load(&model(3), 3, &Airframe::mueller2014()).unwrap_err();
+    assert!(
+        matches!(&err, ModelError::Mismatch { field, .. } if field == "airframe"),
+        "{err}"
+    );
+    let err = OnnxPolicy::load(Path::new("/nonexistent/policy_3.onnx"), 3, &Airframe::paper()).unwrap_err();
+    assert!(matches!(err, ModelError::File { .. }), "{err}");
+    let garbage = std::env::temp_dir().join(format!("propguard-garbage-{}.onnx", std::process::id()));
+    std::fs::write(&garbage, b"not a model").unwrap();
+    let err = OnnxPolicy::load(&garbage, 3, &Airframe::paper()).unwrap_err();
+    let _ = std::fs::remove_file(&garbage);
+    assert!(matches!(err, ModelError::File { .. }), "{err}");
+}
