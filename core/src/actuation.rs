@@ -58,6 +58,11 @@ pub struct ActionMap {
     pub base_thrust_n: f64,
     /// Thrust per unit of action (N).
     pub action_scale_n: f64,
+    /// Control periods between the observation and its command acting, that
+    /// the policy was trained with (0 = none; 1 = a MAVLink round trip).
+    /// Evaluations fly the same delay; a deployment with its own link delay
+    /// should not predict ahead for a policy that already expects it.
+    pub action_delay_steps: u32,
 }
 
 impl ActionMap {
@@ -88,6 +93,7 @@ impl ActionMap {
             gains: pd_gains_for(health),
             base_thrust_n: airframe.weight_n() / health.working_count() as f64,
             action_scale_n,
+            action_delay_steps: 0,
         }
     }
 

@@ -101,6 +101,15 @@ pub struct RecoveryEnv {
     pub initial: InitialStates,
     /// Reward weights.
     pub reward: RewardWeights,
+    /// Extra initial yaw rate, uniform in ±this (rad/s): a vehicle that loses
+    /// its second motor is already spinning (the 3-motor policy hovers at
+    /// ≈ 12.5 rad/s), far outside the σ = 2 rad/s of the plain starts.
+    pub extra_yaw_rate_rad_s: f64,
+    /// Control periods between an observation and the command it produces
+    /// taking effect: 1 models the MAVLink round trip of the daemon (the
+    /// override computed from state t acts during the next period).
+    pub action_delay_steps: u32,
+    pending: Vec<[f64; MOTOR_COUNT]>,
 }
 
 fn truncated_normal(rng: &mut ChaCha8Rng, std: f64) -> f64 {
@@ -202,6 +211,9 @@ impl RecoveryEnv {
             rng,
             initial,
             reward: RewardWeights::default(),
+            extra_yaw_rate_rad_s: 0.0,
+            action_delay_steps: 0,
+            pending: vec![[0.0; MOTOR_COUNT]; count],
         };
         for i in 0..count {
             env.reset(i);
@@ -211,8 +223,21 @@ impl RecoveryEnv {
         Ok(env)
     }
 
-    fn reset(&mut self, i: usize) {
-        let body = initial_state(self.initial, &self.target, &self.map, &mut self.rng);
+    /// Start a new episode for vehicle `i` (public so that settings changed
+    /// after construction, like the yaw-rate spread, apply from the start).
+    pub fn reset(&mut self, i: usize) {
+        let mut body = initial_state(self.initial, &self.target, &self.map, &mut self.rng);
+        if self.extra_yaw_rate_rad_s > 0.0 {
+            body.rate_body_rad_s.z += self
+                .rng
+                .gen_range(-self.extra_yaw_rate_rad_s..=self.extra_yaw_rate_rad_s);
+        }
+        // A delayed command path starts out holding the hover command.
+        self.pending[i] = self.map.commands(
+            &body.rotation(),
+            &body.rate_body_rad_s,
+            &vec![0.0; self.map.health().working_count()],
+        );
         self.episodes += 1;
         let failures = self
             .map
@@ -227,6 +252,16 @@ impl RecoveryEnv {
         self.batch.reset_vehicle(i, body, self.episodes, failures);
         // Apply the failures now (t = 0 is due), so the first step already flies without them.
         self.steps[i] = 0;
+    }
+
+    /// Restart every episode under the current settings, keeping the
+    /// staggered episode clocks (so that resets stay spread over time).
+    pub fn restart_keeping_clocks(&mut self) {
+        for i in 0..self.len() {
+            let clock = self.steps[i];
+            self.reset(i);
+            self.steps[i] = clock;
+        }
     }
 
     /// Number of vehicles.
@@ -280,7 +315,12 @@ impl RecoveryEnv {
                     .commands(&b.rotation(), &b.rate_body_rad_s, &actions[i * k..(i + 1) * k])
             })
             .collect();
-        self.batch.step(&commands);
+        if self.action_delay_steps > 0 {
+            let applied = std::mem::replace(&mut self.pending, commands);
+            self.batch.step(&applied);
+        } else {
+            self.batch.step(&commands);
+        }
         out.reward.clear();
         out.failed.clear();
         out.truncated.clear();

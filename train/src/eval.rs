@@ -119,14 +119,30 @@ pub fn failure_rate(
     let starts = initial_states(airframe, health, runs, seed);
     let steps = (flight_s * 100.0).round() as usize;
     let k = health.working_count();
+    let mut pending: Option<Vec<[f64; MOTOR_COUNT]>> = None;
     let policy = fly_batch(airframe, health, &starts, steps, |batch| {
         let actions = act(&batch_observations(batch, map));
-        (0..batch.len())
+        let now: Vec<[f64; MOTOR_COUNT]> = (0..batch.len())
             .map(|i| {
                 let b = batch.body(i);
                 map.commands(&b.rotation(), &b.rate_body_rad_s, &actions[i * k..(i + 1) * k])
             })
-            .collect()
+            .collect();
+        if map.action_delay_steps == 0 {
+            return now;
+        }
+        // One period of delay, starting from the hover command (zero action).
+        if pending.is_none() {
+            let zero = vec![0.0; k];
+            let hover = (0..batch.len())
+                .map(|i| {
+                    let b = batch.body(i);
+                    map.commands(&b.rotation(), &b.rate_body_rad_s, &zero)
+                })
+                .collect();
+            pending = Some(hover);
+        }
+        pending.replace(now).unwrap_or_default()
     })?;
     let target = default_target();
     let mut fcs: Vec<Autopilot> = starts
@@ -254,6 +270,7 @@ pub fn tracking(
     let (mut ex, mut ey, mut ez, mut yaw, mut final_sum, mut final_n) =
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0, 0);
     let mut airborne_once = false;
+    let mut held: Option<[f64; MOTOR_COUNT]> = None;
     let mut survived = true;
     while sim.time_s() < end_s {
         if sim.time_s() >= step_s {
@@ -270,7 +287,15 @@ pub fn tracking(
         .with_position_error_clamped(MAX_POSITION_ERROR_M);
         let obs: Vec<f32> = map.observe(&o).0.iter().map(|&v| v as f32).collect();
         let action = act(&obs);
-        sim.step(&map.commands(&b.rotation(), &b.rate_body_rad_s, &action));
+        let command = map.commands(&b.rotation(), &b.rate_body_rad_s, &action);
+        let command = if map.action_delay_steps == 0 {
+            command
+        } else {
+            let zero = vec![0.0; health.working_count()];
+            held.replace(command)
+                .unwrap_or_else(|| map.commands(&b.rotation(), &b.rate_body_rad_s, &zero))
+        };
+        sim.step(&command);
         let s = sim.state();
         trace(sim.time_s(), &s.position_ned_m, &target, s.rate_body_rad_s.z);
         match sim.contact() {

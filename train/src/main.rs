@@ -183,6 +183,12 @@ struct PolicyArgs {
     /// Reward cost per metre of position error (the paper's is 0.002).
     #[arg(long, default_value_t = 2e-3)]
     position_cost: f64,
+    /// Extra initial yaw rate, uniform in ±this (rad/s).
+    #[arg(long, default_value_t = 0.0)]
+    init_yaw_rate: f64,
+    /// Command delay in control periods (1 = the daemon's MAVLink round trip).
+    #[arg(long, default_value_t = 0)]
+    action_delay: u32,
     /// Thrust per unit of action, as a fraction of a motor's maximum thrust.
     #[arg(long, default_value_t = 0.5)]
     action_scale: f64,
@@ -220,6 +226,8 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             total_steps: args.steps,
             init_log_std: args.init_log_std,
             action_scale_fraction: args.action_scale,
+            extra_yaw_rate_rad_s: args.init_yaw_rate,
+            action_delay_steps: args.action_delay,
             reward,
             ..PpoConfig::default()
         };

@@ -339,9 +339,14 @@ impl PolicyFile {
             .and_then(|m| m.parse::<u8>().ok())
             .and_then(propguard_core::motors::MotorHealth::from_mask)
             .ok_or_else(|| anyhow::anyhow!("policy metadata has no valid health_mask"))?;
-        Ok(crate::env::ActionMap::for_case(
-            airframe, health, canonical, scale,
-        )?)
+        let mut map = crate::env::ActionMap::for_case(airframe, health, canonical, scale)?;
+        map.action_delay_steps = match self.meta("action_delay_steps") {
+            None => 0,
+            Some(v) => v
+                .parse()
+                .map_err(|_| anyhow::anyhow!("policy metadata action_delay_steps = `{v}`"))?,
+        };
+        Ok(map)
     }
 
     /// A metadata value.

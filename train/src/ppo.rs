@@ -74,6 +74,12 @@ pub struct PpoConfig {
     /// on and which then shows as a sag when the mean action flies.
     #[serde(default = "default_action_scale_fraction")]
     pub action_scale_fraction: f64,
+    /// Extra initial yaw rate spread (rad/s), see [`RecoveryEnv`].
+    #[serde(default)]
+    pub extra_yaw_rate_rad_s: f64,
+    /// Command delay in control periods, see [`RecoveryEnv`].
+    #[serde(default)]
+    pub action_delay_steps: u32,
 }
 
 fn default_action_scale_fraction() -> f64 {
@@ -103,6 +109,8 @@ impl Default for PpoConfig {
             curriculum_survival: 0.8,
             reward: crate::env::RewardWeights::default(),
             action_scale_fraction: default_action_scale_fraction(),
+            extra_yaw_rate_rad_s: 0.0,
+            action_delay_steps: 0,
         }
     }
 }
@@ -417,6 +425,9 @@ impl Trainer {
             env_seed,
         )?;
         env.reward = config.reward;
+        env.extra_yaw_rate_rad_s = config.extra_yaw_rate_rad_s;
+        env.action_delay_steps = config.action_delay_steps;
+        env.restart_keeping_clocks();
         let policy_adam = Adam::new(agent.policy.params.len() + agent.log_std.len(), config.lr);
         let value_adam = Adam::new(agent.value.params.len(), config.lr);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
