@@ -64,6 +64,9 @@ pub struct PolicyInfo {
     pub canonical: MotorHealth,
     /// Thrust per unit action (N).
     pub action_scale_n: f64,
+    /// Command delay (control periods) the policy was trained with; the
+    /// supervisor predicts ahead only for policies trained without one.
+    pub action_delay_steps: u32,
     /// Airframe name it was trained on.
     pub airframe: String,
     /// Training commit, if recorded.
@@ -73,14 +76,17 @@ pub struct PolicyInfo {
 impl PolicyInfo {
     /// The control map of this policy flying the real motor health `health`.
     pub fn action_map(&self, airframe: &Airframe, health: MotorHealth) -> Result<ActionMap, ModelError> {
-        ActionMap::for_case(airframe, health, self.canonical, self.action_scale_n).map_err(|e| {
-            ModelError::Mismatch {
-                path: self.path.clone(),
-                field: "health_mask".into(),
-                found: format!("{}", self.canonical),
-                expected: format!("a case symmetric to {health} ({e})"),
-            }
-        })
+        let mut map =
+            ActionMap::for_case(airframe, health, self.canonical, self.action_scale_n).map_err(|e| {
+                ModelError::Mismatch {
+                    path: self.path.clone(),
+                    field: "health_mask".into(),
+                    found: format!("{}", self.canonical),
+                    expected: format!("a case symmetric to {health} ({e})"),
+                }
+            })?;
+        map.action_delay_steps = self.action_delay_steps;
+        Ok(map)
     }
 }
 
@@ -187,6 +193,14 @@ impl OnnxPolicy {
                     "a positive number".into(),
                 )
             })?;
+        let action_delay_steps = match get("action_delay_steps") {
+            None => 0,
+            Some(v) => v
+                .parse::<u32>()
+                .ok()
+                .filter(|d| *d <= 10)
+                .ok_or_else(|| mismatch("action_delay_steps", v, "0..=10 control periods".into()))?,
+        };
         let expected_base = airframe.weight_n() / motors as f64;
         if let Some(base) = get("base_thrust_n").and_then(|v| v.parse::<f64>().ok()) {
             if (base - expected_base).abs() > 1e-6 * expected_base.max(1.0) {
@@ -238,6 +252,7 @@ impl OnnxPolicy {
             motors,
             canonical,
             action_scale_n,
+            action_delay_steps,
             airframe: airframe.name.clone(),
             commit,
         };

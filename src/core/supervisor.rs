@@ -352,7 +352,12 @@ impl Core {
         }
         // The command computed now acts from the next control step: fly the
         // state predicted `predict_ms` ahead (constant body rate and velocity).
-        let dt = self.config.predict_ms as f64 * 1e-3;
+        // A policy trained with the delay already expects it: no prediction then.
+        let dt = if map.action_delay_steps > 0 {
+            0.0
+        } else {
+            self.config.predict_ms as f64 * 1e-3
+        };
         let r = state.r_body_to_world * *nalgebra::Rotation3::new(state.rate_body_rad_s * dt).matrix();
         let p = state.position_ned_m + state.velocity_ned_m_s * dt;
         let obs = ObservationV1::new(&r, &p, &target, &state.velocity_ned_m_s, &state.rate_body_rad_s)

@@ -71,6 +71,7 @@ fn policy(canonical: MotorHealth, value: f32) -> Box<dyn PolicyModel> {
             motors: canonical.working_count(),
             canonical,
             action_scale_n: 2.25,
+            action_delay_steps: 0,
             airframe: "paper".into(),
             commit: None,
         },
