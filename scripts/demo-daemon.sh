@@ -16,6 +16,7 @@ SPEED=${SPEED:-5}
 MOTOR=${MOTOR:-1}
 DURATION=${DURATION:-30}
 PORT=${PORT:-14540}
+GCS_PORT=${GCS_PORT:-14550}
 out=out/demo-daemon
 mkdir -p "$out"
 
@@ -39,7 +40,7 @@ pids=()
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
 trap cleanup EXIT
 
-target/release/propguard-sitl --listen "udp:127.0.0.1:$PORT" --speed "$SPEED" \
+target/release/propguard-sitl --listen "udp:127.0.0.1:$PORT" --also-listen "udp:127.0.0.1:$GCS_PORT" --speed "$SPEED" \
   --allow-failure-injection --log "$out/truth.csv" --duration-s "$DURATION" --exit-on-crash \
   > "$out/sitl.json" 2> "$out/sitl.log" &
 sitl=$!
@@ -51,7 +52,8 @@ if [[ -z "${NO_DAEMON:-}" ]]; then
   sleep 1
 fi
 
-MAVLINK20=1 "$py" - "$PORT" "$MOTOR" "$SPEED" <<'PY'
+# The ground station has its own link (like PX4: 14540 offboard, 14550 GCS).
+MAVLINK20=1 "$py" - "$GCS_PORT" "$MOTOR" "$SPEED" <<'PY'
 import sys, time
 from pymavlink import mavutil
 port, motor, speed = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])

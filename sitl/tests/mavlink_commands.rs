@@ -8,7 +8,7 @@ use mavlink::dialects::ardupilotmega::{self as dialect, MavCmd, MavMessage, MavR
 use mavlink::MessageData;
 use mavlink_common::*;
 use propguard_sitl::server::client::GroundStation;
-use propguard_sitl::server::Speed;
+use propguard_sitl::server::{LinkAddress, ServerThread, Speed};
 
 fn inject_motor_off(motor: f32) -> [f32; 7] {
     let unit = dialect::FailureUnit::FAILURE_UNIT_SYSTEM_MOTOR as i32 as f32;
@@ -259,4 +259,42 @@ async fn signed_link_ignores_unsigned_packets() {
     assert_eq!(r, Some(MavResult::MAV_RESULT_ACCEPTED));
     let summary = server.stop().unwrap();
     assert_eq!(summary.vehicle.counts.commands, 1);
+}
+
+#[tokio::test]
+async fn a_ground_station_and_a_companion_on_separate_ports_both_get_the_vehicle() {
+    let mut config = config(Speed::Factor(4.0));
+    config.extra_links = vec![LinkAddress::Listen(([127, 0, 0, 1], 0).into())];
+    let server = ServerThread::spawn(config).expect("server starts");
+    let addrs = server.local_addrs().to_vec();
+    assert_eq!(addrs.len(), 2);
+    assert_ne!(addrs[0].port(), addrs[1].port());
+    let mut companion = GroundStation::connect(addrs[0]).await.unwrap();
+    let mut gcs = GroundStation::connect(addrs[1]).await.unwrap();
+    // Both keep receiving while both talk: neither link steals the other's stream.
+    for _ in 0..3 {
+        companion.heartbeat().await.unwrap();
+        gcs.heartbeat().await.unwrap();
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+    for station in [&mut companion, &mut gcs] {
+        station.drain();
+        let got = station
+            .wait_for(T, |m| {
+                matches!(m, MavMessage::ATTITUDE_QUATERNION(_)).then_some(())
+            })
+            .await;
+        assert!(got.is_some(), "a link got no telemetry");
+    }
+    // A command from the second link is obeyed and acknowledged there.
+    assert_eq!(
+        command(
+            &mut gcs,
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .await,
+        MavResult::MAV_RESULT_ACCEPTED
+    );
+    server.stop().unwrap();
 }

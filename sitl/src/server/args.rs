@@ -23,6 +23,11 @@ pub struct ServerArgs {
     /// `--master udp:127.0.0.1:14550` or QGroundControl's default port.
     #[arg(long, value_name = "udp:HOST:PORT")]
     pub connect: Option<String>,
+    /// One more port to listen on (repeatable), like PX4's separate links for
+    /// the ground station (14550) and the offboard computer (14540): each
+    /// peer gets its own link, and every link gets every message.
+    #[arg(long = "also-listen", value_name = "udp:HOST:PORT")]
+    pub also_listen: Vec<String>,
     /// Airframe preset (`paper`, `mueller2014`) or TOML file.
     #[arg(long, default_value = "paper")]
     pub airframe: String,
@@ -107,6 +112,11 @@ impl ServerArgs {
         config.truth_log = self.log.clone();
         config.exit_on_crash = self.exit_on_crash;
         config.duration_s = self.duration_s;
+        config.extra_links = self
+            .also_listen
+            .iter()
+            .map(|l| LinkAddress::listen(l).map_err(|e| cfg("also-listen", &e)))
+            .collect::<Result<_, _>>()?;
         Ok(config)
     }
 }

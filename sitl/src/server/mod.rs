@@ -68,6 +68,8 @@ pub struct ServerConfig {
     pub exit_on_crash: bool,
     /// End the run at this vehicle time (s).
     pub duration_s: Option<f64>,
+    /// More links (e.g. a ground-station port beside the daemon's); each gets every message.
+    pub extra_links: Vec<LinkAddress>,
 }
 
 impl ServerConfig {
@@ -85,6 +87,7 @@ impl ServerConfig {
             truth_log: None,
             exit_on_crash: false,
             duration_s: None,
+            extra_links: Vec::new(),
         }
     }
 }
@@ -254,7 +257,7 @@ impl PacingStats {
 #[derive(Debug)]
 pub struct Server {
     config: ServerConfig,
-    link: link::Link,
+    links: Vec<link::Link>,
     vehicle: Vehicle,
     log: Option<TruthLog<BufWriter<File>>>,
 }
@@ -289,10 +292,13 @@ impl Server {
             }
             None => None,
         };
-        let link = link::Link::open(config.link, config.signing_key).await?;
+        let mut links = vec![link::Link::open(config.link, config.signing_key).await?];
+        for address in &config.extra_links {
+            links.push(link::Link::open(*address, config.signing_key).await?);
+        }
         Ok(Server {
             config,
-            link,
+            links,
             vehicle,
             log,
         })
@@ -300,7 +306,12 @@ impl Server {
 
     /// The bound local address (the real port when port 0 was asked for).
     pub fn local_addr(&self) -> SocketAddr {
-        self.link.local_addr()
+        self.links[0].local_addr()
+    }
+
+    /// Bound local addresses of every link (the primary first).
+    pub fn local_addrs(&self) -> Vec<SocketAddr> {
+        self.links.iter().map(link::Link::local_addr).collect()
     }
 
     /// Run until `shutdown` completes, `duration_s` passes, or (with
@@ -308,7 +319,7 @@ impl Server {
     pub async fn run(self, shutdown: impl Future<Output = ()>) -> Result<Summary, ServerError> {
         let Server {
             config,
-            mut link,
+            mut links,
             mut vehicle,
             mut log,
         } = self;
@@ -322,12 +333,16 @@ impl Server {
         let mut out: Vec<MavMessage> = Vec::with_capacity(64);
         tokio::pin!(shutdown);
         let end = loop {
-            while let Some(incoming) = link.try_recv() {
-                vehicle.handle(&incoming.header, &incoming.message, &mut out);
+            for link in &mut links {
+                while let Some(incoming) = link.try_recv() {
+                    vehicle.handle(&incoming.header, &incoming.message, &mut out);
+                }
             }
             vehicle.tick(log.as_mut(), &mut out).map_err(log_err)?;
             for message in out.drain(..) {
-                link.send(&message).await;
+                for link in &mut links {
+                    link.send(&message).await;
+                }
             }
             if config.exit_on_crash && vehicle.crash().is_some() {
                 break EndReason::Crash;
@@ -351,7 +366,12 @@ impl Server {
         if let Some(log) = log {
             log.finish().map_err(log_err)?;
         }
-        let (sent, send_errors, received, inbox_dropped) = link.counts();
+        let (mut sent, mut send_errors, mut received, mut inbox_dropped) = (0, 0, 0, 0);
+        for link in &links {
+            let (s, e, r, d) = link.counts();
+            (sent, send_errors, received, inbox_dropped) =
+                (sent + s, send_errors + e, received + r, inbox_dropped + d);
+        }
         Ok(Summary {
             end,
             vehicle: vehicle.report(),
@@ -376,7 +396,7 @@ pub async fn run(config: ServerConfig, shutdown: impl Future<Output = ()>) -> Re
 /// runtime, as a separate process would (tests and benchmarks).
 #[derive(Debug)]
 pub struct ServerThread {
-    addr: SocketAddr,
+    addrs: Vec<SocketAddr>,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     handle: Option<std::thread::JoinHandle<Result<Summary, ServerError>>>,
 }
@@ -401,7 +421,7 @@ impl ServerThread {
                             return Err(e);
                         }
                     };
-                    let _ = addr_tx.send(Ok(server.local_addr()));
+                    let _ = addr_tx.send(Ok(server.local_addrs()));
                     server
                         .run(async move {
                             let _ = stop_rx.await;
@@ -411,8 +431,8 @@ impl ServerThread {
             })
             .map_err(|e| ServerError::Thread(e.to_string()))?;
         match addr_rx.recv_timeout(Duration::from_secs(30)) {
-            Ok(Ok(addr)) => Ok(ServerThread {
-                addr,
+            Ok(Ok(addrs)) => Ok(ServerThread {
+                addrs,
                 stop: Some(stop),
                 handle: Some(handle),
             }),
@@ -427,7 +447,12 @@ impl ServerThread {
 
     /// The server's address (send to it from a `udpout` client).
     pub fn local_addr(&self) -> SocketAddr {
-        self.addr
+        self.addrs[0]
+    }
+
+    /// Every link's address, the primary first (see `ServerConfig::extra_links`).
+    pub fn local_addrs(&self) -> &[SocketAddr] {
+        &self.addrs
     }
 
     /// Whether the run has ended by itself (duration, crash).
