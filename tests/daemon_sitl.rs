@@ -45,8 +45,11 @@ fn ort_available() -> bool {
     true
 }
 
+/// The committed models, or `PROPGUARD_TEST_MODELS` (to try candidate models end to end).
 fn models_dir() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx")
+    std::env::var_os("PROPGUARD_TEST_MODELS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx"))
 }
 
 /// A truth-log row: time, NED position, health mask.
