@@ -73,6 +73,21 @@ impl FromStr for Failure {
     }
 }
 
+impl Failure {
+    /// Every motor that `health` marks failed, lost from the start (t = 0):
+    /// a vehicle that flies on the remaining motors only.
+    pub fn lost_from_start(health: propguard_core::motors::MotorHealth) -> Vec<Failure> {
+        health
+            .failed()
+            .map(|motor| Failure {
+                t_s: 0.0,
+                motor,
+                thrust_scale: 0.0,
+            })
+            .collect()
+    }
+}
+
 /// Failures not yet applied, in time order.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct FailureSchedule {

@@ -184,17 +184,9 @@ impl RecoveryEnv {
         seed: u64,
     ) -> anyhow::Result<RecoveryEnv> {
         anyhow::ensure!(health.working_count() >= 2, "at least two motors must work");
-        let mut failures = Vec::new();
-        for m in health.failed() {
-            failures.push(propguard_sitl::Failure {
-                t_s: 0.0,
-                motor: m,
-                thrust_scale: 0.0,
-            });
-        }
         let config = SimConfig {
             seed,
-            failures: failures.clone(),
+            failures: propguard_sitl::Failure::lost_from_start(health),
             ..SimConfig::new(airframe.clone())
         };
         let batch = BatchSim::new(&config, count)?;
@@ -239,16 +231,7 @@ impl RecoveryEnv {
             &vec![0.0; self.map.health().working_count()],
         );
         self.episodes += 1;
-        let failures = self
-            .map
-            .health()
-            .failed()
-            .map(|motor| propguard_sitl::Failure {
-                t_s: 0.0,
-                motor,
-                thrust_scale: 0.0,
-            })
-            .collect();
+        let failures = propguard_sitl::Failure::lost_from_start(self.map.health());
         self.batch.reset_vehicle(i, body, self.episodes, failures);
         // Apply the failures now (t = 0 is due), so the first step already flies without them.
         self.steps[i] = 0;

@@ -59,14 +59,7 @@ pub fn fly_batch(
     steps: usize,
     mut control: impl FnMut(&BatchSim) -> Vec<[f64; MOTOR_COUNT]>,
 ) -> anyhow::Result<Vec<(BodyState, bool)>> {
-    let failures = health
-        .failed()
-        .map(|motor| Failure {
-            t_s: 0.0,
-            motor,
-            thrust_scale: 0.0,
-        })
-        .collect();
+    let failures = Failure::lost_from_start(health);
     let config = SimConfig {
         failures,
         ..SimConfig::new(airframe.clone())
@@ -251,14 +244,7 @@ pub fn tracking(
     act: impl Fn(&[f32]) -> Vec<f32>,
     mut trace: impl FnMut(f64, &nalgebra::Vector3<f64>, &nalgebra::Vector3<f64>, f64),
 ) -> anyhow::Result<Tracking> {
-    let failures = health
-        .failed()
-        .map(|motor| Failure {
-            t_s: 0.0,
-            motor,
-            thrust_scale: 0.0,
-        })
-        .collect();
+    let failures = Failure::lost_from_start(health);
     let config = SimConfig {
         seed,
         failures,

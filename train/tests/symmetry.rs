@@ -12,15 +12,7 @@ use propguard_train::nn::Mlp;
 use rand::SeedableRng;
 
 fn fly(airframe: &Airframe, map: &ActionMap, policy: &Mlp, start: BodyState, steps: usize) -> Vec<BodyState> {
-    let failures = map
-        .health()
-        .failed()
-        .map(|motor| Failure {
-            t_s: 0.0,
-            motor,
-            thrust_scale: 0.0,
-        })
-        .collect();
+    let failures = Failure::lost_from_start(map.health());
     let mut sim = Sim::new(SimConfig {
         failures,
         ..SimConfig::new(airframe.clone())
