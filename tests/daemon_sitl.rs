@@ -7,6 +7,8 @@
 //! daemon's opinion): fault time, survival, position error after recovery.
 //! Needs ONNX Runtime: skipped with a message when ORT_DYLIB_PATH is unset.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Duration;
@@ -33,13 +35,7 @@ const FAIL_AT_S: f64 = 10.0;
 const DURATION_S: f64 = 30.0;
 
 fn ort_available() -> bool {
-    if std::env::var_os("ORT_DYLIB_PATH").is_none() {
-        // scripts/test.sh sets PROPGUARD_REQUIRE_ORT: there a skip would hide a broken set-up.
-        assert!(
-            std::env::var_os("PROPGUARD_REQUIRE_ORT").is_none(),
-            "ORT_DYLIB_PATH is unset but required"
-        );
-        eprintln!("SKIPPED: ORT_DYLIB_PATH is unset (export ORT_DYLIB_PATH=$(scripts/ort-path.sh))");
+    if !common::ort_dylib_set() {
         return false;
     }
     true

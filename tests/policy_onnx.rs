@@ -3,19 +3,15 @@
 //! Rust), and the refusals of models that do not fit. Skipped with a message
 //! when ORT_DYLIB_PATH is unset.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use propguard::policy::{ModelError, OnnxPolicy, PolicyModel};
 use propguard_core::Airframe;
 
 fn ort() -> bool {
-    if std::env::var_os("ORT_DYLIB_PATH").is_none() {
-        // scripts/test.sh sets PROPGUARD_REQUIRE_ORT: there a skip would hide a broken set-up.
-        assert!(
-            std::env::var_os("PROPGUARD_REQUIRE_ORT").is_none(),
-            "ORT_DYLIB_PATH is unset but required"
-        );
-        eprintln!("SKIPPED: ORT_DYLIB_PATH is unset (export ORT_DYLIB_PATH=$(scripts/ort-path.sh))");
+    if !common::ort_dylib_set() {
         return false;
     }
     propguard::policy::init_runtime(None).expect("ONNX Runtime");
