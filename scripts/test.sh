@@ -22,10 +22,7 @@ echo "== Rust tests"
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --workspace --no-fail-fast
 else
-  # One test at a time: the daemon↔SITL flights in tests/daemon_sitl.rs fail
-  # when they share one process with other tests running (nextest gives each
-  # test its own process); see the daemon issue.
-  cargo test --workspace -- --test-threads=1
+  cargo test --workspace
 fi
 echo "== tests with real peers (pymavlink, onnxruntime)"
 scripts/python-tests.sh

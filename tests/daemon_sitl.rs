@@ -163,9 +163,11 @@ fn fly_engaging(
     injection: Injection,
     kill_daemon_at_s: Option<f64>,
 ) -> Outcome {
-    let started = std::time::Instant::now();
     let with_daemon = daemon.is_some();
     let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // The wall clock of this flight starts once it has the machine (not while
+    // it waited for the lock: then the daemon would be stopped too early).
+    let started = std::time::Instant::now();
     let log = std::env::temp_dir().join(format!(
         "propguard-e2e-{}-{}-{}.csv",
         std::process::id(),
