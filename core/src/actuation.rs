@@ -13,7 +13,7 @@ use nalgebra::{Matrix3, Vector3};
 use crate::airframe::Airframe;
 use crate::control::{allot, compose_motor_commands, pd_torque_body_n_m, PdGains, TorqueAllocator};
 use crate::motors::{MotorHealth, MOTOR_COUNT};
-use crate::observation::ObservationV1;
+use crate::observation::{ObservationV1, LAYOUT_V1_LEN};
 use crate::symmetry::Symmetry;
 
 /// Largest per-axis position error a policy is shown (m): the ±3σ bound of
@@ -121,6 +121,14 @@ impl ActionMap {
     /// The observation the policy sees: the real one through the symmetry.
     pub fn observe(&self, real: &ObservationV1) -> ObservationV1 {
         self.symmetry.observation(real)
+    }
+
+    /// The policy's input for a real observation, as evaluation, the detector
+    /// campaigns and the daemon all feed it: position error clamped to
+    /// [`POLICY_POSITION_ERROR_CLAMP_M`], seen through the symmetry, in `f32`.
+    pub fn policy_input(&self, real: &ObservationV1) -> [f32; LAYOUT_V1_LEN] {
+        let seen = self.observe(&real.with_position_error_clamped(POLICY_POSITION_ERROR_CLAMP_M));
+        seen.0.map(|v| v as f32)
     }
 
     /// Normalized motor commands for `action` (one value per working motor).

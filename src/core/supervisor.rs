@@ -13,10 +13,10 @@
 //! core releases the motors and says why); each transition is one [`Event`].
 
 use nalgebra::Vector3;
-use propguard_core::actuation::{ActionMap, POLICY_POSITION_ERROR_CLAMP_M};
+use propguard_core::actuation::ActionMap;
 use propguard_core::detect::{CommandSample, Fault, GyroSample, ResidualInput, VehicleTime, Verdict};
 use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
-use propguard_core::observation::{ObservationV1, LAYOUT_V1_LEN};
+use propguard_core::observation::ObservationV1;
 use propguard_core::Airframe;
 
 use super::detector::{DetectorInput, FaultDetector};
@@ -360,16 +360,11 @@ impl Core {
         };
         let r = state.r_body_to_world * *nalgebra::Rotation3::new(state.rate_body_rad_s * dt).matrix();
         let p = state.position_ned_m + state.velocity_ned_m_s * dt;
-        let obs = ObservationV1::new(&r, &p, &target, &state.velocity_ned_m_s, &state.rate_body_rad_s)
-            .with_position_error_clamped(POLICY_POSITION_ERROR_CLAMP_M);
+        let obs = ObservationV1::new(&r, &p, &target, &state.velocity_ned_m_s, &state.rate_body_rad_s);
         if !obs.is_finite() {
             return Err("non-finite observation".into());
         }
-        let seen = map.observe(&obs);
-        let mut x = [0.0f32; LAYOUT_V1_LEN];
-        for (d, s) in x.iter_mut().zip(seen.0.iter()) {
-            *d = *s as f32;
-        }
+        let x = map.policy_input(&obs);
         let k = map.health().working_count();
         let policy = self
             .policies

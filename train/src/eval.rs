@@ -91,9 +91,8 @@ pub fn batch_observations(batch: &BatchSim, map: &ActionMap) -> Vec<f32> {
             &target,
             &b.velocity_ned_m_s,
             &b.rate_body_rad_s,
-        )
-        .with_position_error_clamped(MAX_POSITION_ERROR_M);
-        out.extend(map.observe(&o).0.iter().map(|&v| v as f32));
+        );
+        out.extend(map.policy_input(&o));
     }
     out
 }
@@ -230,9 +229,6 @@ pub struct Tracking {
     pub final_err_m: f64,
 }
 
-/// Largest per-axis error a policy is shown (m).
-pub const MAX_POSITION_ERROR_M: f64 = propguard_core::actuation::POLICY_POSITION_ERROR_CLAMP_M;
-
 /// The paper's step scenario: take off from the ground to 5 m, at t = 10 s
 /// the target steps +1 m in Y; errors are measured from the step to t = 20 s
 /// against the new target. `trace` receives (t, position, target, yaw rate) each tick.
@@ -269,10 +265,8 @@ pub fn tracking(
             &target,
             &b.velocity_ned_m_s,
             &b.rate_body_rad_s,
-        )
-        .with_position_error_clamped(MAX_POSITION_ERROR_M);
-        let obs: Vec<f32> = map.observe(&o).0.iter().map(|&v| v as f32).collect();
-        let action = act(&obs);
+        );
+        let action = act(&map.policy_input(&o));
         let command = map.commands(&b.rotation(), &b.rate_body_rad_s, &action);
         let command = if map.action_delay_steps == 0 {
             command

@@ -30,7 +30,7 @@ fn fly(airframe: &Airframe, map: &ActionMap, policy: &Mlp, start: BodyState, ste
                 &b.velocity_ned_m_s,
                 &b.rate_body_rad_s,
             );
-            let obs: Vec<f32> = map.observe(&o).0.iter().map(|&v| v as f32).collect();
+            let obs = map.policy_input(&o);
             let action = policy.predict(&obs);
             sim.step(&map.commands(&b.rotation(), &b.rate_body_rad_s, &action));
             *sim.state()

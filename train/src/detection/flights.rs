@@ -27,7 +27,7 @@
 use std::sync::Arc;
 
 use nalgebra::Vector3;
-use propguard_core::actuation::{ActionMap, POLICY_POSITION_ERROR_CLAMP_M};
+use propguard_core::actuation::ActionMap;
 use propguard_core::detect::{CommandSample, GyroSample, ResidualInput, VehicleTime};
 use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
@@ -340,10 +340,8 @@ impl Scenario {
                         &target,
                         &m.velocity_ned_m_s,
                         &m.rate_body_rad_s,
-                    )
-                    .with_position_error_clamped(POLICY_POSITION_ERROR_CLAMP_M);
-                    let seen: Vec<f32> = map.observe(&obs).0.iter().map(|&v| v as f32).collect();
-                    let action = policy.act(&seen);
+                    );
+                    let action = policy.act(&map.policy_input(&obs));
                     let command = map.commands(&r, &m.rate_body_rad_s, &action);
                     if !emit(&sim, &m, command) {
                         break;
