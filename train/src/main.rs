@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use propguard_core::actuation::ActionMap;
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::Airframe;
 use propguard_train::plot::{line_plots, Panel, Series};
@@ -45,24 +46,49 @@ enum EvalCommand {
 
 #[derive(Debug, clap::Args)]
 struct TrackingArgs {
+    #[command(flatten)]
+    case: EvalCase,
+    /// Seed.
+    #[arg(long, default_value_t = 1001)]
+    seed: u64,
+    /// Also write the JSON here (and the trajectory CSV beside it).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// What an evaluation flies: the failure case, the policy and the airframe.
+#[derive(Debug, clap::Args)]
+struct EvalCase {
     /// Working motors: 4, 3 or 2.
     #[arg(long)]
     motors: u8,
     /// Failed motors (default: 1 for three motors, 1,2 for two).
     #[arg(long, value_delimiter = ',')]
     failed: Vec<u8>,
-    /// Seed.
-    #[arg(long, default_value_t = 1001)]
-    seed: u64,
     /// Policy ONNX (default: onnx/policy_<motors>.onnx).
     #[arg(long)]
     policy: Option<PathBuf>,
     /// Airframe preset or TOML file.
     #[arg(long, default_value = "paper")]
     airframe: String,
-    /// Also write the JSON here (and the trajectory CSV beside it).
-    #[arg(long)]
-    out: Option<PathBuf>,
+}
+
+impl EvalCase {
+    /// The airframe, the real motor health, the policy and its control map.
+    fn resolve(
+        &self,
+    ) -> anyhow::Result<(
+        Airframe,
+        MotorHealth,
+        propguard_train::onnx::PolicyFile,
+        ActionMap,
+    )> {
+        let airframe = Airframe::resolve(&self.airframe)?;
+        let health = health_from(self.motors, &self.failed)?;
+        let policy = load_policy(self.policy.as_ref(), self.motors, health)?;
+        let map = policy.action_map(&airframe, health)?;
+        Ok((airframe, health, policy, map))
+    }
 }
 
 #[derive(Debug, clap::Args)]
@@ -96,12 +122,8 @@ struct ExportArgs {
 
 #[derive(Debug, clap::Args)]
 struct FailureRateArgs {
-    /// Working motors: 4, 3 or 2.
-    #[arg(long)]
-    motors: u8,
-    /// Failed motors (default: 1 for three motors, 1,2 for two).
-    #[arg(long, value_delimiter = ',')]
-    failed: Vec<u8>,
+    #[command(flatten)]
+    case: EvalCase,
     /// Runs.
     #[arg(long, default_value_t = 500)]
     runs: usize,
@@ -111,12 +133,6 @@ struct FailureRateArgs {
     /// Flight time per run (s).
     #[arg(long, default_value_t = 10.0)]
     flight_s: f64,
-    /// Policy ONNX (default: onnx/policy_<motors>.onnx).
-    #[arg(long)]
-    policy: Option<PathBuf>,
-    /// Airframe preset or TOML file.
-    #[arg(long, default_value = "paper")]
-    airframe: String,
     /// Also write the JSON here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -327,15 +343,12 @@ fn export(args: &ExportArgs) -> anyhow::Result<()> {
 }
 
 fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
-    let airframe = Airframe::resolve(&args.airframe)?;
-    let health = health_from(args.motors, &args.failed)?;
     anyhow::ensure!(args.runs > 0, "--runs must be > 0");
     anyhow::ensure!(
         args.flight_s.is_finite() && args.flight_s > 0.0,
         "--flight-s must be > 0"
     );
-    let policy = load_policy(args.policy.as_ref(), args.motors, health)?;
-    let map = policy.action_map(&airframe, health)?;
+    let (airframe, health, policy, map) = args.case.resolve()?;
     let r = propguard_train::eval::failure_rate(
         &airframe,
         health,
@@ -407,11 +420,8 @@ fn load_policy(
 
 fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
     use std::fmt::Write as _;
-    let airframe = Airframe::resolve(&args.airframe)?;
-    let health = health_from(args.motors, &args.failed)?;
-    let policy = load_policy(args.policy.as_ref(), args.motors, health)?;
+    let (airframe, health, policy, map) = args.case.resolve()?;
     let mut csv = String::from("t_s,x_m,y_m,z_m,target_x_m,target_y_m,target_z_m,yaw_rate_rad_s\n");
-    let map = policy.action_map(&airframe, health)?;
     let r = propguard_train::eval::tracking(
         &airframe,
         health,
