@@ -30,9 +30,13 @@ pub enum Command {
 /// Flags of `propguard run`.
 #[derive(Debug, Clone, Args)]
 pub struct RunArgs {
-    /// Autopilot address, e.g. `udp:127.0.0.1:14540` (overrides link.connect).
-    #[arg(long, value_name = "udp:HOST:PORT")]
+    /// Autopilot address, `udp:127.0.0.1:14540` or `serial:/dev/ttyS0:921600` (overrides link.connect).
+    #[arg(long, value_name = "udp:HOST:PORT|serial:DEVICE:BAUD")]
     pub connect: Option<String>,
+    /// MAVLink 2 signing key file: 32 raw bytes or 64 hex digits, mode 0600
+    /// (overrides link.signing_key).
+    #[arg(long, value_name = "FILE")]
+    pub signing_key: Option<PathBuf>,
     /// TOML configuration file.
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -68,6 +72,9 @@ impl RunArgs {
         };
         if let Some(c) = &self.connect {
             f.link.connect = c.clone();
+        }
+        if let Some(k) = &self.signing_key {
+            f.link.signing_key = Some(k.clone());
         }
         if let Some(e) = self.engage {
             f.supervisor.engage = e;

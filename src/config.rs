@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use propguard_core::Airframe;
 use serde::Deserialize;
 
+use crate::link::{Endpoint, SigningKey};
+
 /// When the daemon takes the motors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -64,8 +66,13 @@ impl ConfigError {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinkConfig {
-    /// Autopilot address, `udp:HOST:PORT` (the daemon sends to it first).
+    /// Autopilot address, `udp:HOST:PORT` (the daemon sends to it first) or
+    /// `serial:DEVICE:BAUD` (e.g. `serial:/dev/ttyS0:921600`).
     pub connect: String,
+    /// MAVLink 2 signing key file (32 raw bytes or 64 hex digits, mode 0600):
+    /// then every packet sent is signed and unsigned or wrongly signed packets
+    /// are ignored (and counted).
+    pub signing_key: Option<PathBuf>,
     /// Autopilot MAVLink system id accepted (1..=255).
     pub autopilot_system_id: u8,
     /// Autopilot component id accepted.
@@ -90,6 +97,7 @@ impl Default for LinkConfig {
     fn default() -> Self {
         LinkConfig {
             connect: "udp:127.0.0.1:14540".into(),
+            signing_key: None,
             autopilot_system_id: 1,
             autopilot_component_id: 1,
             system_id: 1,
@@ -229,7 +237,9 @@ pub struct Config {
     /// The vehicle's physical parameters.
     pub airframe: Airframe,
     /// Autopilot address.
-    pub connect: std::net::SocketAddr,
+    pub connect: Endpoint,
+    /// The signing secret read from `link.signing_key`.
+    pub signing_key: Option<SigningKey>,
     /// `[link]`.
     pub link: LinkConfig,
     /// `[models]`.
@@ -281,7 +291,13 @@ impl FileConfig {
         let airframe_name = self.airframe.clone().unwrap_or_else(|| "paper".into());
         let airframe =
             Airframe::resolve(&airframe_name).map_err(|e| ConfigError::new("airframe", e.to_string()))?;
-        let connect = parse_udp(&self.link.connect).map_err(|r| ConfigError::new("link.connect", r))?;
+        let connect = Endpoint::parse(&self.link.connect).map_err(|r| ConfigError::new("link.connect", r))?;
+        let signing_key = match &self.link.signing_key {
+            Some(p) => {
+                Some(SigningKey::read(p).map_err(|e| ConfigError::new("link.signing_key", e.to_string()))?)
+            }
+            None => None,
+        };
         let l = &self.link;
         if l.autopilot_system_id == 0 {
             return Err(ConfigError::new("link.autopilot_system_id", "must be 1..=255"));
@@ -336,36 +352,13 @@ impl FileConfig {
         Ok(Config {
             airframe,
             connect,
+            signing_key,
             link: self.link,
             models: self.models,
             supervisor: self.supervisor,
             log: self.log,
         })
     }
-}
-
-/// `udp:HOST:PORT` (or `udpout:`) → a socket address.
-pub fn parse_udp(text: &str) -> Result<std::net::SocketAddr, String> {
-    use std::net::ToSocketAddrs;
-    let rest = text
-        .strip_prefix("udpout:")
-        .or_else(|| text.strip_prefix("udp:"))
-        .ok_or_else(|| format!("`{text}`: expected udp:HOST:PORT"))?;
-    let (host, port) = rest
-        .rsplit_once(':')
-        .ok_or_else(|| format!("`{text}`: expected udp:HOST:PORT"))?;
-    let port: u16 = port
-        .parse()
-        .map_err(|_| format!("`{text}`: port must be 1..65535"))?;
-    if port == 0 {
-        return Err(format!("`{text}`: port 0 cannot be sent to"));
-    }
-    let host = host.trim_start_matches('[').trim_end_matches(']');
-    (host, port)
-        .to_socket_addrs()
-        .map_err(|e| format!("`{text}`: {e}"))?
-        .next()
-        .ok_or_else(|| format!("`{text}`: resolves to no address"))
 }
 
 #[cfg(test)]
@@ -375,7 +368,8 @@ mod tests {
     #[test]
     fn defaults_validate() {
         let c = Config::from_toml_str("[models]\ndir = \"src\"\n").unwrap();
-        assert_eq!(c.connect.port(), 14540);
+        assert_eq!(c.connect, Endpoint::Udp(([127, 0, 0, 1], 14540).into()));
+        assert!(c.signing_key.is_none());
         assert_eq!(c.supervisor.engage, EngageMode::OnFault);
         assert_eq!(c.models.policy_path(3), PathBuf::from("src/policy_3.onnx"));
     }

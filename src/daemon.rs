@@ -13,6 +13,11 @@
 //!   autopilot that answers only its last peer streams to us again; none for
 //!   `link.link_timeout_ms`: link lost — the daemon stops overriding (the
 //!   autopilot's override timeout gives it the motors) and says so;
+//! - systemd (when started with `Type=notify`, see [`crate::notify`]): READY=1
+//!   at the first packet accepted from the autopilot (the link is up), STATUS=
+//!   on link loss and return, WATCHDOG=1 from this loop every half
+//!   `WATCHDOG_USEC` (so a loop that hangs is restarted), STOPPING=1 on the
+//!   way out;
 //! - shutdown (the token): while engaged, the daemon stops overriding at
 //!   once, sends a STATUSTEXT, and returns; the autopilot takes the motors
 //!   after its override timeout (there is nothing better to do on a
@@ -30,6 +35,7 @@ use tokio_util::sync::CancellationToken;
 use crate::actuator::ActuatorBackend;
 use crate::core::supervisor::{Core, Event, Mode};
 use crate::link::{self, LinkCounts, MavLink, Transport};
+use crate::notify::Notifier;
 
 /// What a run did (for tests and the exit summary).
 #[derive(Debug, Clone, Default)]
@@ -78,10 +84,20 @@ pub async fn run_loop<T: Transport>(
     mut actuator: Box<dyn ActuatorBackend>,
     config: LoopConfig,
     mut record: Record,
+    notifier: Option<Notifier>,
     shutdown: CancellationToken,
 ) -> std::io::Result<RunReport> {
     let target = link.autopilot();
     let mut report = RunReport::default();
+    let mut ready = false;
+    let watchdog = notifier.as_ref().and_then(Notifier::watchdog_interval);
+    let mut last_watchdog: Option<Instant> = None;
+    // A notification that cannot be delivered is not the daemon's failure: ignored.
+    let say = |f: &dyn Fn(&Notifier) -> std::io::Result<()>| {
+        if let Some(n) = notifier.as_ref() {
+            let _ = f(n);
+        }
+    };
     let mut last_heartbeat = Instant::now() - Duration::from_secs(10);
     let mut last_telemetry = Instant::now();
     let mut last_reclaim = Instant::now();
@@ -108,6 +124,12 @@ pub async fn run_loop<T: Transport>(
         msgs
     };
     loop {
+        if let Some(every) = watchdog {
+            if last_watchdog.is_none_or(|t| Instant::now() - t >= every) {
+                say(&|n| n.watchdog());
+                last_watchdog = Some(Instant::now());
+            }
+        }
         if Instant::now() - last_heartbeat >= Duration::from_secs(1) {
             let engaged = matches!(core.mode(), Mode::Engaged { .. });
             let _ = link.send(&link::heartbeat(engaged)).await;
@@ -131,6 +153,7 @@ pub async fn run_loop<T: Transport>(
             if events.is_empty() {
                 tracing::warn!(t_s = t.as_secs_f64(), "link lost: no telemetry");
             }
+            say(&|n| n.status("link lost: no telemetry from the autopilot"));
             emit(&mut link, &mut events, &mut report, &mut record).await;
         }
         let message = tokio::select! {
@@ -145,6 +168,11 @@ pub async fn run_loop<T: Transport>(
             }
             continue;
         };
+        if !ready {
+            ready = true;
+            tracing::info!("link up: hearing the autopilot");
+            say(&|n| n.ready("monitoring: hearing the autopilot"));
+        }
         let Some(sample) = link::telemetry(&message) else {
             continue;
         };
@@ -152,6 +180,7 @@ pub async fn run_loop<T: Transport>(
         if link_lost {
             link_lost = false;
             tracing::info!("link back");
+            say(&|n| n.status("link back"));
         }
         match &message {
             MavMessage::ATTITUDE_QUATERNION(_) => counts[0] += 1,
@@ -212,6 +241,7 @@ pub async fn run_loop<T: Transport>(
     report.ticks = core.ticks;
     report.stale_ticks = core.stale_ticks;
     report.link = link.counts;
+    say(&|n| n.stopping("shutting down"));
     if let Some(r) = record.as_mut() {
         let _ = r.flush();
     }

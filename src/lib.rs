@@ -14,6 +14,7 @@ pub mod config;
 pub mod core;
 pub mod daemon;
 pub mod link;
+pub mod notify;
 pub mod policy;
 
 use std::time::Duration;
@@ -22,8 +23,36 @@ pub use config::{Config, ConfigError};
 pub use daemon::RunReport;
 use tokio_util::sync::CancellationToken;
 
+/// Why the daemon could not start (or stopped on an I/O error).
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// A model could not be loaded or does not match the configuration.
+    #[error(transparent)]
+    Model(#[from] policy::ModelError),
+    /// The residual detector could not be built for the airframe.
+    #[error("detector: {0}")]
+    Detector(String),
+    /// The link could not be opened.
+    #[error(transparent)]
+    Link(#[from] link::LinkError),
+    /// The decision record file.
+    #[error("--record {}: {source}", path.display())]
+    Record {
+        /// The file.
+        path: std::path::PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// systemd's notification socket.
+    #[error(transparent)]
+    Notify(#[from] notify::NotifyError),
+    /// The link failed while running.
+    #[error("link: {0}")]
+    Io(#[from] std::io::Error),
+}
+
 /// Build the decision core of `config`: loads and checks every model.
-pub fn build_core(config: &Config) -> anyhow::Result<core::supervisor::Core> {
+pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
     let policies = policy::Policies::load(
         &config.models,
         &config.airframe,
@@ -35,7 +64,8 @@ pub fn build_core(config: &Config) -> anyhow::Result<core::supervisor::Core> {
         s.gyro_noise_rad_s,
         s.residual_threshold,
         s.residual_ticks,
-    )?;
+    )
+    .map_err(|e| RunError::Detector(e.to_string()))?;
     Ok(core::supervisor::Core::new(
         config.airframe.clone(),
         s.clone(),
@@ -46,27 +76,55 @@ pub fn build_core(config: &Config) -> anyhow::Result<core::supervisor::Core> {
 
 /// Run the daemon until `shutdown` is cancelled: models are loaded and
 /// checked first (an error here means no MAVLink traffic at all), then the
-/// UDP link to `config.connect` is opened and the loop runs.
-pub async fn run(config: Config, shutdown: CancellationToken) -> anyhow::Result<RunReport> {
+/// link to `config.connect` (UDP or serial) is opened and the loop runs.
+pub async fn run(config: Config, shutdown: CancellationToken) -> Result<RunReport, RunError> {
     let core = build_core(&config)?;
-    let transport = link::UdpTransport::connect(config.connect).await?;
+    let notifier = notify::Notifier::from_env()?;
+    match &config.connect {
+        link::Endpoint::Udp(address) => {
+            let address = *address;
+            let udp_err = |source| link::LinkError::Udp { address, source };
+            let transport = link::UdpTransport::connect(address).await.map_err(udp_err)?;
+            let local = transport.local_addr().map_err(udp_err)?;
+            tracing::info!(local = %local, "udp socket open");
+            serve(&config, core, transport, notifier, shutdown).await
+        }
+        link::Endpoint::Serial { path, baud } => {
+            let transport = link::SerialTransport::open(path, *baud)?;
+            serve(&config, core, transport, notifier, shutdown).await
+        }
+    }
+}
+
+/// The loop of [`run`] over an open transport.
+async fn serve<T: link::Transport>(
+    config: &Config,
+    core: core::supervisor::Core,
+    transport: T,
+    notifier: Option<notify::Notifier>,
+    shutdown: CancellationToken,
+) -> Result<RunReport, RunError> {
+    let l = &config.link;
     tracing::info!(
         autopilot = %config.connect,
-        local = %transport.local_addr()?,
+        signing = config.signing_key.is_some(),
         engage = ?config.supervisor.engage,
         after_fault = ?config.supervisor.after_fault,
         "propguard running"
     );
-    let l = &config.link;
     let mav = link::MavLink::new(
         transport,
         (l.system_id, l.component_id),
         (l.autopilot_system_id, l.autopilot_component_id),
         Duration::from_millis(l.recv_timeout_ms),
-    );
-    let record: Option<Box<dyn std::io::Write + Send>> = match &config.log.record {
+    )
+    .with_signing(config.signing_key.as_ref());
+    let record: daemon::Record = match &config.log.record {
         Some(p) => Some(Box::new(std::io::BufWriter::new(
-            std::fs::File::create(p).map_err(|e| anyhow::anyhow!("--record {}: {e}", p.display()))?,
+            std::fs::File::create(p).map_err(|source| RunError::Record {
+                path: p.clone(),
+                source,
+            })?,
         ))),
         None => None,
     };
@@ -81,8 +139,22 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> anyhow::Result<
         Box::new(actuator::SetActuatorControlTarget),
         loop_config,
         record,
+        notifier,
         shutdown,
     )
     .await?;
+    let c = &report.link;
+    tracing::info!(
+        ticks = report.ticks,
+        stale_ticks = report.stale_ticks,
+        commands = report.commands_sent,
+        accepted = c.accepted,
+        wrong_sender = c.wrong_sender,
+        garbage = c.garbage,
+        unsigned = c.unsigned,
+        bad_signature = c.bad_signature,
+        sent = c.sent,
+        "propguard stopped"
+    );
     Ok(report)
 }

@@ -13,7 +13,8 @@ fn main() -> anyhow::Result<()> {
                 .build()?;
             runtime.block_on(async {
                 let shutdown = propguard::cli::shutdown_on_signals();
-                propguard::run(config, shutdown).await.map(|_| ())
+                propguard::run(config, shutdown).await?;
+                anyhow::Ok(())
             })
         }
         Command::Bench(args) => propguard::bench::main(&args),
