@@ -5,6 +5,31 @@
 use std::path::Path;
 use std::process::Command;
 
+/// The daemon speaks sd_notify (src/notify.rs): the unit must ask for it and
+/// arm the watchdog, or systemd neither waits for READY=1 nor restarts a hung loop.
+#[test]
+fn the_unit_uses_notify_and_the_watchdog() {
+    let unit =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/propguard.service"))
+            .unwrap();
+    let has = |line: &str| unit.lines().any(|l| l.trim() == line);
+    assert!(has("Type=notify"), "Type=notify missing");
+    assert!(has("NotifyAccess=main"), "NotifyAccess=main missing");
+    let watchdog = unit
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("WatchdogSec="))
+        .expect("WatchdogSec= missing");
+    assert!(!watchdog.is_empty() && watchdog != "0", "WatchdogSec={watchdog}");
+    let families = unit
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("RestrictAddressFamilies="))
+        .unwrap_or("");
+    assert!(
+        families.split_whitespace().any(|f| f == "AF_UNIX"),
+        "sd_notify needs AF_UNIX"
+    );
+}
+
 #[test]
 fn the_unit_file_verifies() {
     if Command::new("systemd-analyze").arg("--version").output().is_err() {
