@@ -153,7 +153,11 @@ pub async fn run_loop<T: Transport>(
             if events.is_empty() {
                 tracing::warn!(t_s = t.as_secs_f64(), "link lost: no telemetry");
             }
-            say(&|n| n.status("link lost: no telemetry from the autopilot"));
+            if ready {
+                say(&|n| n.status("link lost: no telemetry from the autopilot"));
+            } else {
+                say(&|n| n.status("waiting for the autopilot's telemetry"));
+            }
             emit(&mut link, &mut events, &mut report, &mut record).await;
         }
         let message = tokio::select! {
@@ -168,6 +172,7 @@ pub async fn run_loop<T: Transport>(
             }
             continue;
         };
+        let was_ready = ready;
         if !ready {
             ready = true;
             tracing::info!("link up: hearing the autopilot");
@@ -179,8 +184,10 @@ pub async fn run_loop<T: Transport>(
         last_telemetry = Instant::now();
         if link_lost {
             link_lost = false;
-            tracing::info!("link back");
-            say(&|n| n.status("link back"));
+            if was_ready {
+                tracing::info!("link back");
+                say(&|n| n.status("link back"));
+            }
         }
         match &message {
             MavMessage::ATTITUDE_QUATERNION(_) => counts[0] += 1,

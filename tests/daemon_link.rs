@@ -1,0 +1,614 @@
+//! The daemon's link edge against real peers on this machine, without models:
+//! a serial exchange over a pseudo-terminal pair, signing over loopback UDP
+//! (a raw sender and propguard-sitl), the service loop against a scripted
+//! autopilot (stale telemetry → no commands; wrong senders and garbage
+//! ignored), systemd notification from the loop, and the binary's start-up
+//! refusals. The policies here are constant stand-ins (the real ONNX
+//! policies fly in daemon_sitl.rs), so none of this needs ONNX Runtime.
+
+mod common;
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
+use mavlink::{MavHeader, MavlinkReader, MavlinkVersion};
+use propguard::config::{EngageMode, SupervisorConfig};
+use propguard::core::supervisor::{Core, Event};
+use propguard::daemon::{run_loop, LoopConfig, RunReport};
+use propguard::link::{self, MavLink, SerialTransport, SigningKey, UdpTransport};
+use propguard::notify::Notifier;
+use propguard::policy::{ModelError, Policies, PolicyInfo, PolicyModel};
+use propguard_core::motors::{Motor, MotorHealth};
+use propguard_core::observation::LAYOUT_V1_LEN;
+use propguard_core::Airframe;
+use tokio::net::UdpSocket;
+use tokio_util::sync::CancellationToken;
+
+const KEY: [u8; 32] = [0x5a; 32];
+const AUTOPILOT: MavHeader = MavHeader {
+    system_id: 1,
+    component_id: 1,
+    sequence: 0,
+};
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("propguard-link-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn frame(header: MavHeader, m: &MavMessage, signing: Option<&mavlink::SigningData>) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    mavlink::write_v2_msg_signed(&mut bytes, header, m, signing).unwrap();
+    bytes
+}
+
+fn signing(key: [u8; 32]) -> mavlink::SigningData {
+    mavlink::SigningData::from_config(mavlink::SigningConfig::new(key, 0, true, false))
+}
+
+fn decode_all(bytes: &[u8], signing: Option<&mavlink::SigningData>) -> Vec<(MavHeader, MavMessage)> {
+    let mut reader = MavlinkReader::new(bytes);
+    let mut out = Vec::new();
+    while let Ok(m) = reader.read_message_signed::<MavMessage>(MavlinkVersion::V2, signing) {
+        out.push(m);
+    }
+    out
+}
+
+// ---------------------------------------------------------------- serial
+
+#[test]
+fn a_real_exchange_over_a_pseudo_terminal() {
+    rt().block_on(async {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        use tokio_serial::SerialPort;
+        // The autopilot holds the master side; the daemon opens the slave by its path.
+        let (mut master, slave) = tokio_serial::SerialStream::pair().expect("pseudo-terminal pair");
+        let path = PathBuf::from(slave.name().expect("slave pty name"));
+        let transport = SerialTransport::open(&path, 921_600).expect("open the pty by path");
+        let key = SigningKey::from_bytes(KEY);
+        let mut daemon =
+            MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(200)).with_signing(Some(&key));
+
+        // Daemon → autopilot: a signed HEARTBEAT, read off the master.
+        daemon.send(&link::heartbeat(false)).await.unwrap();
+        let mut got = Vec::new();
+        let mut buf = [0u8; 512];
+        let sig = signing(KEY);
+        let heard = tokio::time::timeout(Duration::from_secs(2), async {
+            loop {
+                let n = master.read(&mut buf).await.unwrap();
+                got.extend_from_slice(&buf[..n]);
+                let msgs = decode_all(&got, Some(&sig));
+                if !msgs.is_empty() {
+                    return msgs;
+                }
+            }
+        })
+        .await
+        .expect("the daemon's HEARTBEAT on the wire");
+        assert_eq!(heard[0].0.component_id, 191);
+        assert!(matches!(heard[0].1, MavMessage::HEARTBEAT(_)));
+
+        // Autopilot → daemon: 20 signed packets written in 7-byte pieces with line noise between.
+        let sig_ap = signing(KEY);
+        let mut wire = b"\x00\xfd noise".to_vec();
+        for i in 0..20u32 {
+            let m = MavMessage::ATTITUDE_QUATERNION(dialect::ATTITUDE_QUATERNION_DATA {
+                time_boot_ms: 10 * i,
+                q1: 1.0,
+                ..Default::default()
+            });
+            wire.extend(frame(AUTOPILOT, &m, Some(&sig_ap)));
+        }
+        for piece in wire.chunks(7) {
+            master.write_all(piece).await.unwrap();
+            master.flush().await.unwrap();
+        }
+        let mut times = Vec::new();
+        while let Some(m) = daemon.recv().await.unwrap() {
+            if let MavMessage::ATTITUDE_QUATERNION(d) = m {
+                times.push(d.time_boot_ms);
+            }
+        }
+        assert_eq!(
+            times,
+            (0..20).map(|i| 10 * i).collect::<Vec<_>>(),
+            "{:?}",
+            daemon.counts
+        );
+        drop(slave);
+    });
+}
+
+// ---------------------------------------------------------------- signing over UDP
+
+/// A stand-in autopilot on a loopback port: learns the daemon's address from its first datagram.
+struct RawAutopilot {
+    socket: UdpSocket,
+}
+
+impl RawAutopilot {
+    async fn bind() -> RawAutopilot {
+        RawAutopilot {
+            socket: UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+        }
+    }
+
+    fn addr(&self) -> SocketAddr {
+        self.socket.local_addr().unwrap()
+    }
+
+    /// Wait for the daemon's first datagram and talk only to it from then on.
+    async fn accept(&self) -> Vec<u8> {
+        let mut buf = vec![0u8; 2048];
+        let (n, from) = tokio::time::timeout(Duration::from_secs(5), self.socket.recv_from(&mut buf))
+            .await
+            .expect("the daemon spoke")
+            .unwrap();
+        self.socket.connect(from).await.unwrap();
+        buf.truncate(n);
+        buf
+    }
+
+    async fn send(&self, bytes: &[u8]) {
+        self.socket.send(bytes).await.unwrap();
+    }
+}
+
+#[test]
+fn over_udp_only_validly_signed_packets_from_the_autopilot_are_heard() {
+    rt().block_on(async {
+        let ap = RawAutopilot::bind().await;
+        let transport = UdpTransport::connect(ap.addr()).await.unwrap();
+        let key = SigningKey::from_bytes(KEY);
+        let mut daemon =
+            MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(50)).with_signing(Some(&key));
+        daemon.send(&link::heartbeat(false)).await.unwrap();
+        let first = ap.accept().await;
+        let sig = signing(KEY);
+        assert_eq!(decode_all(&first, Some(&sig)).len(), 1, "the daemon signs");
+        assert!(
+            decode_all(&first, Some(&signing([1; 32]))).is_empty(),
+            "...with its key"
+        );
+
+        let hb = link::heartbeat(false);
+        let stranger = MavHeader {
+            system_id: 7,
+            ..AUTOPILOT
+        };
+        ap.send(&frame(AUTOPILOT, &hb, None)).await; // unsigned
+        ap.send(&frame(AUTOPILOT, &hb, Some(&signing([1; 32])))).await; // another key
+        ap.send(&frame(stranger, &hb, Some(&sig))).await; // signed, wrong system
+        ap.send(b"\xfd\x01\x02 not mavlink").await; // garbage
+        ap.send(&frame(AUTOPILOT, &link::statustext(6, "signed"), Some(&sig)))
+            .await;
+        let mut heard = Vec::new();
+        while let Some(m) = daemon.recv().await.unwrap() {
+            heard.push(m);
+        }
+        assert_eq!(heard.len(), 1, "{heard:?}");
+        assert!(matches!(heard[0], MavMessage::STATUSTEXT(_)));
+        let c = daemon.counts;
+        assert_eq!(
+            (c.accepted, c.unsigned, c.bad_signature, c.wrong_sender, c.garbage),
+            (1, 1, 1, 1, 1),
+            "{c:?}"
+        );
+    });
+}
+
+// ---------------------------------------------------------------- the loop against peers
+
+/// Always the same action.
+#[derive(Debug)]
+struct Constant(PolicyInfo);
+
+impl PolicyModel for Constant {
+    fn info(&self) -> &PolicyInfo {
+        &self.0
+    }
+    fn act(&mut self, _obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
+        out.fill(0.0);
+        Ok(())
+    }
+}
+
+fn constant(canonical: MotorHealth) -> Box<dyn PolicyModel> {
+    Box::new(Constant(PolicyInfo {
+        path: "constant".into(),
+        motors: canonical.working_count(),
+        canonical,
+        action_scale_n: 2.25,
+        action_delay_steps: 0,
+        airframe: "paper".into(),
+        commit: None,
+    }))
+}
+
+/// A decision core with the real residual detector and constant policies.
+fn stand_in_core(engage: EngageMode) -> Core {
+    let airframe = Airframe::paper();
+    let config = SupervisorConfig {
+        engage,
+        ..SupervisorConfig::default()
+    };
+    let detector = propguard::core::detector::Residual::new(
+        &airframe,
+        config.gyro_noise_rad_s,
+        config.residual_threshold,
+        config.residual_ticks,
+    )
+    .unwrap();
+    let m1 = MotorHealth::ALL_WORKING.with_failed(Motor::M1);
+    let policies = Policies {
+        four: Some(constant(MotorHealth::ALL_WORKING)),
+        three: Some(constant(m1)),
+        two: Some(constant(m1.with_failed(Motor::M2))),
+    };
+    Core::new(airframe, config, Box::new(detector), policies)
+}
+
+fn loop_config() -> LoopConfig {
+    LoopConfig {
+        stream_hz: 100.0,
+        reclaim_after: Duration::from_millis(15),
+        link_timeout: Duration::from_millis(500),
+    }
+}
+
+/// Start the loop over UDP to `autopilot`; returns its stop token and result.
+fn spawn_loop(
+    autopilot: SocketAddr,
+    core: Core,
+    key: Option<SigningKey>,
+    notifier: Option<Notifier>,
+) -> (CancellationToken, tokio::task::JoinHandle<RunReport>) {
+    let token = CancellationToken::new();
+    let stop = token.clone();
+    let handle = tokio::spawn(async move {
+        let transport = UdpTransport::connect(autopilot).await.unwrap();
+        let mav =
+            MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(20)).with_signing(key.as_ref());
+        run_loop(
+            mav,
+            core,
+            Box::new(propguard::actuator::SetActuatorControlTarget),
+            loop_config(),
+            None,
+            notifier,
+            stop,
+        )
+        .await
+        .expect("loop")
+    });
+    (token, handle)
+}
+
+/// One 10 ms step of a hovering vehicle at 5 m (vehicle time `ms`).
+fn hover_step(ms: u32, with_position: bool) -> Vec<MavMessage> {
+    let mut out = vec![MavMessage::ATTITUDE_QUATERNION(
+        dialect::ATTITUDE_QUATERNION_DATA {
+            time_boot_ms: ms,
+            q1: 1.0,
+            ..Default::default()
+        },
+    )];
+    if with_position {
+        out.push(MavMessage::LOCAL_POSITION_NED(dialect::LOCAL_POSITION_NED_DATA {
+            time_boot_ms: ms,
+            z: -5.0,
+            ..Default::default()
+        }));
+    }
+    let mut actuator = [0.0f32; 32];
+    actuator[..4].fill(0.45);
+    out.push(MavMessage::ACTUATOR_OUTPUT_STATUS(
+        dialect::ACTUATOR_OUTPUT_STATUS_DATA {
+            time_usec: u64::from(ms) * 1000,
+            active: 4,
+            actuator,
+        },
+    ));
+    if ms % 100 == 0 {
+        out.push(MavMessage::HEARTBEAT(dialect::HEARTBEAT_DATA {
+            mavtype: dialect::MavType::MAV_TYPE_QUADROTOR,
+            autopilot: dialect::MavAutopilot::MAV_AUTOPILOT_PX4,
+            base_mode: dialect::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+            system_status: dialect::MavState::MAV_STATE_ACTIVE,
+            mavlink_version: 3,
+            custom_mode: 0,
+        }));
+        out.push(MavMessage::EXTENDED_SYS_STATE(dialect::EXTENDED_SYS_STATE_DATA {
+            vtol_state: dialect::MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+            landed_state: dialect::MavLandedState::MAV_LANDED_STATE_IN_AIR,
+        }));
+    }
+    out
+}
+
+/// Overrides the autopilot got while it played `steps` 10 ms steps; `position(step)`
+/// says whether that step has LOCAL_POSITION_NED; every step also carries a
+/// packet from another system and a garbage datagram.
+async fn play(ap: &RawAutopilot, steps: u32, position: impl Fn(u32) -> bool) -> Vec<u32> {
+    let stranger = MavHeader {
+        system_id: 42,
+        component_id: 1,
+        sequence: 0,
+    };
+    let mut overrides_at = Vec::new();
+    let mut buf = vec![0u8; 2048];
+    let start = tokio::time::Instant::now();
+    for step in 0..steps {
+        let ms = 10 * (step + 1);
+        for m in hover_step(ms, position(step)) {
+            ap.send(&frame(AUTOPILOT, &m, None)).await;
+        }
+        // A stranger's takeover attempt and line noise: both must be ignored.
+        ap.send(&frame(stranger, &link::heartbeat(false), None)).await;
+        ap.send(&[0xfd, 0x09, 0x00, 0x00, 0x00, 0x01, 0x01, 0x1e]).await;
+        let next = start + Duration::from_millis(u64::from(ms));
+        while let Ok(Ok(n)) = tokio::time::timeout_at(next, ap.socket.recv(&mut buf)).await {
+            for (_, m) in decode_all(&buf[..n], None) {
+                if matches!(m, MavMessage::SET_ACTUATOR_CONTROL_TARGET(_)) {
+                    overrides_at.push(step);
+                }
+            }
+        }
+    }
+    overrides_at
+}
+
+#[test]
+fn stale_telemetry_stops_the_commands_and_strangers_and_garbage_are_ignored() {
+    rt().block_on(async {
+        let ap = RawAutopilot::bind().await;
+        let (token, handle) = spawn_loop(ap.addr(), stand_in_core(EngageMode::Always), None, None);
+        ap.accept().await;
+        // 1 s fresh, 1 s without position (stale after 50 ms), 1 s fresh again.
+        let overrides = play(&ap, 300, |step| !(100..200).contains(&step)).await;
+        token.cancel();
+        let report = handle.await.unwrap();
+        let count = |r: std::ops::Range<u32>| overrides.iter().filter(|s| r.contains(s)).count();
+        eprintln!(
+            "overrides: fresh {} / stale {} / fresh again {}; stale ticks {}; link {:?}; events {:?}",
+            count(0..100),
+            count(110..200),
+            count(200..300),
+            report.stale_ticks,
+            report.link,
+            report.events
+        );
+        assert!(count(10..100) > 70, "no commands while fresh: {}", count(10..100));
+        assert_eq!(count(110..200), 0, "commands from stale state");
+        assert!(
+            count(210..300) > 70,
+            "commands did not resume: {}",
+            count(210..300)
+        );
+        assert!(report.events.iter().any(|e| matches!(e, Event::Stale { .. })));
+        assert!(report.stale_ticks >= 80, "stale ticks {}", report.stale_ticks);
+        assert!(report.link.wrong_sender >= 290, "{:?}", report.link);
+        assert!(report.link.garbage >= 290, "{:?}", report.link);
+        assert!(
+            !report
+                .events
+                .iter()
+                .any(|e| matches!(e, Event::Released { reason, .. } if reason != "daemon shutting down")),
+            "{:?}",
+            report.events
+        );
+    });
+}
+
+#[test]
+fn the_loop_says_ready_once_it_hears_the_autopilot_and_pings_the_watchdog() {
+    use std::os::unix::net::UnixDatagram;
+    let dir = temp_dir("notify");
+    let path = dir.join("notify.sock");
+    let systemd = UnixDatagram::bind(&path).unwrap();
+    systemd.set_nonblocking(true).unwrap();
+    let drain = |systemd: &UnixDatagram| {
+        let mut got = Vec::new();
+        let mut buf = [0u8; 256];
+        while let Ok(n) = systemd.recv(&mut buf) {
+            got.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+        }
+        got
+    };
+    // WATCHDOG_USEC = 200 ms: a ping every 100 ms.
+    let notifier = Notifier::from_vars(Some(path.into()), Some("200000".into()), None, std::process::id())
+        .unwrap()
+        .unwrap();
+    let (silent, heard) = rt().block_on(async {
+        let ap = RawAutopilot::bind().await;
+        let (token, handle) = spawn_loop(
+            ap.addr(),
+            stand_in_core(EngageMode::OnFault),
+            None,
+            Some(notifier),
+        );
+        ap.accept().await;
+        tokio::time::sleep(Duration::from_millis(550)).await;
+        let silent = drain(&systemd);
+        play(&ap, 50, |_| true).await;
+        token.cancel();
+        handle.await.unwrap();
+        (silent, drain(&systemd))
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+    eprintln!("before telemetry: {silent:?}\nafter: {heard:?}");
+    assert!(
+        !silent.iter().any(|s| s.contains("READY=1")),
+        "ready before the autopilot was heard"
+    );
+    let pings = silent.iter().filter(|s| *s == "WATCHDOG=1").count();
+    assert!(
+        (4..=7).contains(&pings),
+        "{pings} watchdog pings in ~550 ms at a 100 ms interval"
+    );
+    assert!(
+        heard.iter().any(|s| s.starts_with("READY=1\nSTATUS=")),
+        "{heard:?}"
+    );
+    assert!(
+        heard.iter().any(|s| s == "WATCHDOG=1"),
+        "pings stopped: {heard:?}"
+    );
+    assert!(
+        heard.last().is_some_and(|s| s.starts_with("STOPPING=1")),
+        "{heard:?}"
+    );
+}
+
+/// propguard-sitl as the peer: with the same key the loop hears it at the
+/// full rate it asked for (so the SITL took the signed requests); against an
+/// unsigned or wrongly keyed SITL it hears nothing and commands nothing.
+#[test]
+fn signing_against_propguard_sitl() {
+    use propguard_sitl::server::{LinkAddress, ServerConfig, ServerThread, Speed};
+    let fly = |sitl_key: Option<[u8; 32]>| {
+        let mut config = ServerConfig::new(
+            LinkAddress::Listen(([127, 0, 0, 1], 0).into()),
+            propguard_sitl::SimConfig::new(Airframe::paper()),
+        );
+        config.speed = Speed::Factor(2.0);
+        config.duration_s = Some(4.0);
+        config.signing_key = sitl_key;
+        let server = ServerThread::spawn(config).expect("sitl");
+        let addr = server.local_addr();
+        let report = rt().block_on(async {
+            let core = stand_in_core(EngageMode::OnFault);
+            let (token, handle) = spawn_loop(addr, core, Some(SigningKey::from_bytes(KEY)), None);
+            tokio::time::sleep(Duration::from_millis(1800)).await;
+            token.cancel();
+            handle.await.unwrap()
+        });
+        let summary = server
+            .join_timeout(Duration::from_secs(20))
+            .expect("sitl summary");
+        (report, summary)
+    };
+    let (report, summary) = fly(Some(KEY));
+    eprintln!(
+        "same key: streams {:?} Hz, link {:?}, SITL heard {} daemon heartbeats",
+        report.stream_hz, report.link, summary.vehicle.counts.gcs_heartbeats
+    );
+    assert!(
+        report.stream_hz.iter().all(|&hz| hz > 90.0),
+        "{:?}",
+        report.stream_hz
+    );
+    assert_eq!((report.link.unsigned, report.link.bad_signature), (0, 0));
+    assert!(
+        summary.vehicle.counts.gcs_heartbeats >= 1,
+        "the SITL ignored the signed daemon"
+    );
+
+    for (name, key) in [("unsigned", None), ("other key", Some([3u8; 32]))] {
+        let (report, summary) = fly(key);
+        eprintln!("{name} SITL: link {:?}, ticks {}", report.link, report.ticks);
+        assert_eq!(report.link.accepted, 0, "{name}: {:?}", report.link);
+        assert!(
+            report.link.unsigned + report.link.bad_signature > 50,
+            "{name}: {:?}",
+            report.link
+        );
+        assert_eq!((report.ticks, report.commands_sent), (0, 0), "{name}");
+        if key.is_some() {
+            assert_eq!(
+                summary.vehicle.counts.gcs_heartbeats, 0,
+                "{name}: the SITL took a foreign signature"
+            );
+        }
+    }
+}
+
+// ---------------------------------------------------------------- the binary's refusals
+
+fn propguard(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_propguard"))
+        .args(args)
+        .env_remove("NOTIFY_SOCKET")
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_bad_signing_key_file_is_refused_before_any_traffic_naming_the_file() {
+    let dir = temp_dir("keys");
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx");
+    let write = |name: &str, bytes: &[u8], mode: u32| {
+        use std::os::unix::fs::PermissionsExt;
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+        p
+    };
+    let cases = [
+        (write("open.key", &[1u8; 32], 0o644), "0644"),
+        (write("short.key", &[1u8; 31], 0o600), "31 bytes"),
+        (dir.join("missing.key"), "cannot read it"),
+    ];
+    for (key, says) in cases {
+        let out = propguard(&[
+            "run",
+            "--connect",
+            "udp:127.0.0.1:9",
+            "--models",
+            models.to_str().unwrap(),
+            "--signing-key",
+            key.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{key:?} accepted");
+        assert!(
+            err.contains(key.to_str().unwrap()) && err.contains(says) && err.contains("link.signing_key"),
+            "{err}"
+        );
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_bad_connect_url_or_a_missing_serial_device_is_a_clear_error() {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx");
+    let models = models.to_str().unwrap();
+    let out = propguard(&["run", "--connect", "serial:/dev/ttyS0", "--models", models]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("link.connect") && err.contains("serial:DEVICE:BAUD"),
+        "{err}"
+    );
+    // The serial port opens after the models load: that needs ONNX Runtime.
+    if !common::ort_dylib_set() {
+        return;
+    }
+    let out = propguard(&[
+        "run",
+        "--connect",
+        "serial:/dev/propguard-no-such-tty:921600",
+        "--models",
+        models,
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "started without its serial port");
+    assert!(
+        err.contains("/dev/propguard-no-such-tty") && err.contains("921600"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+}
