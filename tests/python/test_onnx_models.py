@@ -1,4 +1,4 @@
-"""Every exported model, run through ONNX Runtime, equals the trainer's network.
+"""Every exported model (policies and LSTM detectors), run through ONNX Runtime, equals the trainer's network.
 
 The Rust test train/tests/onnx_export.rs writes, for the smoke-trained policy
 and for every committed onnx/policy_*.onnx, the inputs and the outputs the
@@ -25,6 +25,9 @@ def test_references_exist():
 def test_onnx_runtime_matches_trainer(ref):
     r = json.loads(ref.read_text())
     sess = ort.InferenceSession(r["model"], providers=["CPUExecutionProvider"])
+    if r.get("kind") == "detector":
+        check_detector(sess, r)
+        return
     obs = np.asarray(r["obs"], dtype=np.float32).reshape(r["rows"], 18)
     (out,) = sess.run(["action"], {"obs": obs})
     want = np.asarray(r["expected"], dtype=np.float32).reshape(r["rows"], r["outputs"])
@@ -34,3 +37,17 @@ def test_onnx_runtime_matches_trainer(ref):
     assert meta["kind"] == "policy"
     assert meta["observation_layout"] == "v1"
     assert int(meta["motors"]) == r["outputs"]
+
+
+def check_detector(sess, r):
+    """An LSTM detector: logits and softmax probabilities of [N, T, F] windows."""
+    window = np.asarray(r["window"], dtype=np.float32).reshape(r["rows"], r["steps"], r["features"])
+    logits, probs = sess.run(["logits", "probabilities"], {"window": window})
+    want = np.asarray(r["expected_logits"], dtype=np.float32).reshape(r["rows"], r["classes"])
+    assert logits.shape == want.shape
+    assert np.max(np.abs(logits - want)) <= r["tolerance"], np.max(np.abs(logits - want))
+    e = np.exp(want - want.max(axis=1, keepdims=True))
+    assert np.max(np.abs(probs - e / e.sum(axis=1, keepdims=True))) <= r["tolerance"]
+    meta = sess.get_modelmeta().custom_metadata_map
+    assert meta["kind"] == "detector"
+    assert int(meta["window_steps"]) == r["steps"]

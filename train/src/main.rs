@@ -32,6 +32,17 @@ enum Command {
     /// Evaluation campaigns; each prints JSON last and writes it to --out.
     #[command(subcommand)]
     Eval(EvalCommand),
+    /// LSTM fault detectors: datasets and training.
+    #[command(subcommand)]
+    Detector(DetectorCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum DetectorCommand {
+    /// Fly and record a detection dataset (failure and healthy flights).
+    Dataset(propguard_train::detection::learned::DatasetArgs),
+    /// Train an LSTM detector on datasets, calibrate its debounce, export ONNX.
+    Train(propguard_train::detection::learned::TrainArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -320,15 +331,7 @@ fn export(args: &ExportArgs) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(&args.agent).with_context(|| format!("{}", args.agent.display()))?;
     let agent: propguard_train::ppo::Agent = serde_json::from_str(&text)?;
     let health = MotorHealth::from_mask(agent.health_mask).context("agent has a bad health mask")?;
-    let commit = std::process::Command::new("git")
-        .args(["rev-parse", "--short", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map_or_else(
-            || "unknown".to_string(),
-            |o| String::from_utf8_lossy(&o.stdout).trim().to_string(),
-        );
+    let commit = git_commit();
     let mut meta = propguard_train::onnx::policy_metadata(&agent, health, &args.training_command, &commit);
     for kv in &args.meta {
         let (k, v) = kv
@@ -558,6 +561,26 @@ fn curve(args: &CurveArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The short commit hash of the working tree, or "unknown".
+fn git_commit() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "--short", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map_or_else(
+            || "unknown".to_string(),
+            |o| String::from_utf8_lossy(&o.stdout).trim().to_string(),
+        )
+}
+
+/// This process's command line, for model metadata (program name shortened).
+fn command_line() -> String {
+    let mut args: Vec<String> = std::env::args().skip(1).collect();
+    args.insert(0, "propguard-train".into());
+    args.join(" ")
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Policy(args) => train_policy(&args),
@@ -566,5 +589,11 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(EvalCommand::FailureRate(args)) => eval_failure_rate(&args),
         Command::Eval(EvalCommand::Tracking(args)) => eval_tracking(&args),
         Command::Eval(EvalCommand::Detection(args)) => propguard_train::detection::run_detection_eval(&args),
+        Command::Detector(DetectorCommand::Dataset(args)) => {
+            propguard_train::detection::learned::run_dataset(&args, &command_line())
+        }
+        Command::Detector(DetectorCommand::Train(args)) => {
+            propguard_train::detection::learned::run_train(&args, &command_line(), &git_commit())
+        }
     }
 }

@@ -69,7 +69,7 @@ impl Cache {
 /// `c[m][n] = a[m][k]·b[k][n] + beta·c` with arbitrary strides of `a` and `b`
 /// (element strides: row `rs*`, column `cs*`); `c` is dense row-major.
 #[allow(clippy::too_many_arguments)]
-fn gemm(
+pub(crate) fn gemm(
     m: usize,
     k: usize,
     n: usize,
@@ -255,7 +255,7 @@ impl Mlp {
 }
 
 /// Adam (Kingma & Ba) with bias correction.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Adam {
     m: Vec<f32>,
     v: Vec<f32>,

@@ -405,3 +405,214 @@ pub fn policy_metadata(
     }
     meta
 }
+
+/// ONNX gate chunk `k` (i, o, f, c) is our chunk `ONNX_GATE_FROM[k]` (ours: i, f, g, o).
+const ONNX_GATE_FROM: [usize; 4] = [0, 3, 1, 2];
+
+/// Reorder the four gate chunks of `rows` (each `4H` rows of `cols`) between
+/// our order and ONNX's (`to_onnx`) or back.
+fn reorder_gates(data: &[f32], hidden: usize, cols: usize, to_onnx: bool) -> Vec<f32> {
+    let mut out = vec![0.0; data.len()];
+    let chunk = hidden * cols;
+    for (k, &from) in ONNX_GATE_FROM.iter().enumerate() {
+        let (dst, src) = if to_onnx { (k, from) } else { (from, k) };
+        out[dst * chunk..(dst + 1) * chunk].copy_from_slice(&data[src * chunk..(src + 1) * chunk]);
+    }
+    out
+}
+
+/// The detector `net` over windows of `steps` ticks as an ONNX model:
+/// input `window [N, T, F]` (physical units, oldest tick first) →
+/// `Sub(mean) → Div(std)` → `Transpose [1,0,2]` → `LSTM` (→ `Squeeze` axis 1
+/// → next `LSTM`)… → last hidden state → `Squeeze` axis 0 → `Gemm(transB=1)`
+/// → `logits [N, C]` and `Softmax` → `probabilities [N, C]`.
+pub fn detector_model(
+    net: &crate::lstm::LstmClassifier,
+    steps: usize,
+    metadata: &[(String, String)],
+) -> ModelProto {
+    let mut g = GraphBuilder::new("propguard_detector");
+    let f = net.shape.inputs as i64;
+    let classes = net.shape.classes as i64;
+    g.input("window", &[None, Some(steps as i64), Some(f)]);
+    let mean = g.constant("input_mean", &[f], &net.input_mean);
+    let std = g.constant("input_std", &[f], &net.input_std);
+    let centred = g.node("Sub", &["window", &mean], None, vec![]);
+    let scaled = g.node("Div", &[&centred, &std], None, vec![]);
+    let mut x = g.node("Transpose", &[&scaled], None, vec![attr_ints("perm", &[1, 0, 2])]);
+    let axes1 = g.constant_i64("axes_1", &[1], &[1]);
+    let axes0 = g.constant_i64("axes_0", &[1], &[0]);
+    let layers = net.shape.hidden.len();
+    let mut last_h = String::new();
+    for l in 0..layers {
+        let p = net.layer(l);
+        let (h, i) = (p.hidden, p.input);
+        let w = reorder_gates(&net.params[p.w..p.r], h, i, true);
+        let r = reorder_gates(&net.params[p.r..p.b], h, h, true);
+        let mut b = reorder_gates(&net.params[p.b..p.b + 4 * h], h, 1, true);
+        b.extend(std::iter::repeat_n(0.0, 4 * h));
+        let w = g.constant(&format!("lstm{l}_w"), &[1, 4 * h as i64, i as i64], &w);
+        let r = g.constant(&format!("lstm{l}_r"), &[1, 4 * h as i64, h as i64], &r);
+        let b = g.constant(&format!("lstm{l}_b"), &[1, 8 * h as i64], &b);
+        let y = format!("lstm{l}_y");
+        let yh = format!("lstm{l}_yh");
+        let last = l + 1 == layers;
+        let outputs: [&str; 2] = [if last { "" } else { &y }, &yh];
+        g.node_multi(
+            "LSTM",
+            &[&x, &w, &r, &b],
+            &outputs,
+            vec![attr_int("hidden_size", h as i64)],
+        );
+        if !last {
+            x = g.node("Squeeze", &[&y, &axes1], None, vec![]);
+        }
+        last_h = yh;
+    }
+    let hidden = g.node("Squeeze", &[&last_h, &axes0], None, vec![]);
+    let (wh, bh) = net.head();
+    let top = net.shape.top() as i64;
+    let w = g.constant("head_w", &[classes, top], &net.params[wh..bh]);
+    let b = g.constant("head_b", &[classes], &net.params[bh..bh + classes as usize]);
+    let logits = g.node(
+        "Gemm",
+        &[&hidden, &w, &b],
+        Some("logits"),
+        vec![attr_int("transB", 1)],
+    );
+    g.node(
+        "Softmax",
+        &[&logits],
+        Some("probabilities"),
+        vec![attr_int("axis", 1)],
+    );
+    g.output("logits", &[None, Some(classes)]);
+    g.output("probabilities", &[None, Some(classes)]);
+    g.finish(metadata)
+}
+
+/// An integer-list attribute.
+pub fn attr_ints(name: &str, values: &[i64]) -> AttributeProto {
+    AttributeProto {
+        name: name.into(),
+        type_: AttributeType::INTS.into(),
+        ints: values.to_vec(),
+        ..Default::default()
+    }
+}
+
+/// A detector read back from an ONNX file written by [`detector_model`].
+#[derive(Debug, Clone)]
+pub struct DetectorFile {
+    /// The network with its normalization.
+    pub net: crate::lstm::LstmClassifier,
+    /// Window length (ticks).
+    pub steps: usize,
+    /// Metadata props.
+    pub metadata: Vec<(String, String)>,
+}
+
+impl DetectorFile {
+    /// Parse `bytes` of a detector model.
+    pub fn parse(bytes: &[u8]) -> anyhow::Result<DetectorFile> {
+        let model = ModelProto::parse_from_bytes(bytes)?;
+        let graph = model
+            .graph
+            .as_ref()
+            .ok_or_else(|| anyhow::anyhow!("model has no graph"))?;
+        let find = |name: &str| -> anyhow::Result<Vec<f32>> {
+            let t = graph
+                .initializer
+                .iter()
+                .find(|t| t.name == name)
+                .ok_or_else(|| anyhow::anyhow!("no initializer `{name}`"))?;
+            Ok(if t.float_data.is_empty() {
+                t.raw_data
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect()
+            } else {
+                t.float_data.clone()
+            })
+        };
+        let metadata: Vec<(String, String)> = model
+            .metadata_props
+            .iter()
+            .map(|p| (p.key.clone(), p.value.clone()))
+            .collect();
+        let meta = |k: &str| {
+            metadata
+                .iter()
+                .find(|(key, _)| key == k)
+                .map(|(_, v)| v.clone())
+                .ok_or_else(|| anyhow::anyhow!("detector metadata has no `{k}`"))
+        };
+        anyhow::ensure!(
+            meta("kind")? == "detector",
+            "not a detector model (kind ≠ detector)"
+        );
+        let steps: usize = meta("window_steps")?
+            .parse()
+            .map_err(|_| anyhow::anyhow!("window_steps is not a number"))?;
+        let input_mean = find("input_mean")?;
+        let input_std = find("input_std")?;
+        let mut hidden = Vec::new();
+        let mut layers = Vec::new();
+        for l in 0.. {
+            let Ok(w) = find(&format!("lstm{l}_w")) else { break };
+            let r = find(&format!("lstm{l}_r"))?;
+            let b = find(&format!("lstm{l}_b"))?;
+            let h = b.len() / 8;
+            anyhow::ensure!(h > 0 && r.len() == 4 * h * h, "lstm{l} shapes");
+            let i = w.len() / (4 * h);
+            layers.push((w, r, b, h, i));
+            hidden.push(h);
+        }
+        anyhow::ensure!(!hidden.is_empty(), "no LSTM layers");
+        let head_w = find("head_w")?;
+        let head_b = find("head_b")?;
+        let shape = crate::lstm::LstmShape {
+            inputs: input_mean.len(),
+            hidden,
+            classes: head_b.len(),
+        };
+        let mut params = Vec::with_capacity(shape.param_count());
+        for (l, (w, r, b, h, i)) in layers.into_iter().enumerate() {
+            anyhow::ensure!(i == shape.layer_input_width(l), "lstm{l}: input width {i}");
+            anyhow::ensure!(
+                b[4 * h..].iter().all(|&v| v == 0.0),
+                "lstm{l}: recurrent bias not zero"
+            );
+            params.extend(reorder_gates(&w, h, i, false));
+            params.extend(reorder_gates(&r, h, h, false));
+            params.extend(reorder_gates(&b[..4 * h], h, 1, false));
+        }
+        params.extend(head_w);
+        params.extend(head_b);
+        anyhow::ensure!(params.len() == shape.param_count(), "parameter count");
+        Ok(DetectorFile {
+            net: crate::lstm::LstmClassifier {
+                shape,
+                params,
+                input_mean,
+                input_std,
+            },
+            steps,
+            metadata,
+        })
+    }
+
+    /// Read a detector model from a file.
+    pub fn read(path: &std::path::Path) -> anyhow::Result<DetectorFile> {
+        let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Self::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    /// A metadata value.
+    pub fn meta(&self, key: &str) -> Option<&str> {
+        self.metadata
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, v)| v.as_str())
+    }
+}

@@ -39,6 +39,7 @@ pub mod identify;
 pub mod model;
 pub mod residual;
 mod verdict;
+pub mod window;
 
 #[cfg(test)]
 mod testplant;
@@ -49,6 +50,7 @@ pub use identify::{Identified, Identifier, IdentifyConfig, IdentifyError};
 pub use model::{AxisModel, ResidualModel};
 pub use residual::{Evidence, ResidualConfig, ResidualDetector, ResidualInput};
 pub use verdict::{Fault, Stage, VehicleTime, Verdict};
+pub use window::{FeatureLayout, WindowClassifier, WindowDetector, WindowEvidence, WindowInput};
 
 /// A motor-failure detector: one [`Verdict`] per telemetry tick.
 pub trait Detector {

@@ -32,7 +32,7 @@ fn stage_of(scenario: &Scenario, spec: &FlightSpec) -> Stage {
     }
 }
 
-fn progress(n: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
+pub(crate) fn progress(n: usize, what: &str, quiet: bool) -> indicatif::ProgressBar {
     let bar = if quiet {
         indicatif::ProgressBar::hidden()
     } else {
@@ -206,15 +206,16 @@ pub struct Choice {
     pub calibration_failures: usize,
 }
 
-/// Choose tick count and threshold from calibration traces.
-pub fn choose(traces: &[Trace], margin: f64) -> Choice {
-    let mut healthy_max = [0.0f64; MAX_TICKS];
+/// Choose tick count and threshold from calibration traces; `threshold` maps
+/// the largest healthy held score of a tick count to its threshold.
+pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
+    let mut healthy_max = [f64::NEG_INFINITY; MAX_TICKS];
     for t in traces {
         for k in 0..MAX_TICKS {
             healthy_max[k] = healthy_max[k].max(t.healthy_max[k]);
         }
     }
-    let thresholds: Vec<f64> = healthy_max.iter().map(|m| (m * margin).max(10.0)).collect();
+    let thresholds: Vec<f64> = healthy_max.iter().map(|&m| threshold(m)).collect();
     let mut medians = Vec::new();
     let mut errors = Vec::new();
     let mut best: Option<(usize, usize, f64)> = None;

@@ -119,6 +119,8 @@ pub struct Tick {
     pub input: ResidualInput,
     /// Commands applied this tick (normalized).
     pub command: [f64; MOTOR_COUNT],
+    /// Observation layout v1 against the pilot's current position target.
+    pub observation: ObservationV1,
 }
 
 impl Scenario {
@@ -254,7 +256,10 @@ impl Scenario {
         let mut sim = Sim::new(config)?;
         let ticks = (spec.duration_s * 100.0).round() as usize;
         let misalign_us = i64::from(self.misalign_ticks) * 10_000;
-        let mut emit = |sim: &Sim, m: &propguard_sitl::sim::Measurement, command: [f64; MOTOR_COUNT]| {
+        let mut emit = |sim: &Sim,
+                        m: &propguard_sitl::sim::Measurement,
+                        target: &Vector3<f64>,
+                        command: [f64; MOTOR_COUNT]| {
             let t = VehicleTime::from_us((m.t_s * 1e6).round() as u64);
             let on = m.t_s >= spec.detector_on_s - 1e-9;
             let stamp = (t.as_us() as i64 + misalign_us).max(0) as u64;
@@ -271,7 +276,19 @@ impl Scenario {
                 attitude: Some([q.w, q.i, q.j, q.k]),
                 airborne: on && sim.contact() == Contact::Airborne,
             };
-            observe(&Tick { t, input, command })
+            let observation = ObservationV1::new(
+                m.attitude.to_rotation_matrix().matrix(),
+                &m.position_ned_m,
+                target,
+                &m.velocity_ned_m_s,
+                &m.rate_body_rad_s,
+            );
+            observe(&Tick {
+                t,
+                input,
+                command,
+                observation,
+            })
         };
         match pilot {
             Pilot::Fc => {
@@ -303,7 +320,8 @@ impl Scenario {
                         next_s += rng.gen_range(1.5..4.0);
                     }
                     let command = ap.update(&m, sim.contact() == Contact::Landed);
-                    if !emit(&sim, &m, command) {
+                    let target = ap.position_target().position_ned_m;
+                    if !emit(&sim, &m, &target, command) {
                         break;
                     }
                     sim.step(&command);
@@ -343,7 +361,7 @@ impl Scenario {
                     );
                     let action = policy.act(&map.policy_input(&obs));
                     let command = map.commands(&r, &m.rate_body_rad_s, &action);
-                    if !emit(&sim, &m, command) {
+                    if !emit(&sim, &m, &target, command) {
                         break;
                     }
                     sim.step(&command);

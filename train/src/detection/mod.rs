@@ -33,7 +33,9 @@
 //! airframe), `--efficiency-spread` (±5 % per motor by default).
 
 pub mod campaign;
+pub mod dataset;
 pub mod flights;
+pub mod learned;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -158,6 +160,9 @@ pub struct DetectionArgs {
     /// Per-motor efficiency spread (±, fraction).
     #[arg(long, default_value_t = 0.05)]
     pub efficiency_spread: f64,
+    /// LSTM detector ONNX for --detector lstm (default onnx/detector_4to3.onnx or onnx/detector_3to2.onnx).
+    #[arg(long)]
+    pub detector_model: Option<PathBuf>,
     /// Policy ONNX for --regime policy (default onnx/policy_4.onnx or onnx/policy_3.onnx).
     #[arg(long)]
     pub policy: Option<PathBuf>,
@@ -249,13 +254,10 @@ fn latency(s: Stats) -> LatencyS {
 /// Run `eval detection`: prints a summary and the JSON last.
 pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    match args.detector {
-        DetectorArg::Residual => {}
-        DetectorArg::Lstm | DetectorArg::Fused => anyhow::bail!(
-            "--detector {:?}: not available yet — the LSTM detectors are not trained (detector issue); \
-             use --detector residual",
-            args.detector
-        ),
+    if args.detector == DetectorArg::Fused {
+        anyhow::bail!(
+            "--detector fused: not available yet (the fusion issue); use --detector lstm or residual"
+        );
     }
     anyhow::ensure!(
         args.flights > 0 || args.healthy_hours > 0.0,
@@ -282,32 +284,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         StageArg::FourToThree => StageKind::FourToThree,
         StageArg::ThreeToTwo => StageKind::ThreeToTwo,
     };
-    let pilot = match (args.regime, stage) {
-        (RegimeArg::Fc, StageKind::FourToThree) => Pilot::Fc,
-        (RegimeArg::Fc, StageKind::ThreeToTwo) => anyhow::bail!(
-            "--stage 3to2 --regime fc: the built-in flight controller cannot fly on three motors; \
-             use --regime policy (the 3-motor policy flies after the first failure)"
-        ),
-        (RegimeArg::Policy, _) => {
-            let motors = if stage == StageKind::FourToThree { 4 } else { 3 };
-            let path = args
-                .policy
-                .clone()
-                .unwrap_or_else(|| PathBuf::from(format!("onnx/policy_{motors}.onnx")));
-            let policy = crate::onnx::PolicyFile::read(&path).with_context(|| {
-                format!(
-                    "--regime policy needs a {motors}-motor policy (not available yet?); give --policy FILE"
-                )
-            })?;
-            anyhow::ensure!(
-                policy.mlp.outputs() == motors,
-                "{}: {} outputs, not a {motors}-motor policy",
-                path.display(),
-                policy.mlp.outputs()
-            );
-            Pilot::Policy(Arc::new(policy))
-        }
-    };
+    let pilot = pilot(args.regime, stage, args.policy.clone())?;
     let calibration_seed = args.calibration_seed.unwrap_or(args.seed ^ 0xCA11_B8A7_E5EE_D000);
     anyhow::ensure!(
         calibration_seed != args.seed,
@@ -330,6 +307,9 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         healthy_flight_s: 60.0,
     };
     let quiet = args.quiet;
+    if args.detector == DetectorArg::Lstm {
+        return run_lstm_eval(args, &scenario, calibration_seed, started);
+    }
 
     // 1. The model.
     let mut nominal = ResidualModel::from_airframe(&airframe, 0.02, 0.01);
@@ -364,7 +344,8 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     let cal_hours = args.calibration_hours.unwrap_or(args.healthy_hours);
     let cal_specs = scenario.specs(calibration_seed, cal_flights, cal_hours);
     let traces = campaign::trace(&scenario, &model, args.window, &cal_specs, quiet)?;
-    let choice = campaign::choose(&traces, args.threshold_margin);
+    let margin = args.threshold_margin;
+    let choice = campaign::choose(&traces, |m| (m * margin).max(10.0));
     drop(traces);
 
     // 3. Evaluation.
@@ -379,6 +360,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     let specs = scenario.specs(args.seed, args.flights, args.healthy_hours);
     let scored = campaign::score(&scenario, &model, config, &specs, quiet)?;
     let result = summarize(
+        "residual",
         args,
         &scenario,
         &scored,
@@ -388,8 +370,13 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         started,
     );
 
+    print_summary("residual", &result);
+    write_result(args, &result, &scored)
+}
+
+fn print_summary(name: &str, result: &DetectionResult) {
     println!(
-        "residual detector {} ({}): latency median {:.1} ms, p95 {:.1} ms, max {:.1} ms over {}/{} failures; \
+        "{name} detector {} ({}): latency median {:.1} ms, p95 {:.1} ms, max {:.1} ms over {}/{} failures; \
          {} misses, {} wrong motor; {} false alarms in {:.2} healthy h ({:.3}/h); threshold {:.1} held {} ticks",
         result.stage,
         result.regime,
@@ -406,19 +393,24 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         result.threshold,
         result.debounce_ticks,
     );
-    let json = serde_json::to_string(&result)?;
+}
+
+fn write_result(args: &DetectionArgs, result: &DetectionResult, scored: &[Scored]) -> anyhow::Result<()> {
+    let json = serde_json::to_string(result)?;
     if let Some(out) = &args.out {
         if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)?;
         }
         std::fs::write(out, format!("{json}\n")).with_context(|| format!("{}", out.display()))?;
-        plot(&out.with_extension("png"), &scored);
+        plot(&out.with_extension("png"), scored, result.detector);
     }
     println!("{json}");
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 fn summarize(
+    detector: &'static str,
     args: &DetectionArgs,
     scenario: &Scenario,
     scored: &[Scored],
@@ -486,7 +478,7 @@ fn summarize(
             RegimeArg::Fc => "fc",
             RegimeArg::Policy => "policy",
         },
-        detector: "residual",
+        detector,
         model: match args.model {
             ModelArg::Identified => "identified",
             ModelArg::Nominal => "nominal",
@@ -519,7 +511,7 @@ fn summarize(
 }
 
 /// Detected fraction against latency (a CDF), beside the JSON.
-fn plot(path: &std::path::Path, scored: &[Scored]) {
+fn plot(path: &std::path::Path, scored: &[Scored], detector: &str) {
     let mut l: Vec<f64> = scored
         .iter()
         .filter_map(|s| match s.failure {
@@ -535,7 +527,7 @@ fn plot(path: &std::path::Path, scored: &[Scored]) {
         .map(|(i, &v)| (v, (i + 1) as f64 / failures as f64))
         .collect();
     let panel = crate::plot::Panel {
-        title: "residual detector: failures detected within a latency".into(),
+        title: format!("{detector} detector: failures detected within a latency"),
         x_label: "latency (ms)".into(),
         y_label: "fraction of failures".into(),
         series: vec![crate::plot::Series {
@@ -547,4 +539,118 @@ fn plot(path: &std::path::Path, scored: &[Scored]) {
         Ok(()) => eprintln!("plot: {}", path.display()),
         Err(e) => eprintln!("warning: no plot {}: {e}", path.display()),
     }
+}
+
+/// Who flies for `regime` at `stage`: the FC, or the policy from `policy`
+/// (default `onnx/policy_4.onnx` for 4→3, `onnx/policy_3.onnx` for 3→2).
+pub fn pilot(regime: RegimeArg, stage: StageKind, policy: Option<PathBuf>) -> anyhow::Result<Pilot> {
+    Ok(match (regime, stage) {
+        (RegimeArg::Fc, StageKind::FourToThree) => Pilot::Fc,
+        (RegimeArg::Fc, StageKind::ThreeToTwo) => anyhow::bail!(
+            "--stage 3to2 --regime fc: the built-in flight controller cannot fly on three motors; \
+             use --regime policy (the 3-motor policy flies after the first failure)"
+        ),
+        (RegimeArg::Policy, _) => {
+            let motors = if stage == StageKind::FourToThree { 4 } else { 3 };
+            let path = policy.unwrap_or_else(|| PathBuf::from(format!("onnx/policy_{motors}.onnx")));
+            let file = crate::onnx::PolicyFile::read(&path).with_context(|| {
+                format!(
+                    "--regime policy needs a {motors}-motor policy (not available yet?); give --policy FILE"
+                )
+            })?;
+            anyhow::ensure!(
+                file.mlp.outputs() == motors,
+                "{}: {} outputs, not a {motors}-motor policy",
+                path.display(),
+                file.mlp.outputs()
+            );
+            Pilot::Policy(Arc::new(file))
+        }
+    })
+}
+
+/// `eval detection --detector lstm`: the detector's own debounce (from its
+/// metadata, chosen on its validation flights) over the evaluation flights.
+fn run_lstm_eval(
+    args: &DetectionArgs,
+    scenario: &Scenario,
+    calibration_seed: u64,
+    started: Instant,
+) -> anyhow::Result<()> {
+    let stage_name = dataset::stage_name(scenario.stage);
+    let path = args
+        .detector_model
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("onnx/detector_{stage_name}.onnx")));
+    let file = crate::onnx::DetectorFile::read(&path).context("--detector lstm needs a detector model")?;
+    anyhow::ensure!(
+        file.meta("stage") == Some(stage_name),
+        "{}: a {:?} detector, not {stage_name}",
+        path.display(),
+        file.meta("stage")
+    );
+    let layout = file
+        .meta("observation_layout")
+        .and_then(propguard_core::detect::FeatureLayout::from_id)
+        .with_context(|| format!("{}: unknown observation_layout", path.display()))?;
+    anyhow::ensure!(
+        layout.width() == file.net.shape.inputs,
+        "{}: layout width vs model inputs",
+        path.display()
+    );
+    let number = |k: &str| -> anyhow::Result<f64> {
+        file.meta(k)
+            .and_then(|v| v.parse().ok())
+            .with_context(|| format!("{}: metadata {k} missing or not a number", path.display()))
+    };
+    let debounce = DebounceConfig {
+        threshold: number("debounce_threshold")?,
+        ticks: number("debounce_ticks")? as u32,
+    };
+    let specs = scenario.specs(args.seed, args.flights, args.healthy_hours);
+    let bar = campaign::progress(specs.len(), "evaluation flights", args.quiet);
+    let mut scored = Vec::with_capacity(specs.len());
+    let hidden = indicatif::ProgressBar::hidden();
+    for chunk in specs.chunks(16) {
+        let ds = dataset::record(
+            scenario,
+            chunk,
+            propguard_core::detect::FeatureLayout::V1Commands,
+            "",
+            &hidden,
+        )?;
+        scored.extend(learned::score_all(&file.net, &ds, file.steps, debounce)?);
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
+    let choice = Choice {
+        ticks: debounce.ticks,
+        threshold: debounce.threshold,
+        healthy_max_score: Vec::new(),
+        calibration_median_s: Vec::new(),
+        calibration_errors: Vec::new(),
+        calibration_healthy_hours: f64::NAN,
+        calibration_failures: 0,
+    };
+    let identification = serde_json::json!({
+        "model": path.display().to_string(),
+        "layout": layout.id(),
+        "window_steps": file.steps,
+        "hidden": file.net.shape.hidden,
+        "debounce": "from the model's metadata (chosen on its validation flights)",
+    });
+    let mut result = summarize(
+        "lstm",
+        args,
+        scenario,
+        &scored,
+        choice,
+        identification,
+        calibration_seed,
+        started,
+    );
+    result.model = "lstm";
+    result.window_ticks = file.steps;
+    print_summary("lstm", &result);
+    write_result(args, &result, &scored)
 }
