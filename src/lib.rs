@@ -13,6 +13,7 @@ pub mod cli;
 pub mod config;
 pub mod core;
 pub mod daemon;
+pub mod detector_model;
 pub mod link;
 pub mod notify;
 pub mod policy;
