@@ -5,8 +5,9 @@
 use propguard_core::detect::residual::ResidualError;
 use propguard_core::detect::{
     Detector, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel, Stage, VehicleTime, Verdict,
+    WindowClassifier, WindowDetector, WindowInput,
 };
-use propguard_core::motors::Motor;
+use propguard_core::motors::{Motor, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
 use propguard_core::Airframe;
 
@@ -70,5 +71,151 @@ impl FaultDetector for Residual {
 
     fn enter_three_to_two(&mut self, first_failed: Motor) {
         self.0.enter_three_to_two(first_failed);
+    }
+}
+
+/// The LSTM detectors: the 4→3 window classifier until the first loss, then
+/// the 3→2 one (when given) on a window that starts at the takeover — the
+/// 3→2 model was trained on three-motor flight under the policy, not on the
+/// first loss's transient, so it waits for a full window of that (2 s for
+/// 200 ticks; the residual detector has no such wait).
+#[derive(Debug)]
+pub struct Lstm<C> {
+    four: WindowDetector<C>,
+    three: Option<WindowDetector<C>>,
+    stage: Stage,
+    last_command: [f64; MOTOR_COUNT],
+}
+
+impl<C: WindowClassifier> Lstm<C> {
+    /// The 4→3 detector and optionally the 3→2 one (built for any first
+    /// failure; its stage is set at the first loss).
+    pub fn new(four: WindowDetector<C>, three: Option<WindowDetector<C>>) -> Lstm<C> {
+        Lstm {
+            four,
+            three,
+            stage: Stage::FourToThree,
+            last_command: [0.0; MOTOR_COUNT],
+        }
+    }
+}
+
+impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Lstm<C> {
+    fn name(&self) -> &'static str {
+        "lstm"
+    }
+
+    fn stage(&self) -> Stage {
+        self.stage
+    }
+
+    fn update(&mut self, input: &DetectorInput, now: VehicleTime) -> Verdict {
+        if let Some(c) = input.residual.command {
+            self.last_command = c.command;
+        }
+        let window = WindowInput {
+            observation: input.observation,
+            command: self.last_command,
+            airborne: input.residual.airborne,
+        };
+        match (self.stage, self.three.as_mut()) {
+            (Stage::FourToThree, _) => self.four.update(&window, now),
+            (Stage::ThreeToTwo { .. }, Some(three)) => three.update(&window, now),
+            (stage, None) => Verdict::idle(stage, f64::INFINITY, 1),
+        }
+    }
+
+    fn enter_three_to_two(&mut self, first_failed: Motor) {
+        self.stage = Stage::ThreeToTwo { first_failed };
+        if let Some(three) = self.three.as_mut() {
+            three.reset();
+            // The 3→2 detector was built for two classes, so this cannot fail.
+            let _ = three.set_stage(self.stage);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use propguard_core::detect::{CommandSample, DebounceConfig, Fault, FeatureLayout};
+    use propguard_core::observation::LAYOUT_V1_LEN;
+
+    use super::*;
+
+    /// Fault class 1 leads whenever motor 1's command (feature 18) is 0.
+    #[derive(Debug)]
+    struct CommandProbe(usize);
+
+    impl WindowClassifier for CommandProbe {
+        type Error = String;
+        fn classes(&self) -> usize {
+            self.0
+        }
+        fn logits(&mut self, window: &[f32], logits: &mut [f32]) -> Result<(), String> {
+            let newest = &window[window.len() - 22..];
+            logits.iter_mut().for_each(|l| *l = 0.0);
+            logits[if newest[18] == 0.0 { 1 } else { 0 }] = 10.0;
+            Ok(())
+        }
+    }
+
+    fn detector(classes: usize, stage: Stage) -> WindowDetector<CommandProbe> {
+        let debounce = DebounceConfig {
+            threshold: 1.0,
+            ticks: 2,
+        };
+        WindowDetector::new(
+            CommandProbe(classes),
+            FeatureLayout::V1Commands,
+            3,
+            stage,
+            debounce,
+        )
+        .unwrap()
+    }
+
+    fn input(t_ms: u64, motor1: f64) -> DetectorInput {
+        let mut o = [0.0; LAYOUT_V1_LEN];
+        o[0] = 1.0;
+        DetectorInput {
+            residual: ResidualInput {
+                gyro: None,
+                command: Some(CommandSample {
+                    t: VehicleTime::from_ms(t_ms),
+                    command: [motor1, 0.5, 0.5, 0.5],
+                }),
+                attitude: None,
+                airborne: true,
+            },
+            observation: Some(ObservationV1(o)),
+        }
+    }
+
+    #[test]
+    fn lstm_detector_names_the_lost_motor_then_watches_its_opposite_on_a_fresh_window() {
+        let mut d = Lstm::new(
+            detector(5, Stage::FourToThree),
+            Some(detector(
+                2,
+                Stage::ThreeToTwo {
+                    first_failed: Motor::M1,
+                },
+            )),
+        );
+        let mut t = 0;
+        let mut step = |d: &mut Lstm<CommandProbe>, m1: f64| {
+            t += 10;
+            d.update(&input(t, m1), VehicleTime::from_ms(t))
+        };
+        for _ in 0..5 {
+            assert_eq!(step(&mut d, 0.5).fault, Fault::Healthy);
+        }
+        step(&mut d, 0.0);
+        assert_eq!(step(&mut d, 0.0).fault, Fault::MotorLost(Motor::M1));
+        d.enter_three_to_two(Motor::M1);
+        // A fresh 3-tick window, then 2 ticks of debounce.
+        let verdicts: Vec<Verdict> = (0..4).map(|_| step(&mut d, 0.0)).collect();
+        assert!(!verdicts[1].evaluated && verdicts[2].evaluated);
+        assert_eq!(verdicts[3].fault, Fault::OppositeLost(Motor::M2));
     }
 }
