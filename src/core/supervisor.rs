@@ -26,6 +26,21 @@ use crate::policy::Policies;
 
 /// Height above which the detector runs (m): below it ground contact is not in the model.
 const MIN_DETECT_HEIGHT_M: f64 = 0.3;
+/// `after_fault = land`: below this height (m) the descent slows down …
+const LAND_SLOW_BELOW_M: f64 = 0.6;
+/// … to this fraction of `supervisor.land_speed_m_s`.
+const LAND_SLOW_FACTOR: f64 = 0.3;
+/// `after_fault = land`: the descent target stops this high (m), just above the ground.
+const LAND_FLOOR_M: f64 = 0.01;
+/// `after_fault = land`: below this height (m) the motors may be cut, for
+/// good, at a moment the vehicle is near level (on three motors it spins and
+/// wobbles by ±15°; touching down tilted tips it over) …
+const LAND_CUT_HEIGHT_M: f64 = 0.05;
+/// … tilted less than this (rad) …
+const LAND_CUT_TILT_RAD: f64 = 0.3;
+/// … and falling from there would meet the ground slower than this (m/s)
+/// (the SITL, like a landing gear, takes 1 m/s).
+const LAND_CUT_IMPACT_M_S: f64 = 0.85;
 
 /// Supervisor state.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -153,6 +168,8 @@ pub struct Core {
     map: Option<ActionMap>,
     target: Option<(Vector3<f64>, VehicleTime)>,
     stale_reported: bool,
+    /// `after_fault = land`: the motors were cut on the ground (they stay off).
+    landed: bool,
     /// Confirmed faults so far.
     pub faults: Vec<Event>,
     /// Ticks run.
@@ -179,6 +196,7 @@ impl Core {
             map: None,
             target: None,
             stale_reported: false,
+            landed: false,
             faults: Vec::new(),
             ticks: 0,
             stale_ticks: 0,
@@ -335,7 +353,12 @@ impl Core {
             (AfterFault::Hold, false) => self.target.map_or(state.position_ned_m, |t| t.0),
             (AfterFault::Land, false) => {
                 let (t0, since) = self.target.unwrap_or((state.position_ned_m, state.t));
-                let z = (t0.z + self.config.land_speed_m_s * state.t.secs_since(since)).min(0.0);
+                // Down at the landing speed to LAND_SLOW_BELOW_M, then slower.
+                let v = self.config.land_speed_m_s;
+                let dt = state.t.secs_since(since);
+                let fast_s = ((-LAND_SLOW_BELOW_M - t0.z) / v).max(0.0);
+                let z = t0.z + v * dt.min(fast_s) + v * LAND_SLOW_FACTOR * (dt - fast_s).max(0.0);
+                let z = z.min(-LAND_FLOOR_M);
                 Vector3::new(t0.x, t0.y, z)
             }
         }
@@ -346,8 +369,20 @@ impl Core {
         let Some(map) = self.map.as_ref() else {
             return Err("no control map".into());
         };
-        let landing = self.config.after_fault == AfterFault::Land && target.z >= 0.0;
-        if landing && -state.position_ned_m.z < 0.1 && state.velocity_ned_m_s.norm() < 0.5 {
+        // Landing after a fault: the descent ends at the floor; near the
+        // ground the motors are cut once the vehicle is level enough, or at
+        // contact whatever its attitude (on the ground there is nothing to fly).
+        let landing = self.config.after_fault == AfterFault::Land
+            && matches!(self.mode, Mode::Engaged { health, .. } if health != MotorHealth::ALL_WORKING);
+        if landing && !self.landed {
+            let height = -state.position_ned_m.z;
+            let tilt = propguard_core::frame::tilt_rad(&state.r_body_to_world);
+            // Speed at the ground after a free fall from here.
+            let impact = (state.velocity_ned_m_s.norm_squared() + 2.0 * 9.81 * height.max(0.0)).sqrt();
+            self.landed = height < 0.005
+                || (height < LAND_CUT_HEIGHT_M && tilt < LAND_CUT_TILT_RAD && impact < LAND_CUT_IMPACT_M_S);
+        }
+        if self.landed {
             return Ok([0.0; MOTOR_COUNT]); // on the ground: motors off
         }
         // The command computed now acts from the next control step: fly the
