@@ -14,7 +14,7 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavCmd, MavMessage, MavResult};
-use propguard::config::EngageMode;
+use propguard::config::{AfterFault, EngageMode};
 use propguard::core::supervisor::Event;
 use propguard::RunReport;
 use propguard_core::motors::Motor;
@@ -54,6 +54,8 @@ struct Row {
     t_s: f64,
     p: [f64; 3],
     health_mask: u8,
+    /// Motor commands M1..M4 as applied.
+    cmd: [f64; 4],
 }
 
 fn read_truth(path: &Path) -> Vec<Row> {
@@ -62,6 +64,7 @@ fn read_truth(path: &Path) -> Vec<Row> {
     let header: Vec<&str> = lines.next().expect("header").split(',').collect();
     let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
     let (t, x, y, z, h) = (col("t_s"), col("x_m"), col("y_m"), col("z_m"), col("health_mask"));
+    let cmd = [col("cmd_m1"), col("cmd_m2"), col("cmd_m3"), col("cmd_m4")];
     lines
         .map(|l| {
             let f: Vec<&str> = l.split(',').collect();
@@ -70,6 +73,7 @@ fn read_truth(path: &Path) -> Vec<Row> {
                 t_s: num(t),
                 p: [num(x), num(y), num(z)],
                 health_mask: f[h].parse().unwrap_or(0),
+                cmd: cmd.map(num),
             }
         })
         .collect()
@@ -84,14 +88,17 @@ struct Outcome {
     fault_t_s: Option<f64>,
     /// Largest and median distance from the take-off target over the last 10 s.
     error_after_m: (f64, f64),
+    /// The truth log.
+    rows: Vec<Row>,
 }
 
 fn start_daemon(
     addr: std::net::SocketAddr,
-    engage: EngageMode,
+    flight: &Flight,
 ) -> (CancellationToken, std::thread::JoinHandle<RunReport>) {
     let mut file = propguard::config::FileConfig::default();
-    file.supervisor.engage = engage;
+    file.supervisor.engage = flight.daemon.expect("a daemon flight");
+    file.supervisor.after_fault = flight.after_fault;
     file.link.connect = format!("udp:{addr}");
     file.link.reclaim_after_ms = 3;
     if let Some(p) = std::env::var("PROPGUARD_E2E_PREDICT_MS")
@@ -101,7 +108,18 @@ fn start_daemon(
         file.supervisor.predict_ms = p;
     }
     file.models.dir = models_dir();
+    let key_file = flight.signing_key.map(|key| {
+        use std::os::unix::fs::PermissionsExt;
+        let path = std::env::temp_dir().join(format!("propguard-e2e-{}.key", std::process::id()));
+        std::fs::write(&path, key).unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600)).unwrap();
+        path
+    });
+    file.link.signing_key = key_file.clone();
     let config = file.validate().expect("config");
+    if let Some(p) = key_file {
+        let _ = std::fs::remove_file(p);
+    }
     let token = CancellationToken::new();
     let stop = token.clone();
     let handle = std::thread::spawn(move || {
@@ -148,6 +166,47 @@ enum Injection {
     None,
 }
 
+/// What one flight does.
+#[derive(Debug, Clone)]
+struct Flight {
+    /// The daemon's engage mode (None: the flight controller alone).
+    daemon: Option<EngageMode>,
+    /// The daemon's `--after-fault`.
+    after_fault: AfterFault,
+    /// The motor that fails.
+    motor: Motor,
+    /// How.
+    injection: Injection,
+    /// Stop the daemon at about this vehicle time.
+    kill_daemon_at_s: Option<f64>,
+    /// MAVLink 2 signing key of the SITL, the daemon and the ground station.
+    signing_key: Option<[u8; 32]>,
+    /// At this vehicle time the ground station (on its own SITL port) sends
+    /// SET_POSITION_TARGET_LOCAL_NED to this NED position (m).
+    setpoint: Option<(f64, [f32; 3])>,
+    /// Flight length (vehicle s).
+    duration_s: f64,
+    /// At this vehicle time a ground station without the signing key sends
+    /// a forced DISARM to the daemon's SITL port.
+    intruder_at_s: Option<f64>,
+}
+
+impl Flight {
+    fn new(daemon: Option<EngageMode>, motor: Motor, injection: Injection) -> Flight {
+        Flight {
+            daemon,
+            after_fault: AfterFault::Hold,
+            motor,
+            injection,
+            kill_daemon_at_s: None,
+            signing_key: None,
+            setpoint: None,
+            duration_s: DURATION_S,
+            intruder_at_s: None,
+        }
+    }
+}
+
 fn fly(with_daemon: bool, motor: Motor) -> Outcome {
     fly_with(with_daemon, motor, Injection::Command)
 }
@@ -163,6 +222,20 @@ fn fly_engaging(
     injection: Injection,
     kill_daemon_at_s: Option<f64>,
 ) -> Outcome {
+    fly_flight(&Flight {
+        kill_daemon_at_s,
+        ..Flight::new(daemon, motor, injection)
+    })
+}
+
+fn fly_flight(flight: &Flight) -> Outcome {
+    let Flight {
+        daemon,
+        motor,
+        injection,
+        kill_daemon_at_s,
+        ..
+    } = flight.clone();
     let with_daemon = daemon.is_some();
     let _guard = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     // The wall clock of this flight starts once it has the machine (not while
@@ -181,8 +254,14 @@ fn fly_engaging(
     config.speed = Speed::Factor(SPEED);
     config.vehicle.allow_failure_injection = true;
     config.truth_log = Some(log.clone());
-    config.duration_s = Some(DURATION_S);
+    config.duration_s = Some(flight.duration_s);
     config.exit_on_crash = true;
+    config.signing_key = flight.signing_key;
+    if flight.setpoint.is_some() {
+        config
+            .extra_links
+            .push(LinkAddress::Listen(([127, 0, 0, 1], 0).into()));
+    }
     let scheduled: Vec<(f64, Motor)> = match injection {
         Injection::Scheduled => vec![(FAIL_AT_S, motor)],
         Injection::Double => vec![(FAIL_AT_S, motor), (FAIL_AT_S + 5.0, motor.opposite())],
@@ -197,14 +276,17 @@ fn fly_engaging(
     }
     let server = ServerThread::spawn(config).expect("sitl");
     let addr = server.local_addr();
-    let daemon = daemon.map(|engage| start_daemon(addr, engage));
+    let gcs_addr = *server.local_addrs().last().unwrap();
+    let daemon = daemon.map(|_| start_daemon(addr, flight));
 
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .unwrap();
     rt.block_on(async {
-        let mut gcs = GroundStation::connect(addr).await.expect("gcs");
+        let mut gcs = GroundStation::connect_signed(gcs_addr, flight.signing_key)
+            .await
+            .expect("gcs");
         // Let the daemon request its streams and settle first.
         tokio::time::sleep(Duration::from_millis(300)).await;
         let arm = command(
@@ -221,6 +303,50 @@ fn fly_engaging(
         )
         .await;
         assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
+        if let Some((t_s, [x, y, z])) = flight.setpoint {
+            // Vehicle time runs SPEED times the wall clock from the SITL's start.
+            let at = started + Duration::from_secs_f64(t_s / SPEED);
+            tokio::time::sleep_until(at.into()).await;
+            let setpoint =
+                MavMessage::SET_POSITION_TARGET_LOCAL_NED(dialect::SET_POSITION_TARGET_LOCAL_NED_DATA {
+                    x,
+                    y,
+                    z,
+                    coordinate_frame: dialect::MavFrame::MAV_FRAME_LOCAL_NED,
+                    type_mask: dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VX_IGNORE
+                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VY_IGNORE
+                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VZ_IGNORE
+                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AX_IGNORE
+                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AY_IGNORE
+                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AZ_IGNORE
+                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_IGNORE
+                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE,
+                    target_system: 1,
+                    target_component: 1,
+                    ..Default::default()
+                });
+            // A few times over half a second of vehicle time, as a ground station would.
+            for _ in 0..5 {
+                gcs.send(&setpoint).await.expect("setpoint");
+                tokio::time::sleep(Duration::from_secs_f64(0.1 / SPEED)).await;
+            }
+        }
+        if let Some(t_s) = flight.intruder_at_s {
+            tokio::time::sleep_until((started + Duration::from_secs_f64(t_s / SPEED)).into()).await;
+            let intruder = GroundStation::connect(addr).await.expect("intruder");
+            let disarm = MavMessage::COMMAND_LONG(dialect::COMMAND_LONG_DATA {
+                param1: 0.0,
+                param2: 21196.0, // force, even in flight
+                command: MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                target_system: 1,
+                target_component: 1,
+                ..Default::default()
+            });
+            for _ in 0..5 {
+                intruder.send(&disarm).await.expect("intruder send");
+                tokio::time::sleep(Duration::from_secs_f64(0.05 / SPEED)).await;
+            }
+        }
         if injection != Injection::Command {
             return;
         }
@@ -272,7 +398,7 @@ fn fly_engaging(
         }
     }
     let summary = server
-        .join_timeout(Duration::from_secs_f64(DURATION_S / SPEED * 3.0 + 30.0))
+        .join_timeout(Duration::from_secs_f64(flight.duration_s / SPEED * 3.0 + 30.0))
         .expect("sitl summary");
     let report = daemon
         .map(|(token, handle)| {
@@ -302,6 +428,7 @@ fn fly_engaging(
         report,
         fault_t_s,
         error_after_m,
+        rows,
     }
 }
 
@@ -534,4 +661,206 @@ fn when_the_daemon_stops_while_engaged_the_autopilot_takes_the_motors_back() {
     );
     // The autopilot alone cannot fly three motors: the stop is visible as a crash.
     assert!(o.summary.crashed());
+}
+
+/// The first Fault event's (vehicle time, motor), and the latency from the truth's failure time.
+fn detection(o: &Outcome) -> (f64, Motor, f64) {
+    let report = o.report.as_ref().expect("daemon report");
+    let fault_t = o.fault_t_s.expect("the failure was injected");
+    let (t, motor) = report
+        .events
+        .iter()
+        .find_map(|e| match e {
+            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
+            _ => None,
+        })
+        .unwrap_or_else(|| panic!("no fault detected; events {:?}", report.events));
+    (t, motor, t - fault_t)
+}
+
+/// SITL, daemon and ground station all sign (MAVLink 2 signing, one key): the
+/// SITL ignores unsigned packets and the daemon only hears signed ones, so this
+/// flight only survives if the daemon's signed requests and overrides arrive.
+/// A stranger without the key sending a forced DISARM to the daemon's port 3 s
+/// after the takeover is ignored (a disarmed vehicle would fall).
+#[test]
+fn a_signed_flight_detects_and_survives_and_an_unsigned_sender_is_ignored() {
+    if !ort_available() {
+        return;
+    }
+    let key = [0x3c; 32];
+    let o = fly_flight(&Flight {
+        signing_key: Some(key),
+        intruder_at_s: Some(FAIL_AT_S + 3.0),
+        ..Flight::new(Some(EngageMode::OnFault), Motor::M3, Injection::Scheduled)
+    });
+    let report = o.report.as_ref().expect("daemon report");
+    let (t, motor, latency_s) = detection(&o);
+    eprintln!(
+        "E2E signed M3: detected {motor} at {t:.3} s (latency {:.0} ms); crashed={}; error over the last 10 s: \
+         max {:.2} m, median {:.2} m; link {:?}; SITL overrides {:?}",
+        latency_s * 1e3,
+        o.summary.crashed(),
+        o.error_after_m.0,
+        o.error_after_m.1,
+        report.link,
+        o.summary.vehicle.overrides
+    );
+    assert_eq!(motor, Motor::M3);
+    assert!((0.0..0.5).contains(&latency_s), "latency {latency_s} s");
+    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
+    assert!(o.error_after_m.0 < 3.0, "{:?}", o.error_after_m);
+    assert!(
+        o.summary.vehicle.overrides.accepted > 100,
+        "signed overrides not taken"
+    );
+    assert_eq!((report.link.unsigned, report.link.bad_signature), (0, 0));
+    assert!(report.link.accepted > 2000, "{:?}", report.link);
+}
+
+/// An unsigned ground station cannot command a signed SITL (checked from the
+/// SITL's side; the daemon's side is in daemon_link.rs).
+#[test]
+fn a_signed_sitl_ignores_an_unsigned_ground_station() {
+    let mut config = ServerConfig::new(
+        LinkAddress::Listen(([127, 0, 0, 1], 0).into()),
+        SimConfig::new(Airframe::paper()),
+    );
+    config.speed = Speed::Factor(SPEED);
+    config.duration_s = Some(4.0);
+    config.signing_key = Some([0x3c; 32]);
+    let server = ServerThread::spawn(config).expect("sitl");
+    let addr = server.local_addr();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut unsigned = GroundStation::connect(addr).await.expect("gcs");
+        let arm = unsigned
+            .command(
+                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+                [1.0, 0., 0., 0., 0., 0., 0.],
+                Duration::from_millis(300),
+            )
+            .await;
+        assert_eq!(arm, None, "an unsigned ARM was answered");
+    });
+    let summary = server.join_timeout(Duration::from_secs(20)).expect("summary");
+    assert_eq!(summary.vehicle.counts.gcs_heartbeats, 0);
+    assert!(!summary.to_json()["armed"].as_bool().unwrap_or(false));
+}
+
+/// `--after-fault land`: after the takeover on three motors the daemon
+/// descends at `supervisor.land_speed_m_s` (0.5 m/s), touches down without a
+/// crash (the SITL calls a touchdown faster than 1 m/s or tilted past 30° a
+/// crash) and cuts the motors on the ground.
+#[test]
+fn after_fault_land_descends_and_ends_on_the_ground() {
+    if !ort_available() {
+        return;
+    }
+    for motor in [Motor::M2, Motor::M3] {
+        check_landing(motor);
+    }
+}
+
+fn check_landing(want: Motor) {
+    let o = fly_flight(&Flight {
+        after_fault: AfterFault::Land,
+        duration_s: 40.0,
+        ..Flight::new(Some(EngageMode::OnFault), want, Injection::Scheduled)
+    });
+    let (t, motor, latency_s) = detection(&o);
+    let alt_at = |t_s: f64| o.rows.iter().find(|r| r.t_s >= t_s).map_or(f64::NAN, |r| -r.p[2]);
+    let touchdown = o
+        .rows
+        .iter()
+        .find(|r| r.t_s > FAIL_AT_S && -r.p[2] < 0.001)
+        .map(|r| r.t_s);
+    let last = o.rows.last().expect("truth rows");
+    let tail: Vec<&Row> = o.rows.iter().filter(|r| r.t_s >= last.t_s - 5.0).collect();
+    eprintln!(
+        "E2E land {want}: detected {motor} at {t:.3} s ({:.0} ms); altitude at fail+1 s {:.2} m, +5 s {:.2} m; \
+         touchdown {touchdown:?} s; final {:?}; crashed={} {:?}",
+        latency_s * 1e3,
+        alt_at(FAIL_AT_S + 1.0),
+        alt_at(FAIL_AT_S + 5.0),
+        last.p,
+        o.summary.crashed(),
+        o.summary.vehicle.crash
+    );
+    assert_eq!(motor, want);
+    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
+    // It came down under control: still flying a second after the failure, lower 5 s after it.
+    assert!(
+        alt_at(FAIL_AT_S + 1.0) > 3.5,
+        "fell: {:.2} m",
+        alt_at(FAIL_AT_S + 1.0)
+    );
+    assert!(
+        alt_at(FAIL_AT_S + 5.0) < alt_at(FAIL_AT_S + 1.0) - 1.0,
+        "not descending"
+    );
+    let touchdown = touchdown.expect("never touched down");
+    // 4.4 m at 0.5 m/s, the last 0.6 m at 0.15 m/s, then waiting for a level moment: about 13–20 s.
+    assert!(touchdown - FAIL_AT_S < 25.0, "touchdown at {touchdown:.1} s");
+    // On the ground, motors off, for the last 5 s, near where it failed.
+    assert!(
+        tail.iter().all(|r| -r.p[2] < 0.001),
+        "not on the ground at the end"
+    );
+    assert!(
+        tail.iter().all(|r| r.cmd == [0.0; 4]),
+        "motors still running on the ground"
+    );
+    let drift = (last.p[0].powi(2) + last.p[1].powi(2)).sqrt();
+    assert!(drift < 3.0, "landed {drift:.2} m from the take-off point");
+}
+
+/// `--after-fault follow`: after the takeover the ground station sends a new
+/// position target to the autopilot (SET_POSITION_TARGET_LOCAL_NED); the
+/// daemon follows the autopilot's POSITION_TARGET_LOCAL_NED there on three
+/// motors. Stated error: median distance to the new target over the last
+/// 5 s under 1 m, largest under 2 m.
+#[test]
+fn after_fault_follow_flies_to_a_target_sent_after_the_takeover() {
+    if !ort_available() {
+        return;
+    }
+    let target = [2.0f32, -1.5, -6.0];
+    let sent_at = FAIL_AT_S + 4.0;
+    let o = fly_flight(&Flight {
+        after_fault: AfterFault::Follow,
+        setpoint: Some((sent_at, target)),
+        ..Flight::new(Some(EngageMode::OnFault), Motor::M4, Injection::Scheduled)
+    });
+    let report = o.report.as_ref().expect("daemon report");
+    let (t, motor, latency_s) = detection(&o);
+    let dist = |r: &Row| {
+        ((r.p[0] - f64::from(target[0])).powi(2)
+            + (r.p[1] - f64::from(target[1])).powi(2)
+            + (r.p[2] - f64::from(target[2])).powi(2))
+        .sqrt()
+    };
+    let end = o.rows.last().map_or(0.0, |r| r.t_s);
+    let mut last5: Vec<f64> = o.rows.iter().filter(|r| r.t_s >= end - 5.0).map(dist).collect();
+    last5.sort_by(f64::total_cmp);
+    let (median, max) = (last5[last5.len() / 2], *last5.last().unwrap());
+    let before = o.rows.iter().find(|r| r.t_s >= sent_at).map_or(f64::NAN, dist);
+    eprintln!(
+        "E2E follow M4: detected {motor} at {t:.3} s ({:.0} ms); distance to the new target when sent {before:.2} m, \
+         over the last 5 s median {median:.2} m, max {max:.2} m; final {:?}; crashed={}; events {:?}",
+        latency_s * 1e3,
+        o.rows.last().map(|r| r.p),
+        o.summary.crashed(),
+        report.events
+    );
+    assert_eq!(motor, Motor::M4);
+    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
+    assert!(before > 2.5, "the target was not new: {before:.2} m");
+    assert!(
+        median < 1.0 && max < 2.0,
+        "median {median:.2} m, max {max:.2} m from the new target"
+    );
 }
