@@ -5,7 +5,9 @@ Run:  scripts/python-env.sh --tests-only
       target/pyenv/bin/python -m pytest -q tests/python
 
 The SITL binary is PROPGUARD_SITL_BIN when set, else target/debug/propguard-sitl
-(built here with `cargo build -p propguard-sitl --bin propguard-sitl`).
+(built here with `cargo build -p propguard-sitl --bin propguard-sitl`); the
+daemon's is PROPGUARD_BIN, else target/debug/propguard (its test also needs
+ORT_DYLIB_PATH, and is skipped without it).
 """
 
 import json
@@ -212,3 +214,67 @@ def test_bad_flags_are_refused_with_the_flag_named(sitl_bin):
     r = subprocess.run([sitl_bin, "--airframe", "no-such-frame"], capture_output=True, text=True, timeout=30)
     assert r.returncode != 0
     assert "--airframe" in r.stderr
+
+
+@pytest.fixture(scope="session")
+def daemon_bin():
+    """The propguard binary: PROPGUARD_BIN when set, else built here (debug)."""
+    path = os.environ.get("PROPGUARD_BIN")
+    if path:
+        return path
+    subprocess.run(
+        ["cargo", "build", "--quiet", "-p", "propguard", "--bin", "propguard"],
+        cwd=ROOT,
+        check=True,
+    )
+    return str(ROOT / "target" / "debug" / "propguard")
+
+
+def test_signed_exchange_between_pymavlink_and_the_daemon(daemon_bin, tmp_path):
+    """pymavlink plays a signing autopilot: it checks the daemon's signatures
+    (an unsigned or wrongly signed packet would be dropped by pymavlink), and
+    the daemon's own count says it took pymavlink's signed packets and ignored
+    the unsigned ones."""
+    if not os.environ.get("ORT_DYLIB_PATH"):
+        pytest.skip("ORT_DYLIB_PATH is unset (the daemon loads its models first)")
+    key = bytes(range(100, 132))
+    keyfile = tmp_path / "key.hex"
+    keyfile.write_text(key.hex() + "\n")
+    keyfile.chmod(0o600)
+    ap = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=1)
+    port = ap.port.getsockname()[1]
+    ap.setup_signing(key, sign_outgoing=True)
+    proc = subprocess.Popen(
+        [
+            daemon_bin, "run", "--connect", f"udp:127.0.0.1:{port}", "--models", str(ROOT / "onnx"),
+            "--signing-key", str(keyfile), "--log-format", "json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        hb = ap.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+        assert hb is not None, "no (validly signed) HEARTBEAT from the daemon"
+        assert hb.get_signed(), "the daemon's HEARTBEAT is not signed"
+        assert hb.get_srcComponent() == 191 and hb.type == mav.MAV_TYPE_ONBOARD_CONTROLLER
+        # Signed autopilot traffic, then unsigned packets from the same socket.
+        for _ in range(20):
+            ap.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, mav.MAV_STATE_STANDBY)
+            time.sleep(0.01)
+        ap.mav.signing.sign_outgoing = False
+        for _ in range(7):
+            ap.mav.heartbeat_send(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, 0, 0, mav.MAV_STATE_STANDBY)
+        # The daemon's stream requests arrive signed too.
+        req = wait(ap, "COMMAND_LONG", lambda c: c.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL, timeout=10)
+        assert req is not None and req.get_signed()
+        time.sleep(0.3)
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=20)
+    stopped = [json.loads(line) for line in err.splitlines() if '"propguard stopped"' in line]
+    assert stopped, err[-2000:]
+    fields = stopped[-1]["fields"]
+    assert fields["accepted"] >= 20, fields
+    assert fields["unsigned"] == 7, fields
+    assert fields["bad_signature"] == 0, fields
