@@ -30,6 +30,7 @@ fn scenario(loss: LossKind, misalign_ticks: i32) -> Scenario {
         true_lag_s: None,
         efficiency_spread: 0.05,
         healthy_flight_s: 60.0,
+        paper_step: false,
     }
 }
 

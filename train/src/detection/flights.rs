@@ -90,6 +90,9 @@ pub struct Scenario {
     pub efficiency_spread: f64,
     /// Length of a healthy flight (s).
     pub healthy_flight_s: f64,
+    /// The paper's step scenario instead of random manoeuvres (FC only): take
+    /// off to 5 m, +1 m step in Y at t = 10 s, the fault at t = 10 s.
+    pub paper_step: bool,
 }
 
 /// One flight to fly.
@@ -106,6 +109,9 @@ pub struct FlightSpec {
     /// The detector is fed from this time on (s).
     pub detector_on_s: f64,
 }
+
+/// Step and fault time of the paper's step scenario (s).
+pub const PAPER_STEP_S: f64 = 10.0;
 
 /// Time after a fault within which a detection counts (s); later is a miss.
 pub const DETECT_WITHIN_S: f64 = 1.0;
@@ -153,6 +159,7 @@ impl Scenario {
         for i in 0..failures {
             let first_failed = first(&mut rng);
             let t = rng.gen_range(fault_from..fault_to);
+            let t = if self.paper_step { PAPER_STEP_S } else { t };
             let motor =
                 first_failed.map_or_else(|| Motor::ALL[rng.gen_range(0..MOTOR_COUNT)], Motor::opposite);
             out.push(FlightSpec {
@@ -296,12 +303,20 @@ impl Scenario {
                 let m0 = sim.measure();
                 ap.update(&m0, true);
                 ap.arm(&m0).map_err(|e| anyhow::anyhow!("arm: {e}"))?;
-                let altitude = rng.gen_range(4.0..6.0);
+                let altitude = if self.paper_step {
+                    5.0
+                } else {
+                    rng.gen_range(4.0..6.0)
+                };
                 ap.takeoff(altitude)
                     .map_err(|e| anyhow::anyhow!("takeoff: {e}"))?;
                 let mut target = Vector3::new(0.0, 0.0, -altitude);
                 let mut yaw = ap.position_target().yaw_rad;
-                let mut next_s = rng.gen_range(2.5..4.0);
+                let mut next_s = if self.paper_step {
+                    PAPER_STEP_S
+                } else {
+                    rng.gen_range(2.5..4.0)
+                };
                 let mut m = m0;
                 for k in 0..ticks {
                     if k > 0 {
@@ -311,7 +326,12 @@ impl Scenario {
                         break;
                     }
                     if m.t_s >= next_s {
-                        manoeuvre(&mut rng, &mut target, &mut yaw);
+                        if self.paper_step {
+                            target.y += 1.0;
+                            next_s = f64::INFINITY;
+                        } else {
+                            manoeuvre(&mut rng, &mut target, &mut yaw);
+                        }
                         // Refused only on the ground or disarmed: then the flight goes on as it is.
                         let _ = ap.set_position_target(PositionSetpoint {
                             position_ned_m: target,

@@ -779,6 +779,7 @@ pub fn default_scenario(
         true_lag_s: None,
         efficiency_spread: 0.05,
         healthy_flight_s: 60.0,
+        paper_step: false,
     }
 }
 

@@ -72,7 +72,7 @@ pub enum RegimeArg {
 /// `--detector`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum DetectorArg {
-    /// The LSTM detectors (not trained yet).
+    /// The LSTM detectors (onnx/detector_4to3.onnx, onnx/detector_3to2.onnx).
     Lstm,
     /// The physics-residual detector.
     Residual,
@@ -160,6 +160,9 @@ pub struct DetectionArgs {
     /// Per-motor efficiency spread (±, fraction).
     #[arg(long, default_value_t = 0.05)]
     pub efficiency_spread: f64,
+    /// The paper's scenario (FC): take off to 5 m, +1 m step in Y and the fault at t = 10 s.
+    #[arg(long)]
+    pub paper_step: bool,
     /// LSTM detector ONNX for --detector lstm (default onnx/detector_4to3.onnx or onnx/detector_3to2.onnx).
     #[arg(long)]
     pub detector_model: Option<PathBuf>,
@@ -305,6 +308,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         true_lag_s: args.lag_s,
         efficiency_spread: args.efficiency_spread,
         healthy_flight_s: 60.0,
+        paper_step: args.paper_step,
     };
     let quiet = args.quiet;
     if args.detector == DetectorArg::Lstm {
@@ -494,6 +498,7 @@ fn summarize(
         low_command_failures: low_count,
         scenario: serde_json::json!({
             "airframe": scenario.nominal.name,
+            "paper_step": scenario.paper_step,
             "loss": format!("{:?}", scenario.loss),
             "misalign_ticks": scenario.misalign_ticks,
             "inertia_scale": scenario.inertia_scale,
