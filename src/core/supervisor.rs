@@ -257,7 +257,14 @@ impl Core {
                 attitude: Some(state.q_wxyz),
                 airborne,
             },
-            observation: None,
+            observation: Some(ObservationV1::new(
+                &state.r_body_to_world,
+                &state.position_ned_m,
+                &self.detector_target(&state),
+                &state.velocity_ned_m_s,
+                &state.rate_body_rad_s,
+            ))
+            .filter(ObservationV1::is_finite),
         };
         let verdict = self.detector.update(&input, now);
         out.verdict = Some(verdict);
@@ -337,6 +344,16 @@ impl Core {
                 let reason = format!("no policy serves {health}");
                 events.extend(self.release(state.t, &reason));
             }
+        }
+    }
+
+    /// The position target of the learned detectors' observation: what the
+    /// vehicle is flying to — the autopilot's target while it flies (the
+    /// detectors were trained on its setpoints), the policy's once engaged.
+    fn detector_target(&self, state: &VehicleState) -> Vector3<f64> {
+        match self.mode {
+            Mode::Engaged { .. } => self.choose_target(state, false),
+            Mode::Monitoring | Mode::Released => self.assembler.position_target.unwrap_or(state.position_ned_m),
         }
     }
 
