@@ -92,6 +92,7 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<RunRepor
         }
         link::Endpoint::Serial { path, baud } => {
             let transport = link::SerialTransport::open(path, *baud)?;
+            tracing::info!(device = %path.display(), baud, "serial port open");
             serve(&config, core, transport, notifier, shutdown).await
         }
     }

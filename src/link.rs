@@ -474,11 +474,6 @@ impl<T: Transport> MavLink<T> {
         self.autopilot
     }
 
-    /// The transport (tests reach past the framing with it).
-    pub fn transport_mut(&mut self) -> &mut T {
-        &mut self.transport
-    }
-
     /// Send one message (errors are counted and returned).
     pub async fn send(&mut self, message: &MavMessage) -> io::Result<()> {
         let mut bytes = Vec::with_capacity(280);
