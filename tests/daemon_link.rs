@@ -322,7 +322,7 @@ fn hover_step(ms: u32, with_position: bool) -> Vec<MavMessage> {
             actuator,
         },
     ));
-    if ms % 100 == 0 {
+    if ms.is_multiple_of(100) {
         out.push(MavMessage::HEARTBEAT(dialect::HEARTBEAT_DATA {
             mavtype: dialect::MavType::MAV_TYPE_QUADROTOR,
             autopilot: dialect::MavAutopilot::MAV_AUTOPILOT_PX4,
