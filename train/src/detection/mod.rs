@@ -230,6 +230,11 @@ pub struct DetectionResult {
     pub debounce_ticks: u32,
     /// Window (ticks).
     pub window_ticks: usize,
+    /// Per lost motor (M1..M4): failures, correct detections and their latency.
+    pub per_motor: Vec<MotorResult>,
+    /// Flight-level confusion: row = motor lost (M1..M4), column = motor named
+    /// (M1..M4), then "none within 1 s".
+    pub confusion: Vec<[usize; 5]>,
     /// Latency of failures while the lost motor was commanded below 15 % (the slow tail).
     pub low_command_latency_s: LatencyS,
     /// How many such failures.
@@ -244,6 +249,19 @@ pub struct DetectionResult {
     pub calibration: Choice,
     /// Wall time (s).
     pub wall_s: f64,
+}
+
+/// One motor's line of the result.
+#[derive(Debug, Clone, Serialize)]
+pub struct MotorResult {
+    /// PX4 number.
+    pub motor: u8,
+    /// Failures of this motor.
+    pub failures: usize,
+    /// Detected and named correctly.
+    pub detected: usize,
+    /// Latency of those (s).
+    pub latency_s: LatencyS,
 }
 
 fn latency(s: Stats) -> LatencyS {
@@ -441,6 +459,31 @@ fn summarize(
             None => misses += 1,
         }
     }
+    let mut confusion = vec![[0usize; 5]; 4];
+    let mut per_motor_latency: Vec<Vec<f64>> = vec![Vec::new(); 4];
+    for s in scored {
+        let Some((motor, found)) = s.failure else { continue };
+        let row = &mut confusion[motor.index()];
+        match found {
+            Some((m, l)) => {
+                row[m.index()] += 1;
+                if m == motor {
+                    per_motor_latency[motor.index()].push(l);
+                }
+            }
+            None => row[4] += 1,
+        }
+    }
+    let per_motor = per_motor_latency
+        .into_iter()
+        .enumerate()
+        .map(|(i, l)| MotorResult {
+            motor: i as u8 + 1,
+            failures: confusion[i].iter().sum(),
+            detected: l.len(),
+            latency_s: latency(Stats::of(l)),
+        })
+        .collect();
     let false_alarms: usize = scored.iter().map(|s| s.false_alarms).sum();
     let healthy_hours = scored.iter().map(|s| s.healthy_s).sum::<f64>() / 3600.0;
     let (ticks, right) = scored
@@ -494,6 +537,8 @@ fn summarize(
         threshold: choice.threshold,
         debounce_ticks: choice.ticks,
         window_ticks: args.window,
+        per_motor,
+        confusion,
         low_command_latency_s: latency(Stats::of(low)),
         low_command_failures: low_count,
         scenario: serde_json::json!({
