@@ -35,6 +35,7 @@
 pub mod campaign;
 pub mod dataset;
 pub mod flights;
+pub mod fused;
 pub mod learned;
 
 use std::path::PathBuf;
@@ -136,6 +137,9 @@ pub struct DetectionArgs {
     /// Residual model: identified (default) or nominal.
     #[arg(long, value_enum, default_value = "identified")]
     pub model: ModelArg,
+    /// Fusion: the LSTM's agreement threshold = largest healthy calibration log-odds + this.
+    #[arg(long, default_value_t = 1.0)]
+    pub lstm_margin: f64,
     /// Threshold = largest healthy calibration score × this.
     #[arg(long, default_value_t = 1.25)]
     pub threshold_margin: f64,
@@ -275,11 +279,6 @@ fn latency(s: Stats) -> LatencyS {
 /// Run `eval detection`: prints a summary and the JSON last.
 pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     let started = Instant::now();
-    if args.detector == DetectorArg::Fused {
-        anyhow::bail!(
-            "--detector fused: not available yet (the fusion issue); use --detector lstm or residual"
-        );
-    }
     anyhow::ensure!(
         args.flights > 0 || args.healthy_hours > 0.0,
         "nothing to evaluate: --flights 0 and --healthy-hours 0"
@@ -380,6 +379,18 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         ..ResidualConfig::default()
     };
     let specs = scenario.specs(args.seed, args.flights, args.healthy_hours);
+    if args.detector == DetectorArg::Fused {
+        let ctx = FusedContext {
+            model: &model,
+            config,
+            cal_specs: &cal_specs,
+            specs: &specs,
+            identification,
+            calibration_seed,
+            choice,
+        };
+        return run_fused_eval(args, &scenario, ctx, started);
+    }
     let scored = campaign::score(&scenario, &model, config, &specs, quiet)?;
     let result = summarize(
         "residual",
@@ -627,36 +638,7 @@ fn run_lstm_eval(
     calibration_seed: u64,
     started: Instant,
 ) -> anyhow::Result<()> {
-    let stage_name = dataset::stage_name(scenario.stage);
-    let path = args
-        .detector_model
-        .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("onnx/detector_{stage_name}.onnx")));
-    let file = crate::onnx::DetectorFile::read(&path).context("--detector lstm needs a detector model")?;
-    anyhow::ensure!(
-        file.meta("stage") == Some(stage_name),
-        "{}: a {:?} detector, not {stage_name}",
-        path.display(),
-        file.meta("stage")
-    );
-    let layout = file
-        .meta("observation_layout")
-        .and_then(propguard_core::detect::FeatureLayout::from_id)
-        .with_context(|| format!("{}: unknown observation_layout", path.display()))?;
-    anyhow::ensure!(
-        layout.width() == file.net.shape.inputs,
-        "{}: layout width vs model inputs",
-        path.display()
-    );
-    let number = |k: &str| -> anyhow::Result<f64> {
-        file.meta(k)
-            .and_then(|v| v.parse().ok())
-            .with_context(|| format!("{}: metadata {k} missing or not a number", path.display()))
-    };
-    let debounce = DebounceConfig {
-        threshold: number("debounce_threshold")?,
-        ticks: number("debounce_ticks")? as u32,
-    };
+    let (path, file, layout, debounce) = load_lstm(args, scenario)?;
     let specs = scenario.specs(args.seed, args.flights, args.healthy_hours);
     let bar = campaign::progress(specs.len(), "evaluation flights", args.quiet);
     let mut scored = Vec::with_capacity(specs.len());
@@ -703,4 +685,140 @@ fn run_lstm_eval(
     result.window_ticks = file.steps;
     print_summary("lstm", &result);
     write_result(args, &result, &scored)
+}
+
+/// The LSTM detector of `--detector-model` (default onnx/detector_<stage>.onnx):
+/// path, file, layout and its debounce from the metadata.
+#[allow(clippy::type_complexity)]
+fn load_lstm(
+    args: &DetectionArgs,
+    scenario: &Scenario,
+) -> anyhow::Result<(
+    PathBuf,
+    crate::onnx::DetectorFile,
+    propguard_core::detect::FeatureLayout,
+    DebounceConfig,
+)> {
+    let stage_name = dataset::stage_name(scenario.stage);
+    let path = args
+        .detector_model
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("onnx/detector_{stage_name}.onnx")));
+    let file = crate::onnx::DetectorFile::read(&path).context("--detector lstm needs a detector model")?;
+    anyhow::ensure!(
+        file.meta("stage") == Some(stage_name),
+        "{}: a {:?} detector, not {stage_name}",
+        path.display(),
+        file.meta("stage")
+    );
+    let layout = file
+        .meta("observation_layout")
+        .and_then(propguard_core::detect::FeatureLayout::from_id)
+        .with_context(|| format!("{}: unknown observation_layout", path.display()))?;
+    anyhow::ensure!(
+        layout.width() == file.net.shape.inputs,
+        "{}: layout width vs model inputs",
+        path.display()
+    );
+    let number = |k: &str| -> anyhow::Result<f64> {
+        file.meta(k)
+            .and_then(|v| v.parse().ok())
+            .with_context(|| format!("{}: metadata {k} missing or not a number", path.display()))
+    };
+    let debounce = DebounceConfig {
+        threshold: number("debounce_threshold")?,
+        ticks: number("debounce_ticks")? as u32,
+    };
+    Ok((path, file, layout, debounce))
+}
+
+struct FusedContext<'a> {
+    model: &'a ResidualModel,
+    config: ResidualConfig,
+    cal_specs: &'a [flights::FlightSpec],
+    specs: &'a [flights::FlightSpec],
+    identification: serde_json::Value,
+    calibration_seed: u64,
+    choice: Choice,
+}
+
+/// `eval detection --detector fused`: residual, LSTM and their fusion over
+/// the same flights ([`fused`]); the JSON is the fusion's, with each
+/// detector alone under `residual_alone` and `lstm_alone`.
+fn run_fused_eval(
+    args: &DetectionArgs,
+    scenario: &Scenario,
+    ctx: FusedContext<'_>,
+    started: Instant,
+) -> anyhow::Result<()> {
+    let (path, file, _, lstm_debounce) = load_lstm(args, scenario)?;
+    let lstm = fused::LstmSide {
+        net: &file.net,
+        steps: file.steps,
+        debounce: lstm_debounce,
+    };
+    let bar = campaign::progress(ctx.cal_specs.len(), "fusion calibration flights", args.quiet);
+    let cal = fused::fly_all(scenario, ctx.model, ctx.config, &lstm, ctx.cal_specs, &bar)?;
+    bar.finish_and_clear();
+    let fchoice = fused::choose(
+        &cal,
+        ctx.config.debounce.threshold,
+        lstm_debounce,
+        args.lstm_margin,
+    );
+    drop(cal);
+    let bar = campaign::progress(ctx.specs.len(), "evaluation flights", args.quiet);
+    let flights = fused::fly_all(scenario, ctx.model, ctx.config, &lstm, ctx.specs, &bar)?;
+    bar.finish_and_clear();
+    let run = |rule: Option<&fused::FusedRule>, r: bool, l: bool| -> Vec<Scored> {
+        flights
+            .iter()
+            .map(|(ticks, fault)| fused::score(ticks, *fault, lstm_debounce, rule, r, l))
+            .collect()
+    };
+    let fused_scored = run(Some(&fchoice.rule), true, true);
+    let residual_scored = run(None, true, false);
+    let lstm_scored = run(None, false, true);
+    let mut results = Vec::new();
+    for (name, scored) in [
+        ("fused", &fused_scored),
+        ("residual", &residual_scored),
+        ("lstm", &lstm_scored),
+    ] {
+        let mut identification = ctx.identification.clone();
+        identification["lstm_model"] = serde_json::json!(path.display().to_string());
+        identification["fusion"] = serde_json::to_value(&fchoice)?;
+        let r = summarize(
+            name,
+            args,
+            scenario,
+            scored,
+            ctx.choice.clone(),
+            identification,
+            ctx.calibration_seed,
+            started,
+        );
+        let mut r = r;
+        if name == "lstm" {
+            r.threshold = lstm_debounce.threshold;
+            r.debounce_ticks = lstm_debounce.ticks;
+            r.window_ticks = file.steps;
+        }
+        print_summary(name, &r);
+        results.push(r);
+    }
+    let mut json = serde_json::to_value(&results[0])?;
+    json["residual_alone"] = serde_json::to_value(&results[1])?;
+    json["lstm_alone"] = serde_json::to_value(&results[2])?;
+    json["fusion_rule"] = serde_json::to_value(fchoice.rule)?;
+    let text = serde_json::to_string(&json)?;
+    if let Some(out) = &args.out {
+        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        std::fs::write(out, format!("{text}\n")).with_context(|| format!("{}", out.display()))?;
+        plot(&out.with_extension("png"), &fused_scored, "fused");
+    }
+    println!("{text}");
+    Ok(())
 }
