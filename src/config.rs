@@ -32,6 +32,18 @@ pub enum AfterFault {
     Follow,
 }
 
+/// Which fault detector the supervisor listens to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum DetectorKind {
+    /// The physics residual on motor commands and gyro (default; no model file).
+    Residual,
+    /// The LSTM detectors `models.dir/detector_4to3.onnx` (and `detector_3to2.onnx`).
+    Lstm,
+    /// Both, fused: agreement confirms at lower thresholds, either alone at its own.
+    Fused,
+}
+
 /// Log output format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -139,6 +151,11 @@ impl Default for ModelsConfig {
 }
 
 impl ModelsConfig {
+    /// The file of the `stage` (`4to3` | `3to2`) LSTM detector.
+    pub fn detector_path(&self, stage: &str) -> PathBuf {
+        self.dir.join(format!("detector_{stage}.onnx"))
+    }
+
     /// The file of the `motors`-motor policy.
     pub fn policy_path(&self, motors: usize) -> PathBuf {
         let given = match motors {
@@ -168,6 +185,12 @@ pub struct SupervisorConfig {
     pub always_engage_height_m: f64,
     /// Landing descent speed (m/s).
     pub land_speed_m_s: f64,
+    /// The fault detector.
+    pub detector: DetectorKind,
+    /// Fusion: residual score at or above which it agrees with the LSTM.
+    pub fused_residual_agree: f64,
+    /// Fusion: LSTM log-odds at or above which it agrees with the residual.
+    pub fused_lstm_agree: f64,
     /// Residual detector threshold (twice the log-likelihood ratio).
     pub residual_threshold: f64,
     /// Evaluations the threshold must hold to confirm a fault.
@@ -188,6 +211,9 @@ impl Default for SupervisorConfig {
             stale_after_ms: 50,
             always_engage_height_m: 1.0,
             land_speed_m_s: 0.5,
+            detector: DetectorKind::Residual,
+            fused_residual_agree: 12.0,
+            fused_lstm_agree: 3.0,
             residual_threshold: 40.0,
             residual_ticks: 3,
             gyro_noise_rad_s: 0.02,
@@ -334,6 +360,13 @@ impl FileConfig {
             ),
             ("supervisor.land_speed_m_s", s.land_speed_m_s, 0.05, 3.0),
             ("supervisor.residual_threshold", s.residual_threshold, 1.0, 1e6),
+            (
+                "supervisor.fused_residual_agree",
+                s.fused_residual_agree,
+                1.0,
+                1e6,
+            ),
+            ("supervisor.fused_lstm_agree", s.fused_lstm_agree, -20.0, 100.0),
             ("supervisor.gyro_noise_rad_s", s.gyro_noise_rad_s, 1e-4, 1.0),
         ] {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
@@ -347,6 +380,16 @@ impl FileConfig {
             return Err(ConfigError::new(
                 "models.dir",
                 format!("{} is not a folder", self.models.dir.display()),
+            ));
+        }
+        if s.detector != DetectorKind::Residual && !self.models.detector_path("4to3").is_file() {
+            return Err(ConfigError::new(
+                "supervisor.detector",
+                format!(
+                    "{:?} needs {} (train it with `propguard-train detector train`)",
+                    s.detector,
+                    self.models.detector_path("4to3").display()
+                ),
             ));
         }
         Ok(Config {
@@ -387,6 +430,10 @@ mod tests {
                 "supervisor.land_speed_m_s",
             ),
             ("[models]\ndir = \"/nonexistent\"", "models.dir"),
+            (
+                "[supervisor]\ndetector = \"lstm\"\n[models]\ndir = \"src\"",
+                "supervisor.detector",
+            ),
             ("airframe = \"nope\"\n[models]\ndir=\"src\"", "airframe"),
         ];
         for (text, field) in cases {

@@ -60,19 +60,59 @@ pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
         config.supervisor.engage == config::EngageMode::Always,
     )?;
     let s = &config.supervisor;
-    let detector = core::detector::Residual::new(
-        &config.airframe,
-        s.gyro_noise_rad_s,
-        s.residual_threshold,
-        s.residual_ticks,
-    )
-    .map_err(|e| RunError::Detector(e.to_string()))?;
+    let residual = || {
+        core::detector::Residual::new(
+            &config.airframe,
+            s.gyro_noise_rad_s,
+            s.residual_threshold,
+            s.residual_ticks,
+        )
+        .map_err(|e| RunError::Detector(e.to_string()))
+    };
+    let detector: Box<dyn core::detector::FaultDetector> = match s.detector {
+        config::DetectorKind::Residual => Box::new(residual()?),
+        config::DetectorKind::Lstm => Box::new(load_lstm(config)?),
+        config::DetectorKind::Fused => Box::new(core::detector::Fused::new(
+            residual()?,
+            load_lstm(config)?,
+            core::detector::FusedRule {
+                residual_agree: s.fused_residual_agree,
+                lstm_agree: s.fused_lstm_agree,
+            },
+        )),
+    };
     Ok(core::supervisor::Core::new(
         config.airframe.clone(),
         s.clone(),
-        Box::new(detector),
+        detector,
         policies,
     ))
+}
+
+/// The LSTM detectors of `models.dir` (the 3→2 one when present).
+fn load_lstm(config: &Config) -> Result<core::detector::Lstm<detector_model::OnnxDetector>, RunError> {
+    use propguard_core::detect::{Stage, WindowDetector};
+    let window = |stage: &str, watch: Stage| -> Result<_, RunError> {
+        let path = config.models.detector_path(stage);
+        let model = detector_model::OnnxDetector::load(&path, stage, &config.airframe)?;
+        let info = model.info().clone();
+        tracing::info!(path = %path.display(), stage, steps = info.steps, layout = info.layout.id(),
+            threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
+        WindowDetector::new(model, info.layout, info.steps, watch, info.debounce)
+            .map_err(|e| RunError::Detector(format!("{}: {e}", path.display())))
+    };
+    let four = window("4to3", Stage::FourToThree)?;
+    let three = if config.models.detector_path("3to2").is_file() {
+        Some(window(
+            "3to2",
+            Stage::ThreeToTwo {
+                first_failed: propguard_core::motors::Motor::M1,
+            },
+        )?)
+    } else {
+        None
+    };
+    Ok(core::detector::Lstm::new(four, three))
 }
 
 /// Run the daemon until `shutdown` is cancelled: models are loaded and

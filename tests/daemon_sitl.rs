@@ -99,6 +99,7 @@ fn start_daemon(
     let mut file = propguard::config::FileConfig::default();
     file.supervisor.engage = flight.daemon.expect("a daemon flight");
     file.supervisor.after_fault = flight.after_fault;
+    file.supervisor.detector = flight.detector;
     file.link.connect = format!("udp:{addr}");
     file.link.reclaim_after_ms = 3;
     if let Some(p) = std::env::var("PROPGUARD_E2E_PREDICT_MS")
@@ -173,6 +174,8 @@ struct Flight {
     daemon: Option<EngageMode>,
     /// The daemon's `--after-fault`.
     after_fault: AfterFault,
+    /// The daemon's fault detector.
+    detector: propguard::config::DetectorKind,
     /// The motor that fails.
     motor: Motor,
     /// How.
@@ -196,6 +199,7 @@ impl Flight {
         Flight {
             daemon,
             after_fault: AfterFault::Hold,
+            detector: propguard::config::DetectorKind::Residual,
             motor,
             injection,
             kill_daemon_at_s: None,
@@ -450,8 +454,37 @@ fn every_single_motor_failure_is_detected_and_survived() {
     }
 }
 
+/// The LSTM detector (and its fusion with the residual) in the daemon,
+/// through MAVLink: the lost motor named and the vehicle kept flying.
+#[test]
+fn the_lstm_and_the_fused_detectors_name_the_lost_motor_in_flight() {
+    if !ort_available() {
+        return;
+    }
+    if !models_dir().join("detector_4to3.onnx").is_file() {
+        eprintln!("skipped: no detector_4to3.onnx in {}", models_dir().display());
+        return;
+    }
+    check_recovery_by(
+        Motor::M3,
+        Injection::Scheduled,
+        propguard::config::DetectorKind::Lstm,
+    );
+    check_recovery_by(
+        Motor::M2,
+        Injection::Scheduled,
+        propguard::config::DetectorKind::Fused,
+    );
+}
+
 fn check_recovery(want: Motor, injection: Injection) {
-    let o = fly_with(true, want, injection);
+    check_recovery_by(want, injection, propguard::config::DetectorKind::Residual);
+}
+
+fn check_recovery_by(want: Motor, injection: Injection, detector: propguard::config::DetectorKind) {
+    let mut flight = Flight::new(Some(EngageMode::OnFault), want, injection);
+    flight.detector = detector;
+    let o = fly_flight(&flight);
     let report = o.report.as_ref().expect("daemon report");
     let fault_t = o.fault_t_s.expect("the failure was injected");
     let (t_detect, motor, p) = report
@@ -522,10 +555,25 @@ fn a_healthy_flight_is_never_taken_over() {
     if !ort_available() {
         return;
     }
-    let o = fly_with(true, Motor::M1, Injection::None);
+    let mut detectors = vec![propguard::config::DetectorKind::Residual];
+    if models_dir().join("detector_4to3.onnx").is_file() {
+        detectors.extend([
+            propguard::config::DetectorKind::Lstm,
+            propguard::config::DetectorKind::Fused,
+        ]);
+    }
+    for detector in detectors {
+        healthy_flight_by(detector);
+    }
+}
+
+fn healthy_flight_by(detector: propguard::config::DetectorKind) {
+    let mut flight = Flight::new(Some(EngageMode::OnFault), Motor::M1, Injection::None);
+    flight.detector = detector;
+    let o = fly_flight(&flight);
     let report = o.report.expect("daemon report");
     eprintln!(
-        "healthy: crashed={} events {:?} ticks {} commands {}",
+        "healthy ({detector:?}): crashed={} events {:?} ticks {} commands {}",
         o.summary.crashed(),
         report.events,
         report.ticks,
@@ -782,13 +830,14 @@ fn check_landing(want: Motor) {
     let tail: Vec<&Row> = o.rows.iter().filter(|r| r.t_s >= last.t_s - 5.0).collect();
     eprintln!(
         "E2E land {want}: detected {motor} at {t:.3} s ({:.0} ms); altitude at fail+1 s {:.2} m, +5 s {:.2} m; \
-         touchdown {touchdown:?} s; final {:?}; crashed={} {:?}",
+         touchdown {touchdown:?} s; final {:?}; crashed={} {:?}; events {:?}",
         latency_s * 1e3,
         alt_at(FAIL_AT_S + 1.0),
         alt_at(FAIL_AT_S + 5.0),
         last.p,
         o.summary.crashed(),
-        o.summary.vehicle.crash
+        o.summary.vehicle.crash,
+        o.report.as_ref().map(|r| &r.events)
     );
     assert_eq!(motor, want);
     assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);

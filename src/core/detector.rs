@@ -135,6 +135,101 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Lstm<C> {
     }
 }
 
+/// The agreement thresholds of the fusion (`eval detection --detector fused`
+/// chooses them on calibration flights for zero false alarms).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FusedRule {
+    /// Residual score at or above which it agrees.
+    pub residual_agree: f64,
+    /// LSTM log-odds at or above which it agrees.
+    pub lstm_agree: f64,
+}
+
+/// Residual and LSTM detectors fused: a motor is confirmed when both lead it
+/// with scores at or above the agreement thresholds (lower than each
+/// detector's own), or when either confirms it alone with its own debounce.
+/// When they lead different motors, agreement confirms nothing and the
+/// stricter single-detector rules decide. The same rule as
+/// `propguard_train::detection::fused`, which measures it.
+#[derive(Debug)]
+pub struct Fused<C> {
+    residual: Residual,
+    lstm: Lstm<C>,
+    rule: FusedRule,
+    latched: Option<Verdict>,
+}
+
+impl<C: WindowClassifier> Fused<C> {
+    /// Fuse `residual` and `lstm` with `rule`.
+    pub fn new(residual: Residual, lstm: Lstm<C>, rule: FusedRule) -> Fused<C> {
+        Fused {
+            residual,
+            lstm,
+            rule,
+            latched: None,
+        }
+    }
+}
+
+impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
+    fn name(&self) -> &'static str {
+        "fused"
+    }
+
+    fn stage(&self) -> Stage {
+        self.residual.stage()
+    }
+
+    fn update(&mut self, input: &DetectorInput, now: VehicleTime) -> Verdict {
+        let r = self.residual.update(input, now);
+        let l = self.lstm.update(input, now);
+        if let Some(v) = self.latched {
+            return v;
+        }
+        let residual_lead = r
+            .evaluated
+            .then(|| self.residual.0.last_evidence())
+            .flatten()
+            .and_then(|e| e.candidate.map(|m| (m, e.score)));
+        let lstm_lead = l
+            .evaluated
+            .then_some(l.candidate.motor().map(|m| (m, l.score)))
+            .flatten();
+        let agreed = match (residual_lead, lstm_lead) {
+            (Some((rm, rs)), Some((lm, ls)))
+                if rm == lm && rs >= self.rule.residual_agree && ls >= self.rule.lstm_agree =>
+            {
+                Some(rm)
+            }
+            _ => None,
+        };
+        let verdict = if let Some(m) = agreed {
+            Verdict {
+                fault: r.stage.fault(m),
+                candidate: r.stage.fault(m),
+                confirmed_at: Some(now),
+                ..r
+            }
+        } else if r.fault.is_fault() {
+            r
+        } else if l.fault.is_fault() {
+            l
+        } else {
+            r
+        };
+        if verdict.fault.is_fault() {
+            self.latched = Some(verdict);
+        }
+        verdict
+    }
+
+    fn enter_three_to_two(&mut self, first_failed: Motor) {
+        self.residual.enter_three_to_two(first_failed);
+        self.lstm.enter_three_to_two(first_failed);
+        self.latched = None;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use propguard_core::detect::{CommandSample, DebounceConfig, Fault, FeatureLayout};
