@@ -1,7 +1,8 @@
 //! `propguard bench`: the decision core's tick (state assembly, residual
 //! detector, supervisor, policy inference through ONNX Runtime, control
 //! map) on synthetic hover telemetry, in `always` mode so that every tick
-//! runs the 4-motor policy. Prints `{"tick_us": {"p50","p99","max"}, "ticks", "rss_mb"}`.
+//! runs the 4-motor policy; `--detector lstm|fused` adds an LSTM window per
+//! tick. Prints `{"tick_us": {"p50","p99","max"}, "ticks", "rss_mb", "detector"}`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -9,7 +10,7 @@ use std::time::Instant;
 use clap::Args;
 use propguard_core::detect::VehicleTime;
 
-use crate::config::{EngageMode, FileConfig};
+use crate::config::{DetectorKind, EngageMode, FileConfig};
 use crate::core::state::Telemetry;
 
 /// Flags of `propguard bench`.
@@ -27,6 +28,9 @@ pub struct BenchArgs {
     /// Write the JSON here too.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The fault detector to time (lstm and fused run an LSTM window every tick).
+    #[arg(long, value_enum, default_value = "residual")]
+    pub detector: DetectorKind,
 }
 
 /// Resident set size of this process (MB), from /proc.
@@ -43,6 +47,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
     file.models.dir = args.models.clone();
     file.models.ort_lib = args.ort_lib.clone();
     file.supervisor.engage = EngageMode::Always;
+    file.supervisor.detector = args.detector;
     let config = file.validate()?;
     let mut core = crate::build_core(&config)?;
     core.push(&Telemetry::Status {
@@ -89,6 +94,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
     Ok(serde_json::json!({
         "tick_us": {"p50": q(0.5), "p99": q(0.99), "max": times[times.len() - 1]},
         "ticks": times.len(),
+        "detector": format!("{:?}", args.detector).to_lowercase(),
         "rss_mb": rss_mb(),
     }))
 }
