@@ -802,7 +802,9 @@ fn a_signed_sitl_ignores_an_unsigned_ground_station() {
 /// `--after-fault land`: after the takeover on three motors the daemon
 /// descends at `supervisor.land_speed_m_s` (0.5 m/s), touches down without a
 /// crash (the SITL calls a touchdown faster than 1 m/s or tilted past 30° a
-/// crash) and cuts the motors on the ground.
+/// crash) and cuts the motors on the ground. With the supervisor's landing
+/// rules as committed, 29 of 29 landings over the four motors were clean
+/// (the first version crashed 2 of 2, touching down tilted).
 #[test]
 fn after_fault_land_descends_and_ends_on_the_ground() {
     if !ort_available() {
@@ -816,7 +818,7 @@ fn after_fault_land_descends_and_ends_on_the_ground() {
 fn check_landing(want: Motor) {
     let o = fly_flight(&Flight {
         after_fault: AfterFault::Land,
-        duration_s: 40.0,
+        duration_s: 50.0,
         ..Flight::new(Some(EngageMode::OnFault), want, Injection::Scheduled)
     });
     let (t, motor, latency_s) = detection(&o);
@@ -852,8 +854,9 @@ fn check_landing(want: Motor) {
         "not descending"
     );
     let touchdown = touchdown.expect("never touched down");
-    // 4.4 m at 0.5 m/s, the last 0.6 m at 0.15 m/s, then waiting for a level moment: about 13–20 s.
-    assert!(touchdown - FAIL_AT_S < 25.0, "touchdown at {touchdown:.1} s");
+    // 4.4 m at 0.5 m/s, the last 0.6 m at 0.1 m/s, then waiting for a level moment
+    // (flown: 13–30 s).
+    assert!(touchdown - FAIL_AT_S < 35.0, "touchdown at {touchdown:.1} s");
     // On the ground, motors off, for the last 5 s, near where it failed.
     assert!(
         tail.iter().all(|r| -r.p[2] < 0.001),

@@ -29,18 +29,26 @@ const MIN_DETECT_HEIGHT_M: f64 = 0.3;
 /// `after_fault = land`: below this height (m) the descent slows down …
 const LAND_SLOW_BELOW_M: f64 = 0.6;
 /// … to this fraction of `supervisor.land_speed_m_s`.
-const LAND_SLOW_FACTOR: f64 = 0.3;
-/// `after_fault = land`: the descent target stops this high (m), just above the ground.
-const LAND_FLOOR_M: f64 = 0.01;
-/// `after_fault = land`: below this height (m) the motors may be cut, for
-/// good, at a moment the vehicle is near level (on three motors it spins and
-/// wobbles by ±15°; touching down tilted tips it over) …
+const LAND_SLOW_FACTOR: f64 = 0.2;
+/// `after_fault = land`: the descent slows further this high (m), just above the ground, …
+const LAND_FLOOR_M: f64 = 0.025;
+/// … to a creep (m/s) …
+const LAND_CREEP_M_S: f64 = 0.02;
+/// … that ends this far (m) below the ground (z down).
+const LAND_CREEP_LIMIT_M: f64 = 0.03;
+/// `after_fault = land`: the motors are cut, for good, once the vehicle is
+/// below this height (m) …
 const LAND_CUT_HEIGHT_M: f64 = 0.05;
-/// … tilted less than this (rad) …
-const LAND_CUT_TILT_RAD: f64 = 0.3;
-/// … and falling from there would meet the ground slower than this (m/s)
-/// (the SITL, like a landing gear, takes 1 m/s).
-const LAND_CUT_IMPACT_M_S: f64 = 0.85;
+/// … would meet the ground slower than this (m/s) in free fall from there
+/// (the SITL, like a landing gear, takes 1 m/s) …
+const LAND_CUT_IMPACT_M_S: f64 = 0.9;
+/// … and is tilted less than this (rad) with the tilt not growing. On three
+/// motors it spins at ~12 rad/s and wobbles between ~12° and ~39° of tilt
+/// once a turn, a touchdown tilted past 30° tips it over, and the fall takes
+/// ~0.1 s (a fifth of a turn): cut on the way down to the turn's least tilt,
+/// it touches down within a few degrees of it. (Flown, a cut at 18° with the
+/// tilt growing met the ground at 30.2°.)
+const LAND_CUT_TILT_RAD: f64 = 0.42;
 
 /// Supervisor state.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -353,7 +361,9 @@ impl Core {
     fn detector_target(&self, state: &VehicleState) -> Vector3<f64> {
         match self.mode {
             Mode::Engaged { .. } => self.choose_target(state, false),
-            Mode::Monitoring | Mode::Released => self.assembler.position_target.unwrap_or(state.position_ned_m),
+            Mode::Monitoring | Mode::Released => {
+                self.assembler.position_target.unwrap_or(state.position_ned_m)
+            }
         }
     }
 
@@ -374,15 +384,23 @@ impl Core {
                 let v = self.config.land_speed_m_s;
                 let dt = state.t.secs_since(since);
                 let fast_s = ((-LAND_SLOW_BELOW_M - t0.z) / v).max(0.0);
-                let z = t0.z + v * dt.min(fast_s) + v * LAND_SLOW_FACTOR * (dt - fast_s).max(0.0);
-                let z = z.min(-LAND_FLOOR_M);
+                let slow = v * LAND_SLOW_FACTOR;
+                let z = t0.z + v * dt.min(fast_s) + slow * (dt - fast_s).max(0.0);
+                // At the floor, creep on down until the motors are cut (the
+                // policy may hover a few cm above its target).
+                let z = if z < -LAND_FLOOR_M {
+                    z
+                } else {
+                    let at_floor_s = (z + LAND_FLOOR_M) / slow;
+                    (-LAND_FLOOR_M + LAND_CREEP_M_S * at_floor_s).min(LAND_CREEP_LIMIT_M)
+                };
                 Vector3::new(t0.x, t0.y, z)
             }
         }
     }
 
     fn command(&mut self, state: &VehicleState) -> Result<[f32; MOTOR_COUNT], String> {
-        let target = self.choose_target(state, false);
+        let mut target = self.choose_target(state, false);
         let Some(map) = self.map.as_ref() else {
             return Err("no control map".into());
         };
@@ -392,12 +410,22 @@ impl Core {
         let landing = self.config.after_fault == AfterFault::Land
             && matches!(self.mode, Mode::Engaged { health, .. } if health != MotorHealth::ALL_WORKING);
         if landing && !self.landed {
-            let height = -state.position_ned_m.z;
-            let tilt = propguard_core::frame::tilt_rad(&state.r_body_to_world);
-            // Speed at the ground after a free fall from here.
-            let impact = (state.velocity_ned_m_s.norm_squared() + 2.0 * 9.81 * height.max(0.0)).sqrt();
-            self.landed = height < 0.005
-                || (height < LAND_CUT_HEIGHT_M && tilt < LAND_CUT_TILT_RAD && impact < LAND_CUT_IMPACT_M_S);
+            const G: f64 = 9.81;
+            let height = (-state.position_ned_m.z).max(0.0);
+            // A free fall from here: how fast it meets the ground.
+            let impact = (state.velocity_ned_m_s.norm_squared() + 2.0 * G * height).sqrt();
+            // cos(tilt) = R₂₂ and its rate (Ṙ = R·[ω]×): ≥ 0 while the tilt is not growing.
+            let (r, w) = (&state.r_body_to_world, &state.rate_body_rad_s);
+            let cos_tilt = r[(2, 2)];
+            let cos_rate = r[(2, 0)] * w.y - r[(2, 1)] * w.x;
+            let level = cos_tilt > LAND_CUT_TILT_RAD.cos() && cos_rate >= 0.0;
+            self.landed =
+                height < 0.005 || (height < LAND_CUT_HEIGHT_M && level && impact < LAND_CUT_IMPACT_M_S);
+            if !self.landed && !level && height < LAND_CUT_HEIGHT_M {
+                // Tilted this close to the ground: a powered touchdown now
+                // would tip it over; hold it up until a level moment.
+                target.z = target.z.min(-LAND_CUT_HEIGHT_M);
+            }
         }
         if self.landed {
             return Ok([0.0; MOTOR_COUNT]); // on the ground: motors off

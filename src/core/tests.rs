@@ -276,14 +276,21 @@ fn non_finite_telemetry_never_becomes_state() {
     assert_eq!(c.assembler.rejected_non_finite, 1);
 }
 
-/// A state at `ms`: `height_m` up, tilted `tilt_rad` about x, moving at `speed_m_s` (north).
-fn feed_at(c: &mut Core, ms: u64, height_m: f64, tilt_rad: f64, speed_m_s: f64) -> VehicleTime {
+/// A state at `ms`: `height_m` up, tilted `tilt_rad` about x (and tilting at
+/// `roll_rate` rad/s), moving at `speed_m_s` (north).
+fn feed_at(
+    c: &mut Core,
+    ms: u64,
+    height_m: f64,
+    (tilt_rad, roll_rate): (f64, f64),
+    speed_m_s: f64,
+) -> VehicleTime {
     let t = VehicleTime::from_ms(ms);
     let (s, co) = (tilt_rad / 2.0).sin_cos();
     let tick = c.push(&Telemetry::Attitude {
         t,
         q_wxyz: [co, s, 0.0, 0.0],
-        rate_body_rad_s: [0.0, 0.0, 0.0],
+        rate_body_rad_s: [roll_rate, 0.0, 0.0],
     });
     c.push(&Telemetry::Position {
         t,
@@ -306,27 +313,37 @@ fn landing_cuts_the_motors_only_low_level_and_slow_and_for_good() {
     let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
     let (mut c, _) = core_with(config, script, 0.0);
     for ms in (10..=200).step_by(10) {
-        let t = feed_at(&mut c, ms, 5.0, 0.0, 0.0);
+        let t = feed_at(&mut c, ms, 5.0, (0.0, 0.0), 0.0);
         c.tick(t);
     }
     assert!(matches!(c.mode(), Mode::Engaged { .. }));
     let mut ms = 200;
-    let mut step = |c: &mut Core, h: f64, tilt: f64, v: f64| {
+    let mut step = |c: &mut Core, h: f64, tilt: (f64, f64), v: f64| {
         ms += 10;
         let t = feed_at(c, ms, h, tilt, v);
         c.tick(t).command.expect("engaged: a command every tick")
     };
     let flying = |cmd: [f32; 4]| cmd.iter().any(|&v| v > 0.0);
-    // High up, or low but tilted, or low but fast: keep flying.
-    assert!(flying(step(&mut c, 1.0, 0.0, 0.0)));
-    assert!(flying(step(&mut c, 0.03, 0.45, 0.0)), "cut while tilted 26°");
+    // High up, or low but tilted, or tilting fast, or moving fast: keep flying.
+    assert!(flying(step(&mut c, 1.0, (0.0, 0.0), 0.0)));
     assert!(
-        flying(step(&mut c, 0.03, 0.0, 0.8)),
+        flying(step(&mut c, 0.03, (0.45, 0.0), 0.0)),
+        "cut while tilted 26°"
+    );
+    assert!(
+        flying(step(&mut c, 0.03, (0.35, 5.0), 0.0)),
+        "cut at 20° tilting 5 rad/s (≈ 40° at contact)"
+    );
+    assert!(
+        flying(step(&mut c, 0.03, (0.0, 0.0), 0.8)),
         "cut while moving at 0.8 m/s"
     );
-    assert!(flying(step(&mut c, 0.2, 0.0, 0.0)), "cut 20 cm up (a 2 m/s drop)");
+    assert!(
+        flying(step(&mut c, 0.2, (0.0, 0.0), 0.0)),
+        "cut 20 cm up (a 2 m/s drop)"
+    );
     // Low, level and slow: motors off, and they stay off whatever follows.
-    assert_eq!(step(&mut c, 0.03, 0.1, 0.2), [0.0; 4]);
-    assert_eq!(step(&mut c, 0.05, 0.5, 0.5), [0.0; 4]);
-    assert_eq!(step(&mut c, 0.0, 0.2, 0.0), [0.0; 4]);
+    assert_eq!(step(&mut c, 0.03, (0.35, -2.0), 0.2), [0.0; 4]);
+    assert_eq!(step(&mut c, 0.05, (0.5, 0.0), 0.5), [0.0; 4]);
+    assert_eq!(step(&mut c, 0.0, (0.2, 0.0), 0.0), [0.0; 4]);
 }
