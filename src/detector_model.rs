@@ -17,7 +17,7 @@ use propguard_core::detect::{DebounceConfig, FeatureLayout, Stage, WindowClassif
 use propguard_core::motors::Motor;
 use propguard_core::Airframe;
 
-use crate::policy::{init_runtime, ModelError};
+use crate::policy::{file_error, mismatch, open_session, require, ModelError};
 
 /// What a detector file declares.
 #[derive(Debug, Clone, PartialEq)]
@@ -52,36 +52,11 @@ fn dims_of(outlet: &ort::value::Outlet) -> Option<Vec<i64>> {
 impl OnnxDetector {
     /// Load `path` as the `stage` (`4to3` | `3to2`) detector for `airframe`.
     pub fn load(path: &Path, stage: &str, airframe: &Airframe) -> Result<OnnxDetector, ModelError> {
-        let file_err = |reason: String| ModelError::File {
-            path: path.to_path_buf(),
-            reason,
-        };
-        let mismatch = |field: &str, found: String, expected: String| ModelError::Mismatch {
-            path: path.to_path_buf(),
-            field: field.into(),
-            found,
-            expected,
-        };
-        if !path.is_file() {
-            return Err(file_err("no such file".into()));
-        }
-        let env = init_runtime(None)?;
-        let session = ort::session::Session::builder(&env)
-            .and_then(|b| b.with_intra_threads(1).map_err(Into::into))
-            .and_then(|mut b| b.commit_from_file(path))
-            .map_err(|e| file_err(e.to_string()))?;
-        let meta = session.metadata().map_err(|e| file_err(e.to_string()))?;
+        let mismatch = |field: &str, found: String, expected: String| mismatch(path, field, found, expected);
+        let session = open_session(path)?;
+        let meta = session.metadata().map_err(|e| file_error(path, e))?;
         let get = |key: &str| meta.custom(key);
-        let want = |key: &str, expected: &str| -> Result<(), ModelError> {
-            match get(key) {
-                Some(v) if v == expected => Ok(()),
-                other => Err(mismatch(
-                    key,
-                    other.unwrap_or_else(|| "missing".into()),
-                    expected.into(),
-                )),
-            }
-        };
+        let want = |key: &str, expected: &str| require(get(key), path, key, expected);
         want("kind", "detector")?;
         want("stage", stage)?;
         want("airframe", &airframe.name)?;

@@ -125,6 +125,54 @@ pub fn init_runtime(lib: Option<&Path>) -> Result<ort::environment::Environment,
 }
 
 /// A policy in ONNX Runtime (one intra-op thread: batch 1 is latency-bound).
+/// `path` as an ONNX Runtime session on one thread.
+pub(crate) fn open_session(path: &Path) -> Result<ort::session::Session, ModelError> {
+    if !path.is_file() {
+        return Err(file_error(path, "no such file"));
+    }
+    let env = init_runtime(None)?;
+    ort::session::Session::builder(&env)
+        .and_then(|b| b.with_intra_threads(1).map_err(Into::into))
+        .and_then(|mut b| b.commit_from_file(path))
+        .map_err(|e| file_error(path, e))
+}
+
+/// `path` cannot be used as a model.
+pub(crate) fn file_error(path: &Path, reason: impl std::fmt::Display) -> ModelError {
+    ModelError::File {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+/// `field` of `path` is `found`, not `expected`.
+pub(crate) fn mismatch(path: &Path, field: &str, found: String, expected: String) -> ModelError {
+    ModelError::Mismatch {
+        path: path.to_path_buf(),
+        field: field.into(),
+        found,
+        expected,
+    }
+}
+
+/// Metadata `key` of `path` (`value`) must be `expected`.
+pub(crate) fn require(
+    value: Option<String>,
+    path: &Path,
+    key: &str,
+    expected: &str,
+) -> Result<(), ModelError> {
+    match value {
+        Some(v) if v == expected => Ok(()),
+        other => Err(mismatch(
+            path,
+            key,
+            other.unwrap_or_else(|| "missing".into()),
+            expected.into(),
+        )),
+    }
+}
+
 #[derive(Debug)]
 pub struct OnnxPolicy {
     session: ort::session::Session,
@@ -138,36 +186,11 @@ fn dims_of(outlet: &ort::value::Outlet) -> Option<Vec<i64>> {
 impl OnnxPolicy {
     /// Load `path` and check it is a `motors`-motor layout-v1 policy for `airframe`.
     pub fn load(path: &Path, motors: usize, airframe: &Airframe) -> Result<OnnxPolicy, ModelError> {
-        let file_err = |reason: String| ModelError::File {
-            path: path.to_path_buf(),
-            reason,
-        };
-        let mismatch = |field: &str, found: String, expected: String| ModelError::Mismatch {
-            path: path.to_path_buf(),
-            field: field.into(),
-            found,
-            expected,
-        };
-        if !path.is_file() {
-            return Err(file_err("no such file".into()));
-        }
-        let env = init_runtime(None)?;
-        let session = ort::session::Session::builder(&env)
-            .and_then(|b| b.with_intra_threads(1).map_err(Into::into))
-            .and_then(|mut b| b.commit_from_file(path))
-            .map_err(|e| file_err(e.to_string()))?;
-        let meta = session.metadata().map_err(|e| file_err(e.to_string()))?;
+        let mismatch = |field: &str, found: String, expected: String| mismatch(path, field, found, expected);
+        let session = open_session(path)?;
+        let meta = session.metadata().map_err(|e| file_error(path, e))?;
         let get = |key: &str| meta.custom(key);
-        let want = |key: &str, expected: &str| -> Result<(), ModelError> {
-            match get(key) {
-                Some(v) if v == expected => Ok(()),
-                other => Err(mismatch(
-                    key,
-                    other.unwrap_or_else(|| "missing".into()),
-                    expected.into(),
-                )),
-            }
-        };
+        let want = |key: &str, expected: &str| require(get(key), path, key, expected);
         want("kind", "policy")?;
         want("observation_layout", LAYOUT_V1_ID)?;
         want("motors", &motors.to_string())?;

@@ -244,6 +244,18 @@ pub fn to_bytes(model: &ModelProto) -> anyhow::Result<Vec<u8>> {
     Ok(model.write_to_bytes()?)
 }
 
+/// The floats of an initializer (`float_data`, or little-endian `raw_data`).
+fn tensor_floats(t: &TensorProto) -> Vec<f32> {
+    if t.float_data.is_empty() {
+        t.raw_data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect()
+    } else {
+        t.float_data.clone()
+    }
+}
+
 /// A policy read back from an ONNX file written by [`policy_model`]: the
 /// exact weights and normalization the daemon will run.
 #[derive(Debug, Clone)]
@@ -273,18 +285,8 @@ impl PolicyFile {
                 .find(|t| t.name == name)
                 .ok_or_else(|| anyhow::anyhow!("no initializer `{name}`"))
         };
-        let floats = |t: &TensorProto| -> Vec<f32> {
-            if t.float_data.is_empty() {
-                t.raw_data
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect()
-            } else {
-                t.float_data.clone()
-            }
-        };
-        let obs_mean = floats(find("obs_mean")?);
-        let obs_std = floats(find("obs_std")?);
+        let obs_mean = tensor_floats(find("obs_mean")?);
+        let obs_std = tensor_floats(find("obs_std")?);
         let mut sizes = vec![obs_mean.len()];
         let mut params = Vec::new();
         for l in 0.. {
@@ -295,8 +297,8 @@ impl PolicyFile {
                 "w{l} shape"
             );
             sizes.push(w.dims[0] as usize);
-            params.extend(floats(w));
-            params.extend(floats(b));
+            params.extend(tensor_floats(w));
+            params.extend(tensor_floats(b));
         }
         anyhow::ensure!(sizes.len() >= 2, "no layers");
         let metadata = model
@@ -526,14 +528,7 @@ impl DetectorFile {
                 .iter()
                 .find(|t| t.name == name)
                 .ok_or_else(|| anyhow::anyhow!("no initializer `{name}`"))?;
-            Ok(if t.float_data.is_empty() {
-                t.raw_data
-                    .chunks_exact(4)
-                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                    .collect()
-            } else {
-                t.float_data.clone()
-            })
+            Ok(tensor_floats(t))
         };
         let metadata: Vec<(String, String)> = model
             .metadata_props
