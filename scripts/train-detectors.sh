@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Reproduce the committed LSTM detectors (onnx/detector_4to3.onnx,
+# onnx/detector_3to2.onnx): datasets (seeds 101–103, seconds) then training
+# with a debounce calibrated on the validation flights (≈ 15–25 min each on
+# the 2-core machine; checkpoints every epoch in out/det/run_*, continue an
+# interrupted run by adding --resume). The 4→3 detector learns from both
+# regimes (built-in FC and 4-motor policy flying); 3→2 from the 3-motor policy.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release -q -p propguard-train
+T=target/release/propguard-train
+D=out/det
+mkdir -p "$D"
+$T detector dataset --stage 4to3 --regime fc --flights 1000 --healthy-flights 200 --seed 101 --out $D/ds_4to3_fc.pgds
+$T detector dataset --stage 4to3 --regime policy --flights 500 --healthy-flights 60 --seed 102 --out $D/ds_4to3_policy.pgds
+$T detector dataset --stage 3to2 --regime policy --flights 800 --healthy-flights 150 --seed 103 --out $D/ds_3to2_policy.pgds
+$T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds --epochs 5 --seed 1 \
+  --out onnx/detector_4to3.onnx --run-dir $D/run_4to3 "$@"
+$T detector train --dataset $D/ds_3to2_policy.pgds --epochs 5 --seed 1 \
+  --out onnx/detector_3to2.onnx --run-dir $D/run_3to2 "$@"
