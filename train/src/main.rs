@@ -43,6 +43,8 @@ enum DetectorCommand {
     Dataset(propguard_train::detection::learned::DatasetArgs),
     /// Train an LSTM detector on datasets, calibrate its debounce, export ONNX.
     Train(propguard_train::detection::learned::TrainArgs),
+    /// Choose a trained detector's debounce again on more calibration flights.
+    Calibrate(propguard_train::detection::learned::CalibrateArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -591,6 +593,9 @@ fn main() -> anyhow::Result<()> {
         Command::Eval(EvalCommand::Detection(args)) => propguard_train::detection::run_detection_eval(&args),
         Command::Detector(DetectorCommand::Dataset(args)) => {
             propguard_train::detection::learned::run_dataset(&args, &command_line())
+        }
+        Command::Detector(DetectorCommand::Calibrate(args)) => {
+            propguard_train::detection::learned::run_calibrate(&args, &command_line())
         }
         Command::Detector(DetectorCommand::Train(args)) => {
             propguard_train::detection::learned::run_train(&args, &command_line(), &git_commit())

@@ -148,6 +148,8 @@ pub fn score(
     };
     let mut lstm_deb = Debouncer::new(lstm_debounce);
     let mut residual_alarm_counted = false;
+    // After a false alarm: mute until no rule fires (one alarm per episode).
+    let mut muted = false;
     for tick in ticks {
         let faulty = fault.is_some_and(|(ft, _)| tick.t_s >= ft);
         if !faulty && tick.airborne {
@@ -173,6 +175,16 @@ pub fn score(
         let residual = tick
             .residual_confirmed
             .filter(|_| use_residual && !residual_alarm_counted);
+        if muted {
+            muted = agreed.is_some()
+                || tick
+                    .lstm
+                    .is_some_and(|e| use_lstm && e.score >= lstm_debounce.threshold);
+            lstm_deb.reset();
+            if muted {
+                continue;
+            }
+        }
         let confirmed = agreed.or(residual).or(lstm_confirmed);
         let Some(m) = confirmed else {
             if fault.is_some_and(|(ft, _)| tick.t_s >= ft + DETECT_WITHIN_S) {
@@ -188,6 +200,7 @@ pub fn score(
         }
         s.false_alarms += 1;
         lstm_deb.reset();
+        muted = true;
         if residual.is_some() {
             residual_alarm_counted = true;
         }
@@ -339,9 +352,10 @@ mod tests {
         let healthy: Vec<FusedTick> = (0..50)
             .map(|k| tick(k, Some((Motor::M4, 6.0)), Some((Motor::M4, 2.5))))
             .collect();
+        // 50 ticks of agreement: one episode, one false alarm.
         assert_eq!(
             score(&healthy, None, STRICT, Some(&RULE), true, true).false_alarms,
-            50
+            1
         );
         let mut failure: Vec<FusedTick> = (0..20).map(|k| tick(k, None, None)).collect();
         failure.extend((20..30).map(|k| tick(k, Some((Motor::M1, 50.0)), Some((Motor::M1, 8.0)))));

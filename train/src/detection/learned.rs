@@ -17,7 +17,10 @@
 //!   metadata; the daemon and `eval detection --detector lstm` use them.
 //! - Scoring replays the same [`Debouncer`] over the per-tick evidence, so it
 //!   equals the online [`propguard_core::detect::WindowDetector`] (a test
-//!   checks both on one flight).
+//!   checks both on one flight). A false alarm is counted once per episode:
+//!   after one the detector is reset and stays mute until its score drops
+//!   below the threshold (a real flight would have been taken over at its
+//!   first tick).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -332,11 +335,21 @@ pub fn score(
         alignment: Default::default(),
     };
     let mut deb = Debouncer::new(debounce);
+    // After a false alarm the detector is reset and stays mute until its
+    // score drops below the threshold: one alarm per episode.
+    let mut muted = false;
     for (k, e) in ev.iter().enumerate() {
         let t_s = tick_s(k);
         let faulty = meta.fault_tick.is_some_and(|ft| k >= ft);
         if !faulty && meta.is_airborne(k) {
             s.healthy_s += 0.01;
+        }
+        if muted {
+            muted = e.is_some_and(|e| e.score >= debounce.threshold);
+            deb.reset();
+            if muted {
+                continue;
+            }
         }
         let confirmed = match e {
             Some(e) => deb.push(Some(e.candidate), e.score, VehicleTime::from_secs_f64(t_s)),
@@ -366,6 +379,7 @@ pub fn score(
             }
             s.false_alarms += 1;
             deb.reset();
+            muted = true;
         }
         if meta.fault_t_s.is_some_and(|ft| t_s >= ft + DETECT_WITHIN_S) {
             break;
@@ -827,5 +841,81 @@ pub fn run_dataset(args: &DatasetArgs, command_line: &str) -> anyhow::Result<()>
             "wall_s": started.elapsed().as_secs_f64(),
         })
     );
+    Ok(())
+}
+
+/// Arguments of `propguard-train detector calibrate`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct CalibrateArgs {
+    /// The detector to recalibrate (rewritten in place unless --out).
+    #[arg(long)]
+    pub model: PathBuf,
+    /// Calibration datasets (`detector dataset`, seeds other than the evaluation's), merged.
+    #[arg(long = "dataset", required = true)]
+    pub datasets: Vec<PathBuf>,
+    /// Threshold = largest healthy log-odds held k ticks + this.
+    #[arg(long, default_value_t = 1.0)]
+    pub margin: f64,
+    /// Write here instead of over --model.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Also write the calibration JSON here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// No progress bars.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Run `detector calibrate`: choose the debounce of a trained detector on
+/// every flight of the given datasets and write it into the model's metadata.
+pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result<()> {
+    let started = Instant::now();
+    let file = crate::onnx::DetectorFile::read(&args.model)?;
+    let mut ds = Dataset::load(&args.datasets[0])?;
+    for p in &args.datasets[1..] {
+        ds.extend(Dataset::load(p)?)
+            .with_context(|| format!("{}", p.display()))?;
+    }
+    anyhow::ensure!(
+        file.meta("stage") == Some(ds.header.stage.as_str()),
+        "{}: a {:?} detector, the dataset is {}",
+        args.model.display(),
+        file.meta("stage"),
+        ds.header.stage
+    );
+    let flights: Vec<usize> = (0..ds.header.flights.len()).collect();
+    let choice = calibrate(&file.net, &ds, &flights, file.steps, args.margin, args.quiet)?;
+    let mut meta = file.metadata.clone();
+    let set = |meta: &mut Vec<(String, String)>, k: &str, v: String| match meta
+        .iter_mut()
+        .find(|(key, _)| key == k)
+    {
+        Some(e) => e.1 = v,
+        None => meta.push((k.into(), v)),
+    };
+    set(&mut meta, "debounce_threshold", format!("{}", choice.threshold));
+    set(&mut meta, "debounce_ticks", choice.ticks.to_string());
+    set(&mut meta, "calibration_command", command_line.into());
+    set(&mut meta, "calibration", serde_json::to_string(&choice)?);
+    let out = args.out.clone().unwrap_or_else(|| args.model.clone());
+    let model = crate::onnx::detector_model(&file.net, file.steps, &meta);
+    std::fs::write(&out, crate::onnx::to_bytes(&model)?).with_context(|| format!("{}", out.display()))?;
+    if let Some(r) = &args.report {
+        std::fs::write(r, serde_json::to_vec_pretty(&choice)?)?;
+    }
+    println!(
+        "calibrated {} on {} flights ({:.2} healthy h, {} failures): threshold {:.2} held {} ticks, \
+         calibration median {:.1} ms, {:.0} s",
+        out.display(),
+        flights.len(),
+        choice.calibration_healthy_hours,
+        choice.calibration_failures,
+        choice.threshold,
+        choice.ticks,
+        1e3 * choice.calibration_median_s[choice.ticks as usize - 1],
+        started.elapsed().as_secs_f64()
+    );
+    println!("{}", serde_json::to_string(&choice)?);
     Ok(())
 }
