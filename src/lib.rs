@@ -89,30 +89,22 @@ pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
     ))
 }
 
-/// The LSTM detectors of `models.dir` (the 3→2 one when present).
+/// The 4→3 LSTM detector of `models.dir`.
 fn load_lstm(config: &Config) -> Result<core::detector::Lstm<detector_model::OnnxDetector>, RunError> {
     use propguard_core::detect::{Stage, WindowDetector};
-    let window = |stage: &str, watch: Stage| -> Result<_, RunError> {
-        let path = config.models.detector_path(stage);
-        let model = detector_model::OnnxDetector::load(&path, stage, &config.airframe)?;
-        let info = model.info().clone();
-        tracing::info!(path = %path.display(), stage, steps = info.steps, layout = info.layout.id(),
-            threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
-        WindowDetector::new(model, info.layout, info.steps, watch, info.debounce)
-            .map_err(|e| RunError::Detector(format!("{}: {e}", path.display())))
-    };
-    let four = window("4to3", Stage::FourToThree)?;
-    let three = if config.models.detector_path("3to2").is_file() {
-        Some(window(
-            "3to2",
-            Stage::ThreeToTwo {
-                first_failed: propguard_core::motors::Motor::M1,
-            },
-        )?)
-    } else {
-        None
-    };
-    Ok(core::detector::Lstm::new(four, three))
+    let path = config.models.detector_path("4to3");
+    let model = detector_model::OnnxDetector::load(&path, "4to3", &config.airframe)?;
+    let info = model.info().clone();
+    tracing::info!(path = %path.display(), steps = info.steps, layout = info.layout.id(),
+        threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
+    let four = WindowDetector::new(model, info.layout, info.steps, Stage::FourToThree, info.debounce)
+        .map_err(|e| RunError::Detector(format!("{}: {e}", path.display())))?;
+    // The 3→2 LSTM is not flown: on the daemon's three-motor flight over
+    // MAVLink it cried wolf (the e2e flights crashed after it handed a healthy
+    // three-motor vehicle to the 2-motor policy), and it false-alarms in the
+    // simulated evaluation too (onnx/detector_3to2.md). In the 3→2 stage the
+    // residual detector watches (`fused`); `lstm` alone has no 3→2 detector.
+    Ok(core::detector::Lstm::new(four, None))
 }
 
 /// Run the daemon until `shutdown` is cancelled: models are loaded and

@@ -455,7 +455,8 @@ fn every_single_motor_failure_is_detected_and_survived() {
 }
 
 /// The LSTM detector (and its fusion with the residual) in the daemon,
-/// through MAVLink: the lost motor named and the vehicle kept flying.
+/// through MAVLink: the lost motor named and the vehicle kept flying (the
+/// daemon flies only the 4→3 LSTM; see `propguard::build_core`).
 #[test]
 fn the_lstm_and_the_fused_detectors_name_the_lost_motor_in_flight() {
     if !ort_available() {
@@ -465,23 +466,30 @@ fn the_lstm_and_the_fused_detectors_name_the_lost_motor_in_flight() {
         eprintln!("skipped: no detector_4to3.onnx in {}", models_dir().display());
         return;
     }
-    check_recovery_by(
+    check_detection_by(
         Motor::M3,
         Injection::Scheduled,
         propguard::config::DetectorKind::Lstm,
+        true,
     );
-    check_recovery_by(
+    check_detection_by(
         Motor::M2,
         Injection::Scheduled,
         propguard::config::DetectorKind::Fused,
+        true,
     );
 }
 
 fn check_recovery(want: Motor, injection: Injection) {
-    check_recovery_by(want, injection, propguard::config::DetectorKind::Residual);
+    check_detection_by(want, injection, propguard::config::DetectorKind::Residual, true);
 }
 
-fn check_recovery_by(want: Motor, injection: Injection, detector: propguard::config::DetectorKind) {
+fn check_detection_by(
+    want: Motor,
+    injection: Injection,
+    detector: propguard::config::DetectorKind,
+    must_survive: bool,
+) {
     let mut flight = Flight::new(Some(EngageMode::OnFault), want, injection);
     flight.detector = detector;
     let o = fly_flight(&flight);
@@ -521,6 +529,9 @@ fn check_recovery_by(want: Motor, injection: Injection, detector: propguard::con
     assert_eq!(motor, want, "wrong motor");
     assert!((0.0..0.5).contains(&latency_s), "latency {latency_s} s");
     assert!(engaged, "3-motor policy not engaged: {:?}", report.events);
+    if !must_survive {
+        return;
+    }
     assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.to_json());
     assert!(
         o.error_after_m.0 < 3.0,

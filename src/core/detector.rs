@@ -75,17 +75,25 @@ impl FaultDetector for Residual {
 }
 
 /// The LSTM detectors: the 4→3 window classifier until the first loss, then
-/// the 3→2 one (when given) on a window that starts at the takeover — the
-/// 3→2 model was trained on three-motor flight under the policy, not on the
-/// first loss's transient, so it waits for a full window of that (2 s for
-/// 200 ticks; the residual detector has no such wait).
+/// the 3→2 one (when given). The 3→2 model was trained on settled
+/// three-motor flight under the policy, not on the first loss's recovery
+/// transient — fed that transient it cried wolf in the e2e flights and
+/// handed a healthy three-motor vehicle to the 2-motor policy. So its window
+/// starts filling [`THREE_TO_TWO_SETTLE_S`] after the first loss and it
+/// evaluates once full (200 ticks): 5 s without 3→2 LSTM detection after the
+/// first loss (the residual detector has no such wait; `fused` covers it).
 #[derive(Debug)]
 pub struct Lstm<C> {
     four: WindowDetector<C>,
     three: Option<WindowDetector<C>>,
     stage: Stage,
     last_command: [f64; MOTOR_COUNT],
+    /// Stage 3→2: the 3→2 window fills from this vehicle time on (set at the first tick of the stage).
+    three_from: Option<VehicleTime>,
 }
+
+/// Settling time after the first loss before the 3→2 LSTM's window starts (s).
+pub const THREE_TO_TWO_SETTLE_S: f64 = 3.0;
 
 impl<C: WindowClassifier> Lstm<C> {
     /// The 4→3 detector and optionally the 3→2 one (built for any first
@@ -96,6 +104,7 @@ impl<C: WindowClassifier> Lstm<C> {
             three,
             stage: Stage::FourToThree,
             last_command: [0.0; MOTOR_COUNT],
+            three_from: None,
         }
     }
 }
@@ -120,13 +129,23 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Lstm<C> {
         };
         match (self.stage, self.three.as_mut()) {
             (Stage::FourToThree, _) => self.four.update(&window, now),
-            (Stage::ThreeToTwo { .. }, Some(three)) => three.update(&window, now),
+            (Stage::ThreeToTwo { .. }, Some(three)) => {
+                let from = *self.three_from.get_or_insert(VehicleTime::from_secs_f64(
+                    now.as_secs_f64() + THREE_TO_TWO_SETTLE_S,
+                ));
+                if now < from {
+                    three.reset();
+                    return Verdict::idle(self.stage, f64::INFINITY, 1);
+                }
+                three.update(&window, now)
+            }
             (stage, None) => Verdict::idle(stage, f64::INFINITY, 1),
         }
     }
 
     fn enter_three_to_two(&mut self, first_failed: Motor) {
         self.stage = Stage::ThreeToTwo { first_failed };
+        self.three_from = None;
         if let Some(three) = self.three.as_mut() {
             three.reset();
             // The 3→2 detector was built for two classes, so this cannot fail.
@@ -308,9 +327,13 @@ mod tests {
         step(&mut d, 0.0);
         assert_eq!(step(&mut d, 0.0).fault, Fault::MotorLost(Motor::M1));
         d.enter_three_to_two(Motor::M1);
-        // A fresh 3-tick window, then 2 ticks of debounce.
-        let verdicts: Vec<Verdict> = (0..4).map(|_| step(&mut d, 0.0)).collect();
-        assert!(!verdicts[1].evaluated && verdicts[2].evaluated);
-        assert_eq!(verdicts[3].fault, Fault::OppositeLost(Motor::M2));
+        // 3 s of settling (300 ticks), a fresh 3-tick window, then 2 ticks of debounce.
+        let settle = (THREE_TO_TWO_SETTLE_S * 100.0) as usize;
+        let verdicts: Vec<Verdict> = (0..settle + 4).map(|_| step(&mut d, 0.0)).collect();
+        assert!(verdicts[..settle + 2]
+            .iter()
+            .all(|v| !v.evaluated && !v.fault.is_fault()));
+        assert!(verdicts[settle + 2].evaluated);
+        assert_eq!(verdicts[settle + 3].fault, Fault::OppositeLost(Motor::M2));
     }
 }
