@@ -17,7 +17,7 @@ use propguard_core::detect::{DebounceConfig, FeatureLayout, Stage, WindowClassif
 use propguard_core::motors::Motor;
 use propguard_core::Airframe;
 
-use crate::policy::{file_error, mismatch, open_session, require, ModelError};
+use crate::policy::{dims_of, file_error, mismatch, open_session, require, ModelError};
 
 /// What a detector file declares.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,10 +43,6 @@ pub struct DetectorInfo {
 pub struct OnnxDetector {
     session: ort::session::Session,
     info: DetectorInfo,
-}
-
-fn dims_of(outlet: &ort::value::Outlet) -> Option<Vec<i64>> {
-    outlet.dtype().tensor_shape().map(|s| s.iter().copied().collect())
 }
 
 impl OnnxDetector {

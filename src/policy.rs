@@ -179,7 +179,8 @@ pub struct OnnxPolicy {
     info: PolicyInfo,
 }
 
-fn dims_of(outlet: &ort::value::Outlet) -> Option<Vec<i64>> {
+/// The dimensions of a model input or output (None: not a tensor).
+pub(crate) fn dims_of(outlet: &ort::value::Outlet) -> Option<Vec<i64>> {
     outlet.dtype().tensor_shape().map(|s| s.iter().copied().collect())
 }
 
