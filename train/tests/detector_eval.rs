@@ -49,10 +49,15 @@ fn a_tiny_campaign_runs_and_writes_its_json() {
 
 #[test]
 fn unavailable_detectors_and_regimes_are_clear_errors() {
-    let err = run_detection_eval(&parse("--detector lstm --flights 1"))
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("not available yet"), "{err}");
+    let err = run_detection_eval(&parse(
+        "--detector lstm --detector-model /nonexistent/d.onnx --flights 1",
+    ))
+    .unwrap_err();
+    let err = format!("{err:#}");
+    assert!(
+        err.contains("needs a detector model") && err.contains("/nonexistent/d.onnx"),
+        "{err}"
+    );
     let err = run_detection_eval(&parse("--stage 3to2 --regime fc --flights 1"))
         .unwrap_err()
         .to_string();
