@@ -113,15 +113,17 @@ impl Debouncer {
     /// The offline form of the rule: for the last `ticks` evaluations
     /// `(candidate, score)` (oldest first), the score that a threshold must not
     /// exceed for them to confirm: the minimum score if every one names the
-    /// same motor, else 0. `push` confirms at an evaluation iff this is ≥ the threshold.
+    /// same motor, else −∞ (below every threshold, also a negative one, such
+    /// as a learned detector's log-odds). `push` confirms at an evaluation iff
+    /// this is ≥ the threshold.
     pub fn held_score(last: &[(Option<Motor>, f64)]) -> f64 {
         let Some((Some(first), _)) = last.first() else {
-            return 0.0;
+            return f64::NEG_INFINITY;
         };
         let mut min = f64::INFINITY;
         for (c, s) in last {
             if *c != Some(*first) {
-                return 0.0;
+                return f64::NEG_INFINITY;
             }
             min = min.min(*s);
         }
@@ -186,7 +188,7 @@ mod tests {
             (Some(Motor::M4), 18.0),
         ];
         for ticks in 1..=3u32 {
-            for threshold in [4.0, 10.0, 13.5, 19.0, 50.0] {
+            for threshold in [-1.0, 4.0, 10.0, 13.5, 19.0, 50.0] {
                 let mut d = Debouncer::new(DebounceConfig { threshold, ticks });
                 let k = ticks as usize;
                 let mut online = None;

@@ -283,7 +283,7 @@ pub fn trace(ds: &Dataset, f: usize, ev: &[Option<WindowEvidence>]) -> Trace {
         last.push((Some(e.candidate), e.score));
         let mut held = [f64::NEG_INFINITY; MAX_TICKS];
         for n in 1..=last.len() {
-            held[n - 1] = held_score(&last[last.len() - n..]);
+            held[n - 1] = Debouncer::held_score(&last[last.len() - n..]);
         }
         if healthy {
             for n in 0..MAX_TICKS {
@@ -298,22 +298,6 @@ pub fn trace(ds: &Dataset, f: usize, ev: &[Option<WindowEvidence>]) -> Trace {
         }
     }
     tr
-}
-
-/// The minimum score of `last` if all name the same motor, else −∞ (log-odds
-/// can be negative, so "no run" must be below every threshold).
-fn held_score(last: &[(Option<Motor>, f64)]) -> f64 {
-    let Some((Some(first), _)) = last.first() else {
-        return f64::NEG_INFINITY;
-    };
-    let mut min = f64::INFINITY;
-    for (c, s) in last {
-        if *c != Some(*first) {
-            return f64::NEG_INFINITY;
-        }
-        min = min.min(*s);
-    }
-    min
 }
 
 /// Score flight `f` from its evidence with `debounce` — the online rule replayed.
