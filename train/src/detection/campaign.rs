@@ -25,7 +25,8 @@ pub const MAX_TICKS: usize = 6;
 /// Ticks after a fault that count as its window for accuracy (s).
 const ACCURACY_AFTER_S: f64 = 0.5;
 
-fn stage_of(scenario: &Scenario, spec: &FlightSpec) -> Stage {
+/// The stage a flight of `scenario` watches.
+pub(crate) fn stage_of(scenario: &Scenario, spec: &FlightSpec) -> Stage {
     match (scenario.stage, spec.first_failed) {
         (StageKind::ThreeToTwo, Some(first_failed)) => Stage::ThreeToTwo { first_failed },
         _ => Stage::FourToThree,

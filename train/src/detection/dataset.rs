@@ -126,6 +126,17 @@ impl Dataset {
         }
     }
 
+    /// Load `paths` and merge them (same stage and layout) in order.
+    pub fn load_all(paths: &[std::path::PathBuf]) -> anyhow::Result<Dataset> {
+        let (first, rest) = paths.split_first().context("no dataset given")?;
+        let mut ds = Dataset::load(first)?;
+        for p in rest {
+            ds.extend(Dataset::load(p)?)
+                .with_context(|| format!("{}", p.display()))?;
+        }
+        Ok(ds)
+    }
+
     /// Append flights of another dataset with the same stage and layout.
     pub fn extend(&mut self, other: Dataset) -> anyhow::Result<()> {
         anyhow::ensure!(

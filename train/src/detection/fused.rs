@@ -26,16 +26,16 @@
 //! with the residual detector online and the rule replayed tick by tick.
 
 use propguard_core::detect::{
-    Debouncer, Detector, FeatureLayout, ResidualConfig, ResidualDetector, ResidualModel, Stage, VehicleTime,
+    Debouncer, Detector, FeatureLayout, ResidualConfig, ResidualDetector, ResidualModel, VehicleTime,
     WindowEvidence,
 };
 use propguard_core::motors::Motor;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::campaign::{Scored, Stats};
+use super::campaign::{self, Scored, Stats};
 use super::dataset;
-use super::flights::{FlightSpec, Scenario, StageKind, DETECT_WITHIN_S};
+use super::flights::{FlightSpec, Scenario, DETECT_WITHIN_S};
 use super::learned;
 use crate::lstm::LstmClassifier;
 
@@ -77,13 +77,6 @@ pub struct LstmSide<'a> {
     pub debounce: propguard_core::detect::DebounceConfig,
 }
 
-fn stage_of(scenario: &Scenario, spec: &FlightSpec) -> Stage {
-    match (scenario.stage, spec.first_failed) {
-        (StageKind::ThreeToTwo, Some(first_failed)) => Stage::ThreeToTwo { first_failed },
-        _ => Stage::FourToThree,
-    }
-}
-
 /// Fly `spec` twice and return its ticks (the residual online with `config`).
 pub fn fly(
     scenario: &Scenario,
@@ -100,7 +93,7 @@ pub fn fly(
         &indicatif::ProgressBar::hidden(),
     )?;
     let lstm_ev = learned::flight_evidence(lstm.net, &ds, 0, lstm.steps)?;
-    let mut det = ResidualDetector::new(model.clone(), config, stage_of(scenario, spec))?;
+    let mut det = ResidualDetector::new(model.clone(), config, campaign::stage_of(scenario, spec))?;
     let mut out = Vec::with_capacity(lstm_ev.len());
     let mut k = 0;
     scenario.fly(spec, &scenario.pilot, |tick| {

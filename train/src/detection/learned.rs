@@ -144,21 +144,6 @@ pub fn defaults(stage: Stage) -> (usize, Vec<usize>) {
     }
 }
 
-fn progress(n: u64, what: &str, quiet: bool) -> indicatif::ProgressBar {
-    let bar = if quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(n)
-    };
-    if let Ok(style) =
-        indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} {msg} {elapsed_precise} eta {eta}")
-    {
-        bar.set_style(style);
-    }
-    bar.set_message(what.to_string());
-    bar
-}
-
 fn stage_of(ds: &Dataset, f: usize) -> anyhow::Result<Stage> {
     Ok(match ds.stage()? {
         super::flights::StageKind::FourToThree => Stage::FourToThree,
@@ -382,7 +367,7 @@ pub fn calibrate(
     margin: f64,
     quiet: bool,
 ) -> anyhow::Result<Choice> {
-    let bar = progress(flights.len() as u64, "calibration flights", quiet);
+    let bar = campaign::progress(flights.len(), "calibration flights", quiet);
     let traces: Vec<Trace> = flights
         .iter()
         .map(|&f| {
@@ -398,11 +383,7 @@ pub fn calibrate(
 /// Run `detector train`.
 pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::Result<()> {
     let started = Instant::now();
-    let mut ds = Dataset::load(&args.datasets[0])?;
-    for p in &args.datasets[1..] {
-        ds.extend(Dataset::load(p)?)
-            .with_context(|| format!("{}", p.display()))?;
-    }
+    let ds = Dataset::load_all(&args.datasets)?;
     let layout = FeatureLayout::from_id(&args.layout)
         .with_context(|| format!("--layout {:?}: expected v1 or v1+motor_commands", args.layout))?;
     anyhow::ensure!(
@@ -505,7 +486,7 @@ pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::
     let mut x = Vec::new();
     let batches_per_epoch = windows.len().div_ceil(args.batch);
     let total = (args.epochs * batches_per_epoch) as u64;
-    let bar = progress(total, "training", args.quiet);
+    let bar = campaign::progress(total as usize, "training", args.quiet);
     bar.set_position((first_epoch * batches_per_epoch) as u64);
     for epoch in first_epoch..args.epochs {
         let t0 = Instant::now();
@@ -794,7 +775,7 @@ pub fn run_dataset(args: &DatasetArgs, command_line: &str) -> anyhow::Result<()>
     let scenario = default_scenario(airframe, stage, pilot);
     let hours = args.healthy_flights as f64 * scenario.healthy_flight_s / 3600.0;
     let specs = scenario.specs(args.seed, args.flights, hours);
-    let bar = progress(specs.len() as u64, "dataset flights", args.quiet);
+    let bar = campaign::progress(specs.len(), "dataset flights", args.quiet);
     let ds = dataset::record(&scenario, &specs, FeatureLayout::V1Commands, command_line, &bar)?;
     bar.finish_and_clear();
     ds.save(&args.out)?;
@@ -856,11 +837,7 @@ pub struct CalibrateArgs {
 pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result<()> {
     let started = Instant::now();
     let file = crate::onnx::DetectorFile::read(&args.model)?;
-    let mut ds = Dataset::load(&args.datasets[0])?;
-    for p in &args.datasets[1..] {
-        ds.extend(Dataset::load(p)?)
-            .with_context(|| format!("{}", p.display()))?;
-    }
+    let ds = Dataset::load_all(&args.datasets)?;
     anyhow::ensure!(
         file.meta("stage") == Some(ds.header.stage.as_str()),
         "{}: a {:?} detector, the dataset is {}",
