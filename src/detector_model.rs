@@ -17,7 +17,7 @@ use propguard_core::detect::{DebounceConfig, FeatureLayout, Stage, WindowClassif
 use propguard_core::motors::Motor;
 use propguard_core::Airframe;
 
-use crate::policy::{dims_of, file_error, mismatch, open_session, require, ModelError};
+use crate::policy::{describe, dims_of, file_error, mismatch, open_session, require, ModelError};
 
 /// What a detector file declares.
 #[derive(Debug, Clone, PartialEq)]
@@ -98,13 +98,7 @@ impl OnnxDetector {
         if !input_ok {
             return Err(mismatch(
                 "input",
-                format!(
-                    "{:?}",
-                    inputs
-                        .iter()
-                        .map(|i| (i.name().to_string(), dims_of(i)))
-                        .collect::<Vec<_>>()
-                ),
+                describe(inputs),
                 format!("one input `window` [N,{steps},{}]", layout.width()),
             ));
         }
@@ -115,13 +109,7 @@ impl OnnxDetector {
         if !output_ok {
             return Err(mismatch(
                 "output",
-                format!(
-                    "{:?}",
-                    outputs
-                        .iter()
-                        .map(|o| (o.name().to_string(), dims_of(o)))
-                        .collect::<Vec<_>>()
-                ),
+                describe(outputs),
                 format!("an output `logits` [N,{classes}]"),
             ));
         }

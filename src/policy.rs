@@ -179,6 +179,17 @@ pub struct OnnxPolicy {
     info: PolicyInfo,
 }
 
+/// Names and dimensions of a model's inputs or outputs, for an error message.
+pub(crate) fn describe(outlets: &[ort::value::Outlet]) -> String {
+    format!(
+        "{:?}",
+        outlets
+            .iter()
+            .map(|o| (o.name().to_string(), dims_of(o)))
+            .collect::<Vec<_>>()
+    )
+}
+
 /// The dimensions of a model input or output (None: not a tensor).
 pub(crate) fn dims_of(outlet: &ort::value::Outlet) -> Option<Vec<i64>> {
     outlet.dtype().tensor_shape().map(|s| s.iter().copied().collect())
@@ -245,13 +256,7 @@ impl OnnxPolicy {
         if !input_ok {
             return Err(mismatch(
                 "input",
-                format!(
-                    "{:?}",
-                    inputs
-                        .iter()
-                        .map(|i| (i.name().to_string(), dims_of(i)))
-                        .collect::<Vec<_>>()
-                ),
+                describe(inputs),
                 format!("one input `obs` [N,{LAYOUT_V1_LEN}]"),
             ));
         }
@@ -261,13 +266,7 @@ impl OnnxPolicy {
         if !output_ok {
             return Err(mismatch(
                 "output",
-                format!(
-                    "{:?}",
-                    outputs
-                        .iter()
-                        .map(|o| (o.name().to_string(), dims_of(o)))
-                        .collect::<Vec<_>>()
-                ),
+                describe(outputs),
                 format!("one output `action` [N,{motors}]"),
             ));
         }
