@@ -476,17 +476,24 @@ impl LstmClassifier {
             .par_iter()
             .map_init(Workspace::default, |ws, &s| {
                 let n = chunk.min(batch - s);
-                let mut x = Vec::with_capacity(n * steps * ni);
-                for t in 0..steps {
-                    let row = (t * batch + s) * ni;
-                    x.extend_from_slice(&raw[row..row + n * ni]);
-                }
+                let x = share(raw, batch, s, n, steps, ni);
                 self.forward(&x, n, steps, ws);
                 ws.logits.clone()
             })
             .collect();
         parts.concat()
     }
+}
+
+/// Windows `start..start + n` of a time-major batch `[T][batch][width]`, as
+/// their own time-major batch `[T][n][width]`.
+fn share(windows: &[f32], batch: usize, start: usize, n: usize, steps: usize, width: usize) -> Vec<f32> {
+    let mut x = Vec::with_capacity(n * steps * width);
+    for t in 0..steps {
+        let row = (t * batch + start) * width;
+        x.extend_from_slice(&windows[row..row + n * width]);
+    }
+    x
 }
 
 /// Softmax of one row of logits, in place.
@@ -549,11 +556,7 @@ pub fn minibatch_gradient(
         .map(|(k, ws)| {
             let s = k * chunk;
             let n = chunk.min(batch - s);
-            let mut x = Vec::with_capacity(n * steps * ni);
-            for t in 0..steps {
-                let row = (t * batch + s) * ni;
-                x.extend_from_slice(&windows[row..row + n * ni]);
-            }
+            let x = share(windows, batch, s, n, steps, ni);
             net.forward(&x, n, steps, ws);
             let correct = ws
                 .logits
