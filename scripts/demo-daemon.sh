@@ -13,6 +13,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SPEED=${SPEED:-5}
+# Once the daemon has the motors, the SITL waits up to this long (wall ms) for
+# its answer to each attitude, so a busy machine cannot make it late (0 = off).
+LOCKSTEP_MS=${LOCKSTEP_MS:-200}
 MOTOR=${MOTOR:-1}
 DURATION=${DURATION:-30}
 PORT=${PORT:-14540}
@@ -40,7 +43,7 @@ pids=()
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
 trap cleanup EXIT
 
-target/release/propguard-sitl --listen "udp:127.0.0.1:$PORT" --also-listen "udp:127.0.0.1:$GCS_PORT" --speed "$SPEED" \
+target/release/propguard-sitl --listen "udp:127.0.0.1:$PORT" --also-listen "udp:127.0.0.1:$GCS_PORT" --speed "$SPEED" --lockstep-ms "$LOCKSTEP_MS" \
   --allow-failure-injection --log "$out/truth.csv" --duration-s "$DURATION" --exit-on-crash \
   > "$out/sitl.json" 2> "$out/sitl.log" &
 sitl=$!

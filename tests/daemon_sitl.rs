@@ -27,8 +27,10 @@ use tokio_util::sync::CancellationToken;
 /// One flight at a time: the machine has two cores.
 static SERIAL: Mutex<()> = Mutex::new(());
 
-/// Vehicle seconds per wall second.
+/// Vehicle seconds per wall second (at most: see `LOCKSTEP`).
 const SPEED: f64 = 4.0;
+/// Longest wall-clock wait of the SITL for the daemon's override.
+const LOCKSTEP: Duration = Duration::from_millis(200);
 /// Failure injected at this vehicle time (s).
 const FAIL_AT_S: f64 = 10.0;
 /// Flight length (vehicle s).
@@ -256,6 +258,9 @@ fn fly_flight(flight: &Flight) -> Outcome {
         SimConfig::new(Airframe::paper()),
     );
     config.speed = Speed::Factor(SPEED);
+    // The vehicle waits for the daemon's answer to each attitude once the
+    // daemon has the motors: a loaded test machine cannot make it late.
+    config.lockstep = Some(LOCKSTEP);
     config.vehicle.allow_failure_injection = true;
     config.truth_log = Some(log.clone());
     config.duration_s = Some(flight.duration_s);
@@ -308,9 +313,16 @@ fn fly_flight(flight: &Flight) -> Outcome {
         .await;
         assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
         if let Some((t_s, [x, y, z])) = flight.setpoint {
-            // Vehicle time runs SPEED times the wall clock from the SITL's start.
-            let at = started + Duration::from_secs_f64(t_s / SPEED);
-            tokio::time::sleep_until(at.into()).await;
+            // Vehicle time, read from the ground station's own link (lock-step
+            // may run it slower than SPEED times the wall clock).
+            let wall_deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+            while poll(&mut gcs).await.is_none_or(|(t, _)| t < t_s) {
+                assert!(
+                    tokio::time::Instant::now() < wall_deadline,
+                    "never reached t = {t_s} s"
+                );
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
             let setpoint =
                 MavMessage::SET_POSITION_TARGET_LOCAL_NED(dialect::SET_POSITION_TARGET_LOCAL_NED_DATA {
                     x,

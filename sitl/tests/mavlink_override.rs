@@ -164,3 +164,82 @@ async fn override_is_refused_while_disarmed() {
     assert_eq!(summary.vehicle.overrides.accepted, 0);
     assert_eq!(summary.vehicle.position_ned_m[2], 0.0, "still on the ground");
 }
+
+/// A controller that answers each attitude 15 ms of wall time late, against a
+/// SITL at ten times real time (1 ms of wall time per control period, an
+/// override timeout of 10 ms of wall time): without lock-step the vehicle runs ahead
+/// and the override lapses again and again; with it, the vehicle waits, every
+/// answer lands in the next control period and the override never lapses.
+/// Returns (override timeouts, lock-step timeouts, answers applied in the
+/// control period right after the attitude they answer).
+async fn late_controller(lockstep: Option<Duration>) -> (u64, u64, usize) {
+    let mut cfg = config(Speed::Factor(10.0));
+    cfg.lockstep = lockstep;
+    let (server, mut gcs) = start(cfg).await;
+    fast_outputs(&mut gcs).await;
+    let id = <dialect::ATTITUDE_QUATERNION_DATA as mavlink::MessageData>::ID;
+    assert!(gcs.set_message_interval(id, 10_000.0, T).await.is_some());
+    arm(&mut gcs).await;
+    let motors = [0.15, 0.1, 0.15, 0.1];
+    let attitude_us = |m: &MavMessage| match m {
+        MavMessage::ATTITUDE_QUATERNION(q) => Some(u64::from(q.time_boot_ms) * 1000),
+        _ => None,
+    };
+    let mut seen: Vec<MavMessage> = Vec::new();
+    let mut answered: Vec<u64> = Vec::new();
+    for _ in 0..40 {
+        tokio::time::sleep(Duration::from_millis(15)).await;
+        // Answer the newest attitude not answered yet, as a controller that reads all it got would.
+        let after = answered.last().copied().unwrap_or(0);
+        let t_us = loop {
+            seen.extend(gcs.drain());
+            if let Some(t) = seen.iter().filter_map(attitude_us).filter(|&t| t > after).max() {
+                break t;
+            }
+            let m = gcs.wait_for(T, |m| Some(m.clone())).await.expect("telemetry");
+            seen.push(m);
+        };
+        gcs.actuator_override_at(motors, t_us).await.unwrap();
+        answered.push(t_us);
+    }
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    seen.extend(gcs.drain());
+    let in_time = answered
+        .iter()
+        .filter(|&&t_us| {
+            let next_us = (t_us + 10_000) as f64;
+            seen.iter()
+                .filter_map(outputs)
+                .any(|(t, c)| (t * 1e6 - next_us).abs() < 1.0 && c == motors)
+        })
+        .count();
+    let summary = server.stop().unwrap();
+    eprintln!(
+        "lockstep {lockstep:?}: override timeouts {}, lockstep timeouts {}, {in_time}/40 answers in the next period",
+        summary.vehicle.overrides.timeouts, summary.lockstep_timeouts
+    );
+    (
+        summary.vehicle.overrides.timeouts,
+        summary.lockstep_timeouts,
+        in_time,
+    )
+}
+
+#[tokio::test]
+async fn lockstep_waits_for_a_late_controller() {
+    let (timeouts, lockstep_timeouts, in_time) = late_controller(Some(Duration::from_secs(2))).await;
+    assert_eq!((timeouts, lockstep_timeouts), (0, 0), "the vehicle did not wait");
+    // The first answer or two catch up with a vehicle that ran free until
+    // then; every later one is in time.
+    assert!(
+        in_time >= 38,
+        "only {in_time} of 40 answers applied in the next period"
+    );
+
+    let (timeouts, _, in_time) = late_controller(None).await;
+    assert!(
+        timeouts > 10,
+        "free-running: the override lapsed only {timeouts} times"
+    );
+    assert!(in_time < 5, "free-running: {in_time} answers in time");
+}

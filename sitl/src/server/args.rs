@@ -62,6 +62,12 @@ pub struct ServerArgs {
     /// End the run at the first crash (exit status 3).
     #[arg(long)]
     pub exit_on_crash: bool,
+    /// Lock-step with the external controller: while it has the motors, each
+    /// control period waits up to this many wall-clock milliseconds for its
+    /// answer to the latest attitude (0 = off). Use it when the machine is
+    /// too loaded to keep the controller on time at the chosen `--speed`.
+    #[arg(long, value_name = "MS", default_value_t = 0)]
+    pub lockstep_ms: u64,
     /// End the run after this many seconds of vehicle time (exit status 3 if it crashed).
     #[arg(long, value_name = "SECONDS")]
     pub duration_s: Option<f64>,
@@ -112,6 +118,10 @@ impl ServerArgs {
         config.truth_log = self.log.clone();
         config.exit_on_crash = self.exit_on_crash;
         config.duration_s = self.duration_s;
+        if self.lockstep_ms > 60_000 {
+            return Err(cfg("lockstep-ms", &"must be 0..60000"));
+        }
+        config.lockstep = (self.lockstep_ms > 0).then(|| std::time::Duration::from_millis(self.lockstep_ms));
         config.extra_links = self
             .also_listen
             .iter()

@@ -190,13 +190,19 @@ impl GroundStation {
         .await
     }
 
-    /// SET_ACTUATOR_CONTROL_TARGET group 0 with M1..M4 = `motors`.
+    /// SET_ACTUATOR_CONTROL_TARGET group 0 with M1..M4 = `motors`, unstamped.
     pub async fn actuator_override(&self, motors: [f32; 4]) -> std::io::Result<()> {
+        self.actuator_override_at(motors, 0).await
+    }
+
+    /// The same, stamped with the vehicle time (µs) of the state it answers,
+    /// as the PropGuard daemon does (what a lock-step SITL waits for).
+    pub async fn actuator_override_at(&self, motors: [f32; 4], time_usec: u64) -> std::io::Result<()> {
         let mut controls = [0.0f32; 8];
         controls[..4].copy_from_slice(&motors);
         self.send(&MavMessage::SET_ACTUATOR_CONTROL_TARGET(
             dialect::SET_ACTUATOR_CONTROL_TARGET_DATA {
-                time_usec: 0,
+                time_usec,
                 controls,
                 group_mlx: 0,
                 target_system: SYSTEM_ID,

@@ -243,6 +243,11 @@ impl Link {
         self.inbox.try_recv().ok()
     }
 
+    /// The next received message; `None` once the receiver has stopped.
+    pub async fn recv(&mut self) -> Option<Incoming> {
+        self.inbox.recv().await
+    }
+
     /// Send one message from system 1, component 1. Failures are counted, not
     /// returned: a ground station that is not there yet is no error.
     pub async fn send(&mut self, message: &MavMessage) {

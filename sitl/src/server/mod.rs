@@ -70,6 +70,13 @@ pub struct ServerConfig {
     pub duration_s: Option<f64>,
     /// More links (e.g. a ground-station port beside the daemon's); each gets every message.
     pub extra_links: Vec<LinkAddress>,
+    /// Lock-step with the external controller: while an override has the
+    /// motors, each control period waits (at most this long, wall time) for
+    /// the override answering the latest attitude sample, as PX4's lockstep
+    /// SITL waits for its simulator. A loaded machine then cannot make the
+    /// controller late; the vehicle's own override timeout still applies
+    /// when the controller goes quiet. `None`: never wait.
+    pub lockstep: Option<Duration>,
 }
 
 impl ServerConfig {
@@ -88,6 +95,7 @@ impl ServerConfig {
             exit_on_crash: false,
             duration_s: None,
             extra_links: Vec::new(),
+            lockstep: None,
         }
     }
 }
@@ -164,6 +172,8 @@ pub struct Summary {
     pub received: u64,
     /// Messages dropped because the vehicle did not keep up.
     pub inbox_dropped: u64,
+    /// Lock-step waits that ran out before the controller answered.
+    pub lockstep_timeouts: u64,
 }
 
 impl Summary {
@@ -212,6 +222,7 @@ impl Summary {
             "send_errors": self.send_errors,
             "messages_received": self.received,
             "inbox_dropped": self.inbox_dropped,
+            "lockstep_timeouts": self.lockstep_timeouts,
             "commands": c.commands,
             "commands_unsupported": c.commands_unsupported,
             "position_targets": c.position_targets,
@@ -331,8 +342,9 @@ impl Server {
         let mut pacer = clock::Pacer::new(config.speed, vehicle.time_s());
         let ticker = clock::Ticker::new().map_err(|e| ServerError::Thread(e.to_string()))?;
         let mut out: Vec<MavMessage> = Vec::with_capacity(64);
+        let mut lockstep_timeouts = 0u64;
         tokio::pin!(shutdown);
-        let end = loop {
+        let end = 'run: loop {
             for link in &mut links {
                 while let Some(incoming) = link.try_recv() {
                     vehicle.handle(&incoming.header, &incoming.message, &mut out);
@@ -349,6 +361,23 @@ impl Server {
             }
             if config.duration_s.is_some_and(|d| vehicle.time_s() >= d - 1e-9) {
                 break EndReason::Duration;
+            }
+            if let Some(wait) = config.lockstep.filter(|_| vehicle.awaits_override()) {
+                let give_up = Instant::now() + wait;
+                while vehicle.awaits_override() {
+                    tokio::select! {
+                        biased;
+                        () = &mut shutdown => break 'run EndReason::Shutdown,
+                        incoming = links[0].recv() => match incoming {
+                            Some(m) => vehicle.handle(&m.header, &m.message, &mut out),
+                            None => break,
+                        },
+                        () = tokio::time::sleep_until(give_up) => {
+                            lockstep_timeouts += 1;
+                            break;
+                        }
+                    }
+                }
             }
             match pacer.deadline(vehicle.time_s()) {
                 Some(deadline) => tokio::select! {
@@ -383,6 +412,7 @@ impl Server {
             send_errors,
             received,
             inbox_dropped,
+            lockstep_timeouts,
         })
     }
 }

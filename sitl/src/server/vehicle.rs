@@ -120,6 +120,10 @@ pub struct Vehicle {
     pub(super) counts: VehicleCounts,
     next_text_id: u16,
     control_steps: u64,
+    /// `time_usec` of the last accepted override (0 = unstamped).
+    override_stamp_us: u64,
+    /// Vehicle time of the last ATTITUDE_QUATERNION sent (µs).
+    attitude_sent_us: Option<u64>,
 }
 
 impl Vehicle {
@@ -145,6 +149,8 @@ impl Vehicle {
             counts: VehicleCounts::default(),
             next_text_id: 1,
             control_steps: 0,
+            override_stamp_us: 0,
+            attitude_sent_us: None,
         })
     }
 
@@ -176,6 +182,19 @@ impl Vehicle {
     /// Who commands the motors now.
     pub fn command_source(&self) -> CommandSource {
         self.source
+    }
+
+    /// Whether an external controller has the motors and has not yet answered
+    /// the latest attitude sample with an override stamped at its time (or
+    /// later). Lock-step runs ([`super::ServerConfig::lockstep`]) wait on
+    /// this before the next control period; an override stamped 0 (no time)
+    /// never makes the vehicle wait.
+    pub fn awaits_override(&self) -> bool {
+        let stamped = self.override_stamp_us != 0;
+        let behind = self
+            .attitude_sent_us
+            .is_some_and(|t| self.override_stamp_us / 1000 < t / 1000);
+        self.actuator.active() && stamped && behind
     }
 
     /// End-of-run report.
@@ -246,7 +265,9 @@ impl Vehicle {
                 ];
                 self.command(from, c.command, params, out);
             }
-            MavMessage::SET_ACTUATOR_CONTROL_TARGET(d) => self.offer_override(d.group_mlx, &d.controls, out),
+            MavMessage::SET_ACTUATOR_CONTROL_TARGET(d) => {
+                self.offer_override(d.group_mlx, &d.controls, d.time_usec, out)
+            }
             MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) => self.position_target(d),
             MavMessage::PARAM_REQUEST_LIST(_) => {
                 for i in 0..usize::from(self.params.count()) {
@@ -303,9 +324,13 @@ impl Vehicle {
         }
     }
 
-    fn offer_override(&mut self, group: u8, controls: &[f32; 8], out: &mut Vec<MavMessage>) {
+    fn offer_override(&mut self, group: u8, controls: &[f32; 8], time_usec: u64, out: &mut Vec<MavMessage>) {
         let armed = self.fc.armed() && self.crash.is_none();
-        if let Ok(Some(Transition::Started)) = self.actuator.offer(self.time_s(), group, controls, armed) {
+        let offered = self.actuator.offer(self.time_s(), group, controls, armed);
+        if offered.is_ok() {
+            self.override_stamp_us = time_usec;
+        }
+        if let Ok(Some(Transition::Started)) = offered {
             self.text(
                 dialect::MavSeverity::MAV_SEVERITY_INFO,
                 "Actuator override: external motor control",
@@ -391,7 +416,11 @@ impl Vehicle {
 
         let snapshot = self.snapshot();
         for stream in self.streams.due(snapshot.t_us) {
-            out.push(telemetry::build(stream, &snapshot));
+            let message = telemetry::build(stream, &snapshot);
+            if matches!(message, MavMessage::ATTITUDE_QUATERNION(_)) {
+                self.attitude_sent_us = Some(snapshot.t_us);
+            }
+            out.push(message);
         }
 
         let mut log = log;
