@@ -618,14 +618,14 @@ fn healthy_flight_by(detector: propguard::config::DetectorKind) {
     );
 }
 
-/// Known gap: detection of both failures works (30 ms each), but the 2-motor
-/// policy loses the vehicle about 4 s after the second failure. It spins at
-/// ≈ 26 rad/s, and over MAVLink its command acts one control period (10 ms)
-/// after the measurement it came from, which training does not model; the
-/// daemon's state prediction (`supervisor.predict_ms`) recovers the 3-motor
-/// case but not this one. Fix on the training side: a one-step action delay.
+/// M1 at 10 s, M2 at 15 s: both detected (30 ms each) and flown on the two
+/// remaining motors to the end. Free-running, this flight crashed 3.7–11 s
+/// after the second failure: the SITL ran ahead of a descheduled daemon, so
+/// the command acted one *or more* periods late, and the daemon's state
+/// prediction (`supervisor.predict_ms`, one period) was then wrong. With the
+/// SITL in lock-step (exactly one period, as predicted) it survived 6 of 6
+/// runs, four of them with two busy loops beside it on the 2-core machine.
 #[test]
-#[ignore = "2-motor policy not robust to the 10 ms MAVLink loop delay (see doc comment)"]
 fn opposing_double_failure_is_flown_on_two_motors() {
     if !ort_available() {
         return;
@@ -754,13 +754,12 @@ fn detection(o: &Outcome) -> (f64, Motor, f64) {
 /// flight only survives if the daemon's signed requests and overrides arrive.
 /// A stranger without the key sending a forced DISARM to the daemon's port 3 s
 /// after the takeover is ignored (a disarmed vehicle would fall).
-/// Flaky: 2 of 5 clean-clone CI runs crashed after a 30 ms detection (it
-/// passes alone). The SITL briefly sends its replies to any datagram's
-/// sender, the stranger's included, so the daemon can lose its telemetry
-/// while engaged. Run it with `--ignored`; signing itself stays tested in
-/// tests/daemon_link.rs and the pymavlink signed exchange.
+/// Free-running, 2 of 5 clean-clone CI runs crashed after a 30 ms detection:
+/// the SITL briefly sends its replies to any datagram's sender, the
+/// stranger's included, so the daemon lost its telemetry while engaged and
+/// the vehicle flew on without it. Lock-step, the vehicle waits for the
+/// daemon meanwhile; 6 of 6 runs passed, four under load.
 #[test]
-#[ignore = "flaky: the stranger's datagram can steal the SITL's telemetry while engaged (see doc comment)"]
 fn a_signed_flight_detects_and_survives_and_an_unsigned_sender_is_ignored() {
     if !ort_available() {
         return;
@@ -833,12 +832,11 @@ fn a_signed_sitl_ignores_an_unsigned_ground_station() {
 /// crash (the SITL calls a touchdown faster than 1 m/s or tilted past 30° a
 /// crash) and cuts the motors on the ground. With the supervisor's landing
 /// rules as committed, 29 of 29 landings over the four motors were clean
-/// (the first version crashed 2 of 2, touching down tilted). In the
-/// clean-clone CI run (test profile, other tests beside it) the M3 landing
-/// tipped over at touchdown (4.1 m/s, 37°): not reliable yet, so not in the
-/// default run — `cargo test --release --test daemon_sitl -- --ignored after_fault_land`.
+/// (the first version crashed 2 of 2, touching down tilted). Free-running,
+/// in one clean-clone CI run (other tests beside it) the M3 landing tipped
+/// over at touchdown (4.1 m/s, 37°) — a late daemon; lock-step, 6 of 6
+/// runs landed both motors cleanly, four under load.
 #[test]
-#[ignore = "landing flaky under CI load: M3 tipped over at touchdown once (see doc comment)"]
 fn after_fault_land_descends_and_ends_on_the_ground() {
     if !ort_available() {
         return;
