@@ -7,9 +7,10 @@
 #
 #   scripts/demo-daemon.sh                 # 5x real time, motor 1
 #   SPEED=1 MOTOR=3 scripts/demo-daemon.sh # real time, motor 3
+#   DOUBLE=1 scripts/demo-daemon.sh        # and the opposing motor 5 s later (two-motor policy)
 #   NO_DAEMON=1 scripts/demo-daemon.sh     # the same flight without PropGuard (crashes)
 #
-# Files: out/demo-daemon/{truth.csv,sitl.json,daemon.log,record.jsonl}.
+# Files: out/demo-daemon/{truth.csv,flight.png,sitl.json,daemon.log,record.jsonl}.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SPEED=${SPEED:-5}
@@ -23,7 +24,8 @@ GCS_PORT=${GCS_PORT:-14550}
 out=out/demo-daemon
 mkdir -p "$out"
 
-cargo build --release -p propguard-sitl --bin propguard-sitl -p propguard --bin propguard >&2
+cargo build --release -p propguard-sitl --bin propguard-sitl -p propguard --bin propguard \
+  -p propguard-train --bin propguard-train >&2
 py=$(scripts/python-env.sh --tests-only)
 export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$(scripts/ort-path.sh)}
 
@@ -56,10 +58,10 @@ if [[ -z "${NO_DAEMON:-}" ]]; then
 fi
 
 # The ground station has its own link (like PX4: 14540 offboard, 14550 GCS).
-MAVLINK20=1 "$py" - "$GCS_PORT" "$MOTOR" "$SPEED" <<'PY'
+MAVLINK20=1 "$py" - "$GCS_PORT" "$MOTOR" "$SPEED" "${DOUBLE:-}" <<'PY'
 import sys, time
 from pymavlink import mavutil
-port, motor, speed = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3])
+port, motor, speed, double = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), bool(sys.argv[4])
 m = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
 
 def say():
@@ -91,10 +93,23 @@ while True:
     v = vehicle()
     if v and v[0] >= 10.0 and v[1] > 4.5:
         break
-m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_INJECT_FAILURE, 0,
-                        mavutil.mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavutil.mavlink.FAILURE_TYPE_OFF,
-                        motor, 0, 0, 0, 0)
+def fail(k):
+    m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_INJECT_FAILURE, 0,
+                            mavutil.mavlink.FAILURE_UNIT_SYSTEM_MOTOR, mavutil.mavlink.FAILURE_TYPE_OFF,
+                            k, 0, 0, 0, 0)
+
+fail(motor)
 print(f"mission: motor {motor} failed at t = {v[0]:.2f} s", file=sys.stderr)
+if double:
+    first = v[0]
+    while True:
+        time.sleep(0.2 / speed)
+        v = vehicle()
+        if v and v[0] >= first + 5.0:
+            break
+    opposite = {1: 2, 2: 1, 3: 4, 4: 3}[motor]
+    fail(opposite)
+    print(f"mission: motor {opposite} failed at t = {v[0]:.2f} s", file=sys.stderr)
 PY
 
 wait "$sitl" || true
@@ -107,8 +122,15 @@ import csv, json, math, sys
 out = sys.argv[1]
 rows = list(csv.DictReader(open(f"{out}/truth.csv")))
 summary = json.loads(open(f"{out}/sitl.json").read().strip().splitlines()[-1])
-fault = next((float(r["t_s"]) for r in rows if r["health_mask"] != "15"), None)
-detect = None
+# Every motor lost (truth: the health mask), and every fault PropGuard named.
+losses, mask = [], 15
+for r in rows:
+    h = int(r["health_mask"])
+    for k in range(4):
+        if mask & ~h & (1 << k):
+            losses.append((float(r["t_s"]), k + 1))
+    mask &= h
+detections = []
 try:
     for line in open(f"{out}/daemon.log"):
         try:
@@ -116,24 +138,35 @@ try:
         except ValueError:
             continue
         f = e.get("fields", {})
-        if f.get("event") == "fault" and detect is None:
-            detect = (f["t_s"], f["motor"], f["probability"])
+        if f.get("event") == "fault":
+            detections.append((f["t_s"], f["motor"], f["probability"]))
 except FileNotFoundError:
     pass
+fault = losses[0][0] if losses else None
 end = float(rows[-1]["t_s"])
 errs = [math.dist((float(r["x_m"]), float(r["y_m"]), float(r["z_m"])), (0, 0, -5))
-        for r in rows if fault is not None and float(r["t_s"]) >= fault + 2.0]
-print(f"motor failure at t = {fault:.2f} s" if fault is not None else "no failure happened")
-if detect:
-    print(f"PropGuard detected M{detect[1]} at t = {detect[0]:.2f} s "
-          f"(latency {1e3 * (detect[0] - fault):.0f} ms, p = {detect[2]:.2f}) and took over")
-else:
-    print("PropGuard did not take over" if fault is not None else "")
+        for r in rows if fault is not None and float(r["t_s"]) >= losses[-1][0] + 2.0]
+if not losses:
+    print("no failure happened")
+latencies = []
+for t, k in losses:
+    print(f"motor {k} failed at t = {t:.2f} s")
+    d = next((d for d in detections if d[1] == k and d[0] >= t), None)
+    if d:
+        latencies.append(d[0] - t)
+        print(f"PropGuard detected M{k} at t = {d[0]:.2f} s "
+              f"(latency {1e3 * (d[0] - t):.0f} ms, p = {d[2]:.2f}) and took over")
+    else:
+        print(f"PropGuard did not name M{k}")
 if errs:
-    print(f"position error from 2 s after the failure to t = {end:.1f} s: max {max(errs):.2f} m, "
+    print(f"position error from 2 s after the last failure to t = {end:.1f} s: max {max(errs):.2f} m, "
           f"final {errs[-1]:.2f} m")
 print("SURVIVED" if not summary["crashed"] else f"CRASHED at t = {summary['crash']['t_s']:.2f} s")
-print(json.dumps({"fault_t_s": fault, "detected_t_s": detect and detect[0],
-                  "latency_s": detect and fault and detect[0] - fault,
+print(json.dumps({"faults": [{"t_s": t, "motor": k} for t, k in losses],
+                  "detections": [{"t_s": d[0], "motor": d[1], "probability": d[2]} for d in detections],
+                  "fault_t_s": fault, "latency_s": latencies[0] if latencies else None,
+                  "latencies_s": latencies,
                   "max_error_after_m": max(errs) if errs else None, "survived": not summary["crashed"]}))
 PY
+target/release/propguard-train flight-plot --truth "$out/truth.csv" --out "$out/flight.png" >&2 \
+  || echo "no plot (see above); the numbers stand" >&2

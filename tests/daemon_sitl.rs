@@ -61,22 +61,15 @@ struct Row {
 }
 
 fn read_truth(path: &Path) -> Vec<Row> {
-    let text = std::fs::read_to_string(path).expect("truth log");
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
-    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
-    let (t, x, y, z, h) = (col("t_s"), col("x_m"), col("y_m"), col("z_m"), col("health_mask"));
-    let cmd = [col("cmd_m1"), col("cmd_m2"), col("cmd_m3"), col("cmd_m4")];
-    lines
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            let num = |i: usize| f[i].parse::<f64>().unwrap_or(f64::NAN);
-            Row {
-                t_s: num(t),
-                p: [num(x), num(y), num(z)],
-                health_mask: f[h].parse().unwrap_or(0),
-                cmd: cmd.map(num),
-            }
+    let file = std::fs::File::open(path).expect("truth log");
+    propguard_sitl::truth_log::read(std::io::BufReader::new(file))
+        .expect("truth log parses")
+        .into_iter()
+        .map(|r| Row {
+            t_s: r.t_s,
+            p: r.position_ned_m,
+            health_mask: r.health_mask,
+            cmd: r.command,
         })
         .collect()
 }

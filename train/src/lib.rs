@@ -24,6 +24,7 @@
 pub mod detection;
 pub mod env;
 pub mod eval;
+pub mod flight_plot;
 pub mod lstm;
 pub mod nn;
 pub mod onnx;

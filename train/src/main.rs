@@ -29,6 +29,8 @@ enum Command {
     Export(ExportArgs),
     /// Plot a learning curve CSV (written by `policy`) as PNG.
     Curve(CurveArgs),
+    /// Plot a SITL flight (its `--log` truth CSV) as PNG: position, thrusts, body rates.
+    FlightPlot(FlightPlotArgs),
     /// Evaluation campaigns; each prints JSON last and writes it to --out.
     #[command(subcommand)]
     Eval(EvalCommand),
@@ -102,6 +104,19 @@ impl EvalCase {
         let map = policy.action_map(&airframe, health)?;
         Ok((airframe, health, policy, map))
     }
+}
+
+#[derive(Debug, clap::Args)]
+struct FlightPlotArgs {
+    /// The truth log (`propguard-sitl --log FILE.csv`).
+    #[arg(long)]
+    truth: PathBuf,
+    /// PNG to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Altitude the vehicle was asked to hold (m), drawn as the target.
+    #[arg(long, default_value_t = 5.0)]
+    target_altitude_m: f64,
 }
 
 #[derive(Debug, clap::Args)]
@@ -588,6 +603,12 @@ fn main() -> anyhow::Result<()> {
         Command::Policy(args) => train_policy(&args),
         Command::Export(args) => export(&args),
         Command::Curve(args) => curve(&args),
+        Command::FlightPlot(args) => {
+            let target = [0.0, 0.0, -args.target_altitude_m];
+            propguard_train::flight_plot::plot_flight(&args.truth, &args.out, target)?;
+            println!("wrote {}", args.out.display());
+            Ok(())
+        }
         Command::Eval(EvalCommand::FailureRate(args)) => eval_failure_rate(&args),
         Command::Eval(EvalCommand::Tracking(args)) => eval_tracking(&args),
         Command::Eval(EvalCommand::Detection(args)) => propguard_train::detection::run_detection_eval(&args),
