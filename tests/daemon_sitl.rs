@@ -35,6 +35,8 @@ const LOCKSTEP: Duration = Duration::from_millis(200);
 const FAIL_AT_S: f64 = 10.0;
 /// Flight length (vehicle s).
 const DURATION_S: f64 = 30.0;
+/// Length of each healthy flight (vehicle s).
+const HEALTHY_S: f64 = 60.0;
 
 fn ort_available() -> bool {
     if !common::ort_dylib_set() {
@@ -184,6 +186,8 @@ struct Flight {
     setpoint: Option<(f64, [f32; 3])>,
     /// Flight length (vehicle s).
     duration_s: f64,
+    /// When a scheduled failure happens (vehicle s).
+    fail_at_s: f64,
     /// At this vehicle time a ground station without the signing key sends
     /// a forced DISARM to the daemon's SITL port.
     intruder_at_s: Option<f64>,
@@ -201,6 +205,7 @@ impl Flight {
             signing_key: None,
             setpoint: None,
             duration_s: DURATION_S,
+            fail_at_s: FAIL_AT_S,
             intruder_at_s: None,
         }
     }
@@ -265,7 +270,7 @@ fn fly_flight(flight: &Flight) -> Outcome {
             .push(LinkAddress::Listen(([127, 0, 0, 1], 0).into()));
     }
     let scheduled: Vec<(f64, Motor)> = match injection {
-        Injection::Scheduled => vec![(FAIL_AT_S, motor)],
+        Injection::Scheduled => vec![(flight.fail_at_s, motor)],
         Injection::Double => vec![(FAIL_AT_S, motor), (FAIL_AT_S + 5.0, motor.opposite())],
         Injection::Command | Injection::None => vec![],
     };
@@ -454,8 +459,32 @@ fn every_single_motor_failure_is_detected_and_survived() {
     if !ort_available() {
         return;
     }
+    // A failure time per motor, uniform in [10, 16) s of vehicle time, from a
+    // seed printed here (PROPGUARD_E2E_SEED replays one).
+    let seed = std::env::var("PROPGUARD_E2E_SEED")
+        .ok()
+        .and_then(|s| s.parse::<u64>().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(1, |d| d.as_nanos() as u64)
+        });
+    eprintln!("failure times from PROPGUARD_E2E_SEED={seed}");
+    let mut state = seed;
     for motor in Motor::ALL {
-        check_recovery(motor, Injection::Scheduled);
+        // splitmix64
+        state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+        let fail_at_s = 10.0 + 6.0 * (z >> 11) as f64 / (1u64 << 53) as f64;
+        check_detection_at(
+            motor,
+            Injection::Scheduled,
+            propguard::config::DetectorKind::Residual,
+            fail_at_s,
+        );
     }
 }
 
@@ -471,32 +500,41 @@ fn the_lstm_and_the_fused_detectors_name_the_lost_motor_in_flight() {
         eprintln!("skipped: no detector_4to3.onnx in {}", models_dir().display());
         return;
     }
-    check_detection_by(
+    check_detection_at(
         Motor::M3,
         Injection::Scheduled,
         propguard::config::DetectorKind::Lstm,
-        true,
+        FAIL_AT_S,
     );
-    check_detection_by(
+    check_detection_at(
         Motor::M2,
         Injection::Scheduled,
         propguard::config::DetectorKind::Fused,
-        true,
+        FAIL_AT_S,
     );
 }
 
 fn check_recovery(want: Motor, injection: Injection) {
-    check_detection_by(want, injection, propguard::config::DetectorKind::Residual, true);
+    check_detection_at(
+        want,
+        injection,
+        propguard::config::DetectorKind::Residual,
+        FAIL_AT_S,
+    );
 }
 
-fn check_detection_by(
+/// `want` fails at `fail_at_s` (scheduled) or about then (command): the
+/// daemon names it within 0.5 s, flies the 3-motor policy and the vehicle
+/// survives within 3 m of its target.
+fn check_detection_at(
     want: Motor,
     injection: Injection,
     detector: propguard::config::DetectorKind,
-    must_survive: bool,
+    fail_at_s: f64,
 ) {
     let mut flight = Flight::new(Some(EngageMode::OnFault), want, injection);
     flight.detector = detector;
+    flight.fail_at_s = fail_at_s;
     let o = fly_flight(&flight);
     let report = o.report.as_ref().expect("daemon report");
     let fault_t = o.fault_t_s.expect("the failure was injected");
@@ -534,9 +572,6 @@ fn check_detection_by(
     assert_eq!(motor, want, "wrong motor");
     assert!((0.0..0.5).contains(&latency_s), "latency {latency_s} s");
     assert!(engaged, "3-motor policy not engaged: {:?}", report.events);
-    if !must_survive {
-        return;
-    }
     assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.to_json());
     assert!(
         o.error_after_m.0 < 3.0,
@@ -586,6 +621,7 @@ fn a_healthy_flight_is_never_taken_over() {
 fn healthy_flight_by(detector: propguard::config::DetectorKind) {
     let mut flight = Flight::new(Some(EngageMode::OnFault), Motor::M1, Injection::None);
     flight.detector = detector;
+    flight.duration_s = HEALTHY_S;
     let o = fly_flight(&flight);
     let report = o.report.expect("daemon report");
     eprintln!(
@@ -605,7 +641,7 @@ fn healthy_flight_by(detector: propguard::config::DetectorKind) {
     assert_eq!(report.commands_sent, 0);
     assert_eq!(o.summary.vehicle.overrides.accepted, 0);
     assert!(
-        report.ticks as f64 > 0.9 * 100.0 * (DURATION_S - 1.0),
+        report.ticks as f64 > 0.9 * 100.0 * (HEALTHY_S - 1.0),
         "ticks {}",
         report.ticks
     );
