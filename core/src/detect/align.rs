@@ -11,6 +11,10 @@
 //! (`max_command_age_s`); otherwise the interval is skipped and counted.
 //! Out-of-order, duplicate and non-finite samples are dropped and counted;
 //! a gap longer than `max_interval_s` between gyro samples is skipped.
+//! A lost command sample leaves a hole in the zero-order hold: the motors
+//! did something the history does not know. [`CommandHistory::largest_hold_us`]
+//! finds such holes (longer than `max_command_gap_s`), and the detector does
+//! not judge the intervals they reach (see [`super::residual`]).
 //! Nothing assumes the two streams run at the same rate.
 //!
 //! A one-tick (10 ms) error in the assumed command delay costs about 100 ms
@@ -55,6 +59,9 @@ pub struct AlignmentReport {
     pub intervals_skipped_gap: u64,
     /// Intervals skipped: no fresh command covered them.
     pub intervals_skipped_stale: u64,
+    /// Intervals not judged: a lost command sample left the motor state unknown.
+    #[serde(default)]
+    pub intervals_skipped_command_gap: u64,
     /// Samples dropped as out of order, duplicate or non-finite.
     pub samples_dropped: u64,
     /// Mean gyro interval evaluated (s).
@@ -92,15 +99,24 @@ pub struct AlignConfig {
     pub max_wait_s: f64,
     /// Oldest a held command may be, relative to the interval's end (s).
     pub max_command_age_s: f64,
+    /// Longest a command may act before the next one (s); a longer hold
+    /// means a sample was lost.
+    #[serde(default = "default_max_command_gap_s")]
+    pub max_command_gap_s: f64,
+}
+
+fn default_max_command_gap_s() -> f64 {
+    AlignConfig::default().max_command_gap_s
 }
 
 impl Default for AlignConfig {
-    /// 35 ms gaps, 25 ms wait, 25 ms command age: for 100 Hz streams.
+    /// 35 ms gaps, 25 ms wait, 25 ms command age, 15 ms command holds: for 100 Hz streams.
     fn default() -> Self {
         AlignConfig {
             max_interval_s: 0.035,
             max_wait_s: 0.025,
             max_command_age_s: 0.025,
+            max_command_gap_s: 0.015,
         }
     }
 }
@@ -146,6 +162,29 @@ impl CommandHistory {
     /// Whether empty.
     pub fn is_empty(&self) -> bool {
         self.buf.is_empty()
+    }
+
+    /// The longest any command acted before the next over `[from_us, to_us]`
+    /// (acting time = stamp + `delay_us`; the last one acts until `to_us`),
+    /// or `None` when no command acts by `from_us`.
+    pub fn largest_hold_us(&self, from_us: i64, to_us: i64, delay_us: i64) -> Option<i64> {
+        let first = self.acting_at(from_us, delay_us)?;
+        if self.buf[first].0 + delay_us > from_us {
+            return None;
+        }
+        let mut largest = 0;
+        for i in first..self.buf.len() {
+            let start = self.buf[i].0 + delay_us;
+            if start > to_us {
+                break;
+            }
+            let end = self
+                .buf
+                .get(i + 1)
+                .map_or(to_us, |(t, _)| (t + delay_us).min(to_us));
+            largest = largest.max(end - start);
+        }
+        Some(largest)
     }
 
     /// Index of the command acting at `t_us` given `delay_us` (the last with
@@ -297,6 +336,21 @@ impl Aligner {
     /// The report so far.
     pub fn report(&self) -> &AlignmentReport {
         &self.report
+    }
+
+    /// Whether the commands acting over `[from_us, to_us]` are all known: no
+    /// hold longer than `max_command_gap_s` (a lost sample). When not, the
+    /// caller skips the interval and it is counted here.
+    pub fn commands_known(&mut self, from_us: i64, to_us: i64, delay_us: i64) -> bool {
+        let limit_us = (self.config.max_command_gap_s * 1e6).round() as i64;
+        let known = self
+            .history
+            .largest_hold_us(from_us, to_us, delay_us)
+            .is_some_and(|h| h <= limit_us);
+        if !known {
+            self.report.intervals_skipped_command_gap += 1;
+        }
+        known
     }
 
     /// Take this tick's samples.

@@ -236,6 +236,15 @@ impl ResidualDetector {
         if !had_state {
             return None;
         }
+        // A command lost within the last two motor time constants leaves the
+        // thrust unknown: not judged (the lag state runs on and recovers).
+        let settle_us = (2.0 * m.motor_time_constant_s * 1e6).round() as i64;
+        if !self
+            .aligner
+            .commands_known(iv.t0_us - settle_us, iv.t1_us, m.command_delay_us())
+        {
+            return None;
+        }
         let warm = *self.warm_since_us.get_or_insert(iv.t0_us);
         if ((iv.t1_us - warm) as f64 * 1e-6) < self.config.warmup_s {
             return None;

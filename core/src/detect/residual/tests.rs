@@ -279,3 +279,51 @@ fn posterior_is_a_probability() {
     let p = ResidualDetector::posterior(&[0.0; 4], None);
     assert!((p - 0.2).abs() < 1e-12);
 }
+
+/// Lost command samples (a lossy link: 20 % lost, some in bursts of three)
+/// leave the motors' thrust unknown for a few time constants; those
+/// intervals are not judged. Judged anyway (the check switched off), the
+/// same healthy flight scores far higher — the false alarm a 20 %-loss link
+/// caused through MAVLink (tests/link_faults.rs).
+#[test]
+fn intervals_after_a_lost_command_are_not_judged() {
+    let fly = |max_command_gap_s: f64| {
+        let mut plant = Plant::new(Airframe::paper(), 7);
+        let mut config = ResidualConfig::default();
+        config.align.max_command_gap_s = max_command_gap_s;
+        let mut det = ResidualDetector::new(nominal(), config, Stage::FourToThree).unwrap();
+        let mut rng = crate::detect::testplant::Rng::new(5);
+        let (mut burst, mut max_score, mut alarms) = (0, 0.0f64, 0);
+        for _ in 0..6000 {
+            let (mut input, now) = plant.tick();
+            if burst > 0 {
+                burst -= 1;
+                input.command = None;
+            } else if rng.uniform() < 0.2 {
+                input.command = None;
+                if rng.uniform() < 0.1 {
+                    burst = 3;
+                }
+            }
+            let v = det.update(&input, now);
+            alarms += usize::from(v.fault.is_fault());
+            max_score = max_score.max(v.score);
+        }
+        (max_score, alarms, *det.alignment())
+    };
+    let (guarded, alarms, report) = fly(ResidualConfig::default().align.max_command_gap_s);
+    assert_eq!(alarms, 0, "false alarm with the guard: {report:?}");
+    assert!(guarded < 40.0, "max score {guarded}");
+    assert!(report.intervals_skipped_command_gap > 1000, "{report:?}");
+    assert!(report.intervals_evaluated > 2000, "{report:?}");
+    let (unguarded, unguarded_alarms, _) = fly(1.0);
+    eprintln!(
+        "20 % commands lost: max score {guarded:.1} guarded ({alarms} alarm ticks, {} intervals not judged), \
+         {unguarded:.1} unguarded ({unguarded_alarms} alarm ticks)",
+        report.intervals_skipped_command_gap
+    );
+    assert!(
+        unguarded > 2.0 * guarded,
+        "judging intervals after lost commands should cost: max score {unguarded} vs {guarded}"
+    );
+}
