@@ -107,10 +107,23 @@ fn load_lstm(config: &Config) -> Result<core::detector::Lstm<detector_model::Onn
     Ok(core::detector::Lstm::new(four, None))
 }
 
+/// The effective user id (from /proc; `None` where there is no /proc).
+fn effective_uid() -> Option<u32> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let uid = status.lines().find_map(|l| l.strip_prefix("Uid:"))?;
+    uid.split_whitespace().nth(1)?.parse().ok()
+}
+
 /// Run the daemon until `shutdown` is cancelled: models are loaded and
 /// checked first (an error here means no MAVLink traffic at all), then the
 /// link to `config.connect` (UDP or serial) is opened and the loop runs.
 pub async fn run(config: Config, shutdown: CancellationToken) -> Result<RunReport, RunError> {
+    if effective_uid() == Some(0) {
+        tracing::warn!(
+            "running as root: PropGuard needs no privileges; run it as its own user \
+             (systemd/propguard.service does: User=propguard, no capabilities)"
+        );
+    }
     let core = build_core(&config)?;
     let notifier = notify::Notifier::from_env()?;
     match &config.connect {

@@ -56,3 +56,33 @@ fn the_unit_file_verifies() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// The reliability issue's bound: `systemd-analyze security` exposure ≤ 2.0
+/// (the unit as committed measures 1.5; PrivateNetwork= and the IP and
+/// serial access the daemon needs are most of what is left).
+#[test]
+fn the_units_exposure_is_at_most_2() {
+    if Command::new("systemd-analyze").arg("--version").output().is_err() {
+        eprintln!("SKIPPED: systemd-analyze is not installed");
+        return;
+    }
+    let unit = Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/propguard.service");
+    let out = Command::new("systemd-analyze")
+        .args(["security", "--offline=true", "--no-pager"])
+        .arg(&unit)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text
+        .lines()
+        .find(|l| l.contains("Overall exposure level"))
+        .unwrap_or_else(|| panic!("no exposure line: {text}{}", String::from_utf8_lossy(&out.stderr)));
+    let score: f64 = line
+        .split(':')
+        .nth(1)
+        .and_then(|s| s.split_whitespace().next())
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| panic!("unreadable: {line}"));
+    eprintln!("systemd-analyze security: exposure {score}");
+    assert!(score <= 2.0, "{line}");
+}
