@@ -300,7 +300,12 @@ impl FileConfig {
                 .span()
                 .map(|s| format!("at byte {}", s.start))
                 .unwrap_or_else(|| "file".into());
-            ConfigError::new(field, e.message().to_string())
+            // toml gives no message for `key =` with nothing after it.
+            let reason = match e.message().trim() {
+                "" => "TOML syntax error: a value is missing here".to_string(),
+                m => m.to_string(),
+            };
+            ConfigError::new(field, reason)
         })
     }
 

@@ -320,21 +320,22 @@ impl SigningKey {
     /// Read a key file: exactly 32 raw bytes, or 64 hexadecimal digits
     /// (surrounding whitespace allowed) — the format of propguard-sitl's
     /// `--signing-key`, and pymavlink's `setup_signing` secret. Refused when
-    /// the file cannot be read, holds anything else, or (on Unix) can be read
+    /// the file cannot be read, is not a regular file, holds anything else, or (on Unix) can be read
     /// or written by group or others (`mode & 0o077 != 0`: `chmod 600` it).
     pub fn read(path: &Path) -> Result<SigningKey, LinkError> {
         let bad = |reason: String| LinkError::Key {
             path: path.to_path_buf(),
             reason,
         };
-        let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read it: {e}")))?;
+        // Checked before reading: a device or FIFO (`/dev/zero`) would be read forever.
+        let meta = std::fs::metadata(path).map_err(|e| bad(format!("cannot read it: {e}")))?;
+        if !meta.is_file() {
+            return Err(bad("not a regular file".into()));
+        }
         #[cfg(unix)]
         {
             use std::os::unix::fs::PermissionsExt;
-            let mode = std::fs::metadata(path)
-                .map_err(|e| bad(format!("cannot read it: {e}")))?
-                .permissions()
-                .mode();
+            let mode = meta.permissions().mode();
             if mode & 0o077 != 0 {
                 return Err(bad(format!(
                     "mode {:04o} lets group or others at the secret; `chmod 600 {}`",
@@ -343,6 +344,7 @@ impl SigningKey {
                 )));
             }
         }
+        let bytes = std::fs::read(path).map_err(|e| bad(format!("cannot read it: {e}")))?;
         SigningKey::parse(&bytes).map_err(bad)
     }
 

@@ -148,12 +148,17 @@ impl Airframe {
         Err(AirframeError::Unknown(name_or_path.to_string()))
     }
 
-    /// Read and validate a TOML file.
+    /// Read and validate a TOML file (a regular file).
     pub fn from_file(path: &Path) -> Result<Airframe, AirframeError> {
-        let text = std::fs::read_to_string(path).map_err(|source| AirframeError::Io {
+        let io = |source| AirframeError::Io {
             path: path.display().to_string(),
             source,
-        })?;
+        };
+        // A device or FIFO (`/dev/zero`) would be read forever.
+        if !std::fs::metadata(path).map_err(io)?.is_file() {
+            return Err(io(std::io::Error::other("not a regular file")));
+        }
+        let text = std::fs::read_to_string(path).map_err(io)?;
         Airframe::from_toml_str(&text)
     }
 

@@ -5,11 +5,18 @@
 //! position/velocity are all at most `stale_after` old at the tick's vehicle
 //! time; a position sample older than the attitude is carried forward with
 //! its velocity (resampling a slower or jittery stream onto the 100 Hz
-//! attitude tick); non-finite samples are dropped at the door.
+//! attitude tick); non-finite samples, and samples stamped later than
+//! [`MAX_TIME_US`], are dropped at the door.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use propguard_core::detect::VehicleTime;
 use propguard_core::motors::MOTOR_COUNT;
+
+/// The latest vehicle time a sample may carry (µs, ≈ 146 000 years): the
+/// core computes with signed 64-bit microseconds, and a later stamp
+/// (ACTUATOR_OUTPUT_STATUS and ODOMETRY carry any u64) would overflow its
+/// sums and differences; this leaves them headroom.
+pub const MAX_TIME_US: u64 = 1 << 62;
 
 /// One decoded telemetry sample, link-independent (the link edge builds these).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -54,6 +61,16 @@ pub enum Telemetry {
 }
 
 impl Telemetry {
+    /// The vehicle time it carries, if any.
+    pub fn time(&self) -> Option<VehicleTime> {
+        match self {
+            Telemetry::Attitude { t, .. }
+            | Telemetry::Position { t, .. }
+            | Telemetry::MotorOutputs { t, .. } => Some(*t),
+            Telemetry::PositionTarget { .. } | Telemetry::Status { .. } => None,
+        }
+    }
+
     /// Whether every number in it is finite.
     pub fn is_finite(&self) -> bool {
         match self {
@@ -121,6 +138,8 @@ pub struct StateAssembler {
     pub in_air: Option<bool>,
     /// Samples dropped for NaN/inf.
     pub rejected_non_finite: u64,
+    /// Samples dropped for a time later than [`MAX_TIME_US`].
+    pub rejected_bad_time: u64,
 }
 
 impl StateAssembler {
@@ -136,6 +155,7 @@ impl StateAssembler {
             armed: false,
             in_air: None,
             rejected_non_finite: 0,
+            rejected_bad_time: 0,
         }
     }
 
@@ -144,6 +164,10 @@ impl StateAssembler {
     pub fn push(&mut self, sample: &Telemetry) -> Option<VehicleTime> {
         if !sample.is_finite() {
             self.rejected_non_finite += 1;
+            return None;
+        }
+        if sample.time().is_some_and(|t| t.as_us() > MAX_TIME_US) {
+            self.rejected_bad_time += 1;
             return None;
         }
         match *sample {
