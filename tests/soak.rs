@@ -230,7 +230,9 @@ fn failure_soak(flights: u32, duration_s: f64) {
     let started = Instant::now();
     for k in 0..flights {
         let motor = Motor::ALL[rng.gen_range(0..4usize)];
-        let t_s = rng.gen_range(12.0..duration_s - 30.0);
+        // After the take-off (the ground station arms 0.3 s of wall time in,
+        // 30 s of vehicle time at 100x) and at least 30 s before the end.
+        let t_s = rng.gen_range(45.0..duration_s - 30.0);
         let failure = Failure {
             t_s,
             motor,
@@ -288,7 +290,7 @@ fn a_failure_at_a_random_time_in_a_gusty_flight_is_recovered() {
     if !common::ort_dylib_set() {
         return;
     }
-    failure_soak(1, 60.0);
+    failure_soak(1, 90.0);
 }
 
 #[test]
