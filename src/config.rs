@@ -103,6 +103,10 @@ pub struct LinkConfig {
     pub reclaim_after_ms: u64,
     /// Telemetry rate requested with MAV_CMD_SET_MESSAGE_INTERVAL (Hz).
     pub stream_hz: f64,
+    /// Inbound datagrams decoded per second at most (UDP; 0 = no limit). The
+    /// daemon needs about 400 at 100 Hz streams; the rest of a flood is dropped
+    /// undecoded and counted. Raise it for a SITL faster than real time.
+    pub max_inbound_per_s: u32,
 }
 
 impl Default for LinkConfig {
@@ -118,6 +122,7 @@ impl Default for LinkConfig {
             link_timeout_ms: 500,
             reclaim_after_ms: 15,
             stream_hz: 100.0,
+            max_inbound_per_s: 5000,
         }
     }
 }

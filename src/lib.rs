@@ -165,7 +165,8 @@ async fn serve<T: link::Transport>(
         (l.autopilot_system_id, l.autopilot_component_id),
         Duration::from_millis(l.recv_timeout_ms),
     )
-    .with_signing(config.signing_key.as_ref());
+    .with_signing(config.signing_key.as_ref())
+    .with_rate_limit(l.max_inbound_per_s);
     let record: daemon::Record = match &config.log.record {
         Some(p) => Some(Box::new(std::io::BufWriter::new(
             std::fs::File::create(p).map_err(|source| RunError::Record {

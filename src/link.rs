@@ -389,6 +389,48 @@ pub struct LinkCounts {
     pub sent: u64,
     /// Send errors.
     pub send_errors: u64,
+    /// Datagrams dropped undecoded: more than the inbound rate limit.
+    pub rate_limited: u64,
+}
+
+/// Inbound rate limit: a token bucket of datagrams on wall time, so that a
+/// flood on the port (a misconfigured router, an attacker) costs no more
+/// than `per_s` decodes and signature checks a second. Stream transports
+/// (serial) are limited by their baud rate and not counted.
+#[derive(Debug, Clone, Copy)]
+struct RateLimit {
+    per_s: f64,
+    burst: f64,
+    tokens: f64,
+    last: Option<tokio::time::Instant>,
+}
+
+impl RateLimit {
+    /// `per_s` datagrams a second, bursts of a fifth of a second's worth.
+    fn new(per_s: u32) -> RateLimit {
+        let per_s = f64::from(per_s);
+        let burst = (per_s / 5.0).max(1.0);
+        RateLimit {
+            per_s,
+            burst,
+            tokens: burst,
+            last: None,
+        }
+    }
+
+    fn admit(&mut self, now: tokio::time::Instant) -> bool {
+        if let Some(last) = self.last {
+            let dt = now.saturating_duration_since(last).as_secs_f64();
+            self.tokens = (self.tokens + dt * self.per_s).min(self.burst);
+        }
+        self.last = Some(now);
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
 }
 
 /// The bytes a stream transport delivered and the decoder has not taken yet.
@@ -416,6 +458,7 @@ pub struct MavLink<T> {
     stream: Option<MavlinkReader<Pending>>,
     signing: Option<mavlink::SigningData>,
     pending: VecDeque<MavMessage>,
+    rate: Option<RateLimit>,
     /// Counters.
     pub counts: LinkCounts,
 }
@@ -449,8 +492,16 @@ impl<T: Transport> MavLink<T> {
             stream,
             signing: None,
             pending: VecDeque::new(),
+            rate: None,
             counts: LinkCounts::default(),
         }
+    }
+
+    /// Decode at most `per_s` datagrams a second (0: no limit); the rest
+    /// are dropped undecoded and counted (`rate_limited`).
+    pub fn with_rate_limit(mut self, per_s: u32) -> MavLink<T> {
+        self.rate = (per_s > 0 && self.stream.is_none()).then(|| RateLimit::new(per_s));
+        self
     }
 
     /// Sign what we send and accept only validly signed packets (`None`: no signing).
@@ -505,6 +556,12 @@ impl<T: Transport> MavLink<T> {
                 Err(_) => return Ok(None),
                 Ok(r) => r?,
             };
+            if let Some(rate) = self.rate.as_mut() {
+                if !rate.admit(tokio::time::Instant::now()) {
+                    self.counts.rate_limited += 1;
+                    continue;
+                }
+            }
             self.decode(n);
             if let Some(m) = self.pending.pop_front() {
                 return Ok(Some(m));
@@ -712,6 +769,37 @@ mod tests {
         assert_eq!(daemon.counts.accepted, 1);
         assert_eq!(daemon.counts.wrong_sender, 1);
         assert_eq!(daemon.counts.garbage, 1);
+    }
+
+    #[tokio::test(flavor = "current_thread")]
+    async fn a_flood_beyond_the_rate_limit_is_dropped_undecoded_and_counted() {
+        let (a, b) = MemoryTransport::pair();
+        let mut daemon = MavLink::new(a, (1, 191), (1, 1), Duration::from_millis(20)).with_rate_limit(100);
+        let mut autopilot = MavLink::new(b, (1, 1), (1, 191), Duration::from_millis(20));
+        for _ in 0..1000 {
+            autopilot.send(&heartbeat(false)).await.unwrap();
+        }
+        let started = tokio::time::Instant::now();
+        while daemon.recv().await.unwrap().is_some() {}
+        let elapsed = started.elapsed().as_secs_f64();
+        let c = daemon.counts;
+        assert_eq!(c.accepted + c.rate_limited, 1000, "{c:?}");
+        // A burst of 20, then 100 a second.
+        let allowed = 20.0 + 100.0 * elapsed + 1.0;
+        assert!(
+            c.accepted as f64 <= allowed,
+            "{} accepted in {elapsed} s: {c:?}",
+            c.accepted
+        );
+        assert!(c.accepted >= 20, "{c:?}");
+        assert!(c.rate_limited >= 900, "{c:?}");
+        // The limit refills: after a pause the autopilot is heard again.
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        autopilot.send(&heartbeat(false)).await.unwrap();
+        assert!(
+            daemon.recv().await.unwrap().is_some(),
+            "not heard after the flood"
+        );
     }
 
     const KEY: [u8; 32] = [7u8; 32];

@@ -65,6 +65,8 @@ pub fn daemon(
     file.supervisor.detector = detector;
     file.link.connect = format!("udp:{addr}");
     file.link.reclaim_after_ms = 3;
+    // The SITL runs up to 100x real time: 100x the datagrams.
+    file.link.max_inbound_per_s = 0;
     file.models.dir = models_dir();
     let config = file.validate().expect("config");
     let token = CancellationToken::new();
