@@ -56,14 +56,19 @@ class Sitl:
         line = self.stderr.get(timeout=30)
         assert "listening udpin:" in line, line
         self.port = int(line.rsplit(":", 1)[1])
+        # One more line per --also-listen.
+        self.also_ports = [
+            int(self.stderr.get(timeout=30).rsplit(":", 1)[1])
+            for _ in range(list(flags).count("--also-listen"))
+        ]
 
     def _pump(self):
         for line in self.proc.stderr:
             self.stderr.put(line.strip())
 
-    def connect(self, **kw):
+    def connect(self, port=None, **kw):
         m = mavutil.mavlink_connection(
-            f"udpout:127.0.0.1:{self.port}", source_system=255, source_component=190, **kw
+            f"udpout:127.0.0.1:{port or self.port}", source_system=255, source_component=190, **kw
         )
         return m
 
@@ -278,3 +283,46 @@ def test_signed_exchange_between_pymavlink_and_the_daemon(daemon_bin, tmp_path):
     assert fields["accepted"] >= 20, fields
     assert fields["unsigned"] == 7, fields
     assert fields["bad_signature"] == 0, fields
+
+
+def test_a_ground_station_sees_the_daemon_name_the_lost_motor(sitl_bin, daemon_bin, tmp_path):
+    """The whole system from a pymavlink ground station on its own SITL port
+    (like QGroundControl on 14550 beside the companion on 14540): it arms,
+    takes off, the SITL loses motor 2 at t = 12 s, and the daemon's
+    STATUSTEXT naming M2 reaches the ground station (the SITL forwards a
+    companion's STATUSTEXT, as PX4 does); the vehicle survives."""
+    if not os.environ.get("ORT_DYLIB_PATH"):
+        pytest.skip("ORT_DYLIB_PATH is unset (the daemon loads its models first)")
+    sitl = Sitl(
+        sitl_bin, "--also-listen", "udp:127.0.0.1:0", "--speed", "4", "--lockstep-ms", "200",
+        "--fail", "t=12,motor=2", "--duration-s", "25", "--exit-on-crash",
+    )
+    config = tmp_path / "propguard.toml"
+    config.write_text(
+        f'[link]\nconnect = "udp:127.0.0.1:{sitl.port}"\nreclaim_after_ms = 3\n'
+        f'[models]\ndir = "{ROOT / "onnx"}"\n[log]\nformat = "json"\n'
+    )
+    daemon = subprocess.Popen(
+        [daemon_bin, "run", "--config", str(config)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    try:
+        time.sleep(0.5)
+        m = sitl.connect(port=sitl.also_ports[0])
+        hello(m)
+        assert command(m, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+        assert command(m, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0) == mav.MAV_RESULT_ACCEPTED
+        texts = []
+
+        def seen(t):
+            texts.append((t.get_srcComponent(), t.text))
+            return "PropGuard" in t.text and "M2 lost" in t.text
+
+        named = wait(m, "STATUSTEXT", seen, timeout=60)
+        assert named is not None, f"no PropGuard STATUSTEXT naming M2; saw {texts}"
+        assert named.get_srcComponent() == 191, "forwarded under the daemon's own component id"
+        code, summary = sitl.finish(timeout=60)
+    finally:
+        daemon.terminate()
+        daemon.communicate(timeout=20)
+    assert code == 0 and not summary["crashed"], summary
+    assert summary["overrides"]["accepted"] > 100, summary

@@ -73,6 +73,9 @@ fn run_server(args: &ServerArgs) -> anyhow::Result<ExitCode> {
                 LinkAddress::Listen(server.local_addr())
             ),
         }
+        for addr in server.local_addrs().iter().skip(1) {
+            eprintln!("propguard-sitl: also listening {}", LinkAddress::Listen(*addr));
+        }
         let shutdown = async {
             let _ = tokio::signal::ctrl_c().await;
         };

@@ -256,7 +256,12 @@ impl Link {
             component_id: COMPONENT_ID,
             sequence: 0,
         };
-        match self.conn.send(&header, message).await {
+        self.send_as(&header, message).await;
+    }
+
+    /// Send a message under another sender's header (forwarding), counted like [`Link::send`].
+    pub async fn send_as(&mut self, header: &MavHeader, message: &MavMessage) {
+        match self.conn.send(header, message).await {
             Ok(n) if n > 0 => self.sent += 1,
             Ok(_) => {} // no peer yet (udpin before the first packet)
             Err(_) => self.send_errors += 1,

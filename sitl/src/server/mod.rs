@@ -20,6 +20,9 @@
 //! timestamps are vehicle time, so a run at any speed is the same flight.
 //! The run ends on the `shutdown` future, at `duration_s` of vehicle time,
 //! or (with `exit_on_crash`) at a crash, and returns a [`Summary`].
+//! STATUSTEXT received on one link is forwarded to every other link under
+//! its sender's header, as PX4 forwards a companion's messages to the
+//! ground station: the daemon's "motor lost" reaches QGroundControl.
 
 pub mod args;
 pub mod client;
@@ -344,10 +347,21 @@ impl Server {
         let mut out: Vec<MavMessage> = Vec::with_capacity(64);
         let mut lockstep_timeouts = 0u64;
         tokio::pin!(shutdown);
+        let mut forward: Vec<(usize, link::Incoming)> = Vec::new();
         let end = 'run: loop {
-            for link in &mut links {
+            for (i, link) in links.iter_mut().enumerate() {
                 while let Some(incoming) = link.try_recv() {
                     vehicle.handle(&incoming.header, &incoming.message, &mut out);
+                    if matches!(incoming.message, MavMessage::STATUSTEXT(_)) {
+                        forward.push((i, incoming));
+                    }
+                }
+            }
+            for (from, incoming) in forward.drain(..) {
+                for (j, link) in links.iter_mut().enumerate() {
+                    if j != from {
+                        link.send_as(&incoming.header, &incoming.message).await;
+                    }
                 }
             }
             vehicle.tick(log.as_mut(), &mut out).map_err(log_err)?;
@@ -369,7 +383,12 @@ impl Server {
                         biased;
                         () = &mut shutdown => break 'run EndReason::Shutdown,
                         incoming = links[0].recv() => match incoming {
-                            Some(m) => vehicle.handle(&m.header, &m.message, &mut out),
+                            Some(m) => {
+                                vehicle.handle(&m.header, &m.message, &mut out);
+                                if matches!(m.message, MavMessage::STATUSTEXT(_)) {
+                                    forward.push((0, m));
+                                }
+                            }
                             None => break,
                         },
                         () = tokio::time::sleep_until(give_up) => {
