@@ -85,6 +85,9 @@ pub struct LinkConfig {
     /// then every packet sent is signed and unsigned or wrongly signed packets
     /// are ignored (and counted).
     pub signing_key: Option<PathBuf>,
+    /// Refuse to start without `signing_key` (deployments: an unsigned link
+    /// lets anyone on it command the motors through the autopilot).
+    pub require_signing: bool,
     /// Autopilot MAVLink system id accepted (1..=255).
     pub autopilot_system_id: u8,
     /// Autopilot component id accepted.
@@ -114,6 +117,7 @@ impl Default for LinkConfig {
         LinkConfig {
             connect: "udp:127.0.0.1:14540".into(),
             signing_key: None,
+            require_signing: false,
             autopilot_system_id: 1,
             autopilot_component_id: 1,
             system_id: 1,
@@ -332,6 +336,12 @@ impl FileConfig {
             Some(p) => {
                 Some(SigningKey::read(p).map_err(|e| ConfigError::new("link.signing_key", e.to_string()))?)
             }
+            None if self.link.require_signing => {
+                return Err(ConfigError::new(
+                    "link.signing_key",
+                    "required (link.require_signing = true): a key file of 32 raw bytes or 64 hex digits, mode 0600",
+                ))
+            }
             None => None,
         };
         let l = &self.link;
@@ -435,6 +445,10 @@ mod tests {
                 "link.connect",
             ),
             ("[link]\nstream_hz = 1.0\n[models]\ndir=\"src\"", "link.stream_hz"),
+            (
+                "[link]\nrequire_signing = true\n[models]\ndir=\"src\"",
+                "link.signing_key",
+            ),
             (
                 "[supervisor]\nland_speed_m_s = -1.0\n[models]\ndir=\"src\"",
                 "supervisor.land_speed_m_s",

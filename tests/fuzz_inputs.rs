@@ -1395,6 +1395,8 @@ const CONFIG_KEYS: [(&str, &[&str]); 5] = [
             "link_timeout_ms",
             "reclaim_after_ms",
             "stream_hz",
+            "max_inbound_per_s",
+            "require_signing",
         ],
     ),
     ("models", &["dir", "policy_4", "policy_3", "policy_2", "ort_lib"]),
@@ -1584,11 +1586,15 @@ fn apply(text: &str, edits: &[Edit]) -> String {
     chars.into_iter().collect()
 }
 
-/// The committed example, pointed at the committed models.
+/// The committed example, pointed at the committed models, without its
+/// deployment's signing key (a file on the companion computer).
 fn example_config() -> String {
     let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/propguard.toml"))
         .expect("systemd/propguard.toml");
-    text.replace("\"/opt/propguard/onnx\"", "\"onnx\"")
+    let text = text.replace("\"/opt/propguard/onnx\"", "\"onnx\"");
+    assert!(text.contains("\nsigning_key = ") && text.contains("\nrequire_signing = true"));
+    text.replace("\nsigning_key = ", "\n# signing_key = ")
+        .replace("\nrequire_signing = true", "\nrequire_signing = false")
 }
 
 /// Every field an error may name.
