@@ -7,12 +7,13 @@
 //! - engaged, lossy telemetry: the daemon answers every attitude it gets;
 //!   a lost override leaves the autopilot holding the previous one (its
 //!   override timeout is 100 ms), so the vehicle keeps flying;
-//! - a blackout: after `supervisor.stale_after_ms` (50 ms) of vehicle time
-//!   without fresh state the daemon stops commanding (Stale event); after
-//!   `link.link_timeout_ms` (500 ms wall) it releases the motors (the
-//!   autopilot has them after its override timeout) and says "link lost";
-//!   once telemetry is back while monitoring, it monitors again, with no
-//!   takeover.
+//! - a blackout: the daemon ticks on telemetry, so without any it commands
+//!   nothing, and the autopilot takes the motors at its override timeout
+//!   (100 ms); telemetry back within `link.link_timeout_ms` (500 ms wall),
+//!   the daemon commands again; after it, the motors are released for good
+//!   ("link lost"). A stream that stops while the others go on makes the
+//!   state stale after `supervisor.stale_after_ms` (50 ms): no command, a
+//!   Stale event. While monitoring, it monitors again with no takeover.
 //!
 //! The SITL runs at 4x real time; while the daemon has the motors it is in
 //! lock-step (30 ms wall at most per control period), so a datagram the
@@ -50,7 +51,19 @@ struct Flown {
 
 /// Take off to 5 m and fly `duration_s` of vehicle time through the proxy.
 fn fly(up: Impairment, down: Impairment, failures: Vec<Failure>, duration_s: f64, seed: u64) -> Flown {
-    let server = sitl(seed, SPEED, Some(LOCKSTEP), duration_s, failures);
+    fly_at(SPEED, Some(LOCKSTEP), up, down, failures, duration_s, seed)
+}
+
+fn fly_at(
+    speed: f64,
+    lockstep: Option<Duration>,
+    up: Impairment,
+    down: Impairment,
+    failures: Vec<Failure>,
+    duration_s: f64,
+    seed: u64,
+) -> Flown {
+    let server = sitl(seed, speed, lockstep, duration_s, failures);
     let proxy = Proxy::start(server.local_addr(), up, down, seed);
     let (token, handle) = daemon(proxy.addr, DetectorKind::Residual);
     let gcs_addr = server.local_addrs()[1];
@@ -75,7 +88,7 @@ fn fly(up: Impairment, down: Impairment, failures: Vec<Failure>, duration_s: f64
         )
         .await;
         assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
-        let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(duration_s / SPEED * 4.0 + 30.0);
+        let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(duration_s / speed * 4.0 + 30.0);
         while !server.is_finished() && tokio::time::Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(100)).await;
             let _ = vehicle_time(&mut gcs).await;
@@ -207,4 +220,56 @@ fn a_telemetry_blackout_while_monitoring_is_no_fault() {
         "the daemon did not resume monitoring: {} ticks",
         f.report.ticks
     );
+}
+
+/// Blackouts while engaged, free-running at 2x (lock-step would stop the
+/// vehicle's clock with the telemetry): a short one (0.5 s of vehicle time,
+/// under `link.link_timeout_ms` of wall time) leaves the daemon nothing to
+/// answer, the autopilot takes the motors at its override timeout, and the
+/// daemon commands again once telemetry is back; a long one (3 s of vehicle
+/// time) releases the motors for good ("link lost").
+#[test]
+fn a_blackout_while_engaged_stops_the_commands_and_a_long_one_releases() {
+    if !common::ort_dylib_set() {
+        return;
+    }
+    let speed = 2.0;
+    let failure = Failure {
+        t_s: 10.0,
+        motor: Motor::M1,
+        thrust_scale: 0.0,
+    };
+    // The wall clock of the proxy starts about with the SITL's.
+    let wall = |vehicle_s: f64| Duration::from_secs_f64(vehicle_s / speed);
+    for (seconds, long) in [(0.5, false), (3.0, true)] {
+        let down = Impairment {
+            blackouts: vec![(wall(14.0), wall(14.0 + seconds))],
+            ..Impairment::default()
+        };
+        let f = fly_at(speed, None, Impairment::default(), down, vec![failure], 24.0, 6);
+        describe(&format!("engaged, {seconds} s blackout"), &f);
+        let e = &f.report.events;
+        assert!(engaged(&f.report), "never engaged: {e:?}");
+        assert!(f.down[3] > 50, "nothing blacked out: {:?}", f.down);
+        let lost = e
+            .iter()
+            .any(|e| matches!(e, Event::Released { reason, .. } if reason.contains("link lost")));
+        // Nothing was commanded through the blackout: the autopilot took over.
+        assert!(
+            f.summary.vehicle.overrides.timeouts >= 1,
+            "{:?}",
+            f.summary.vehicle.overrides
+        );
+        if long {
+            assert!(lost, "a {seconds} s blackout did not release: {e:?}");
+        } else {
+            assert!(!lost, "a {seconds} s blackout released: {e:?}");
+            // Commands resumed: more overrides than the ~4 s before the blackout could give.
+            assert!(
+                f.summary.vehicle.overrides.accepted > 600,
+                "commands did not resume: {:?}",
+                f.summary.vehicle.overrides
+            );
+        }
+    }
 }
