@@ -27,13 +27,11 @@ mod proxy;
 
 use std::time::Duration;
 
-use flight::{command, daemon, sitl, vehicle_time};
-use mavlink::dialects::ardupilotmega::{MavCmd, MavResult};
+use flight::{daemon, sitl, take_off, vehicle_time};
 use propguard::config::DetectorKind;
 use propguard::core::supervisor::Event;
 use propguard::RunReport;
 use propguard_core::motors::Motor;
-use propguard_sitl::server::client::GroundStation;
 use propguard_sitl::server::Summary;
 use propguard_sitl::Failure;
 use proxy::{Impairment, Proxy};
@@ -72,22 +70,7 @@ fn fly_at(
         .build()
         .unwrap();
     rt.block_on(async {
-        let mut gcs = GroundStation::connect(gcs_addr).await.expect("gcs");
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        let arm = command(
-            &mut gcs,
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            [1.0, 0., 0., 0., 0., 0., 0.],
-        )
-        .await;
-        assert_eq!(arm, Some(MavResult::MAV_RESULT_ACCEPTED), "arm");
-        let takeoff = command(
-            &mut gcs,
-            MavCmd::MAV_CMD_NAV_TAKEOFF,
-            [0., 0., 0., 0., 0., 0., 5.0],
-        )
-        .await;
-        assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
+        let mut gcs = take_off(gcs_addr).await;
         let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(duration_s / speed * 4.0 + 30.0);
         while !server.is_finished() && tokio::time::Instant::now() < deadline {
             tokio::time::sleep(Duration::from_millis(100)).await;

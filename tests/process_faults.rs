@@ -166,15 +166,21 @@ fn finish(server: ServerThread) -> Summary {
     server.stop().expect("sitl summary")
 }
 
-#[test]
-fn sigkill_while_engaged_hands_the_motors_back_within_the_override_timeout() {
-    if !common::ort_dylib_set() {
-        return;
-    }
-    let dir = tempdir("kill");
+/// `motor` fails at 10 s, the daemon takes over, and gets `sig` at 12 s:
+/// what the ground station saw, the daemon's exit, the SITL's summary.
+struct Signalled {
+    mission: Mission,
+    status: std::process::ExitStatus,
+    summary: Summary,
+    log: PathBuf,
+    dir: PathBuf,
+}
+
+fn signal_while_engaged(motor: Motor, sig: &str) -> Signalled {
+    let dir = tempdir(sig);
     let failure = Failure {
         t_s: 10.0,
-        motor: Motor::M2,
+        motor,
         thrust_scale: 0.0,
     };
     let server = sitl(vec![failure], 30.0);
@@ -182,12 +188,32 @@ fn sigkill_while_engaged_hands_the_motors_back_within_the_override_timeout() {
     let mission = runtime().block_on(async {
         let mut m = Mission::take_off(server.local_addrs()[1]).await;
         m.until(12.0).await;
-        signal(&daemon, "KILL");
+        signal(&daemon, sig);
         m.until(14.0).await;
         m
     });
     let status = daemon.wait().expect("daemon exits");
-    let summary = finish(server);
+    Signalled {
+        mission,
+        status,
+        summary: finish(server),
+        log,
+        dir,
+    }
+}
+
+#[test]
+fn sigkill_while_engaged_hands_the_motors_back_within_the_override_timeout() {
+    if !common::ort_dylib_set() {
+        return;
+    }
+    let Signalled {
+        mission,
+        status,
+        summary,
+        log,
+        dir,
+    } = signal_while_engaged(Motor::M2, "KILL");
     let takeover = mission.text("Actuator override");
     let timed_out = mission.text("Override timed out");
     eprintln!(
@@ -257,23 +283,13 @@ fn sigterm_while_engaged_releases_says_so_and_exits_cleanly() {
     if !common::ort_dylib_set() {
         return;
     }
-    let dir = tempdir("term");
-    let failure = Failure {
-        t_s: 10.0,
-        motor: Motor::M4,
-        thrust_scale: 0.0,
-    };
-    let server = sitl(vec![failure], 30.0);
-    let (mut daemon, log) = start_daemon(server.local_addr(), &dir, "daemon");
-    let mission = runtime().block_on(async {
-        let mut m = Mission::take_off(server.local_addrs()[1]).await;
-        m.until(12.0).await;
-        signal(&daemon, "TERM");
-        m.until(14.0).await;
-        m
-    });
-    let status = daemon.wait().expect("daemon exits");
-    let summary = finish(server);
+    let Signalled {
+        mission,
+        status,
+        summary,
+        log,
+        dir,
+    } = signal_while_engaged(Motor::M4, "TERM");
     let log_text = std::fs::read_to_string(&log).unwrap_or_default();
     let released = log_text
         .lines()

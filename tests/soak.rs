@@ -19,13 +19,11 @@ mod flight;
 
 use std::time::{Duration, Instant};
 
-use flight::{command, daemon, rss_mb, setpoint, sitl, vehicle_time};
-use mavlink::dialects::ardupilotmega::{MavCmd, MavResult};
+use flight::{daemon, rss_mb, setpoint, sitl, take_off, vehicle_time};
 use propguard::config::DetectorKind;
 use propguard::core::supervisor::Event;
 use propguard::RunReport;
 use propguard_core::motors::Motor;
-use propguard_sitl::server::client::GroundStation;
 use propguard_sitl::server::Summary;
 use propguard_sitl::Failure;
 use rand::{Rng, SeedableRng};
@@ -84,22 +82,7 @@ fn fly(seed: u64, duration_s: f64, failures: Vec<Failure>, detector: DetectorKin
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
     let first_failure_s = failures.iter().map(|f| f.t_s).fold(f64::INFINITY, f64::min);
     let (rss, manoeuvres) = rt.block_on(async {
-        let mut gcs = GroundStation::connect(gcs_addr).await.expect("gcs");
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        let arm = command(
-            &mut gcs,
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            [1.0, 0., 0., 0., 0., 0., 0.],
-        )
-        .await;
-        assert_eq!(arm, Some(MavResult::MAV_RESULT_ACCEPTED), "arm");
-        let takeoff = command(
-            &mut gcs,
-            MavCmd::MAV_CMD_NAV_TAKEOFF,
-            [0., 0., 0., 0., 0., 0., 5.0],
-        )
-        .await;
-        assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
+        let mut gcs = take_off(gcs_addr).await;
         let mut rss = vec![(0.0, rss_mb())];
         let mut next_manoeuvre_s = 15.0;
         let mut next_rss_s = 300.0;

@@ -90,6 +90,27 @@ pub async fn command(gcs: &mut GroundStation, cmd: MavCmd, params: [f32; 7]) -> 
     None
 }
 
+/// A ground station on `addr` that has armed the vehicle and sent it up to 5 m.
+pub async fn take_off(addr: std::net::SocketAddr) -> GroundStation {
+    let mut gcs = GroundStation::connect(addr).await.expect("gcs");
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let arm = command(
+        &mut gcs,
+        MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+        [1.0, 0., 0., 0., 0., 0., 0.],
+    )
+    .await;
+    assert_eq!(arm, Some(MavResult::MAV_RESULT_ACCEPTED), "arm");
+    let takeoff = command(
+        &mut gcs,
+        MavCmd::MAV_CMD_NAV_TAKEOFF,
+        [0., 0., 0., 0., 0., 0., 5.0],
+    )
+    .await;
+    assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
+    gcs
+}
+
 /// Vehicle time (s) of the newest LOCAL_POSITION_NED on the ground station's link.
 pub async fn vehicle_time(gcs: &mut GroundStation) -> Option<f64> {
     let newest = gcs
