@@ -40,7 +40,7 @@ pub enum DetectorKind {
     Residual,
     /// The LSTM detectors `models.dir/detector_4to3.onnx` (and `detector_3to2.onnx`).
     Lstm,
-    /// Both, fused: agreement confirms at lower thresholds, either alone at its own.
+    /// Both, fused: agreement confirms at lower thresholds, the residual alone at its own.
     Fused,
 }
 

@@ -166,9 +166,11 @@ pub struct FusedRule {
 
 /// Residual and LSTM detectors fused: a motor is confirmed when both lead it
 /// with scores at or above the agreement thresholds (lower than each
-/// detector's own), or when either confirms it alone with its own debounce.
-/// When they lead different motors, agreement confirms nothing and the
-/// stricter single-detector rules decide. The same rule as
+/// detector's own), or when the residual confirms it alone with its own
+/// debounce. The LSTM alone confirms nothing: over 10 h of healthy gusty
+/// flight through MAVLink (tests/soak.rs) it cried wolf after 56 s, while
+/// the residual stayed quiet. When they lead different motors, agreement
+/// confirms nothing and the residual's own rule decides. The same rule as
 /// `propguard_train::detection::fused`, which measures it.
 #[derive(Debug)]
 pub struct Fused<C> {
@@ -229,10 +231,6 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
                 confirmed_at: Some(now),
                 ..r
             }
-        } else if r.fault.is_fault() {
-            r
-        } else if l.fault.is_fault() {
-            l
         } else {
             r
         };

@@ -5,8 +5,9 @@
 //! at the first tick at which
 //! 1. the residual detector confirms it alone (its own debounce, calibrated
 //!    for zero false alarms), or
-//! 2. the LSTM detector confirms it alone (its own debounce, from its
-//!    metadata), or
+//! 2. (not in the rule: the LSTM detector confirming alone — it false-alarmed
+//!    56 s into a 10 h healthy soak through MAVLink with gusts and
+//!    manoeuvres, tests/soak.rs; `score` can still replay it), or
 //! 3. both *agree*: the residual's leading motor and the LSTM's leading motor
 //!    are the same, the residual's score is at least `residual_agree` and the
 //!    LSTM's log-odds at least `lstm_agree` — thresholds below each
@@ -243,7 +244,7 @@ pub fn choose(
         };
         let scored: Vec<Scored> = flights
             .iter()
-            .map(|(ticks, fault)| score(ticks, *fault, lstm_debounce, Some(&rule), true, true))
+            .map(|(ticks, fault)| score(ticks, *fault, lstm_debounce, Some(&rule), true, false))
             .collect();
         let mut lat = Vec::new();
         let mut errors = 0;

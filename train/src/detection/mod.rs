@@ -779,7 +779,8 @@ fn run_fused_eval(
             .map(|(ticks, fault)| fused::score(ticks, *fault, lstm_debounce, rule, r, l))
             .collect()
     };
-    let fused_scored = run(Some(&fchoice.rule), true, true);
+    // The fused rule: residual alone or agreement (never the LSTM alone; see fused.rs).
+    let fused_scored = run(Some(&fchoice.rule), true, false);
     let residual_scored = run(None, true, false);
     let lstm_scored = run(None, false, true);
     let mut results = Vec::new();
