@@ -1,0 +1,58 @@
+//! PropGuard against PX4 SITL (SIH quadrotor X), detect-only: runs
+//! `scripts/px4-sitl.sh` with one healthy hover and one injected motor
+//! failure when `PX4_DIR` names a PX4 tree with `build/px4_sitl_default`
+//! built (see ../shared/REAL-AUTOPILOTS.md); skipped, with a message, when it
+//! does not, so that CI on a bare machine stays green.
+//!
+//! It checks what the script can promise on any machine: both flights ran,
+//! PX4 streamed the three messages the daemon asks for, and the summary
+//! line parses. Detection numbers are reported, not asserted: see
+//! docs/px4.md for why the daemon's residual detector cannot yet judge PX4's
+//! reported outputs.
+
+use std::path::Path;
+use std::process::Command;
+
+#[test]
+fn px4_sih_detect_only() {
+    let Some(px4) = std::env::var_os("PX4_DIR") else {
+        eprintln!("skipped: PX4_DIR is not set (a PX4 tree with build/px4_sitl_default built)");
+        return;
+    };
+    if !Path::new(&px4).join("build/px4_sitl_default/bin/px4").exists() {
+        eprintln!("skipped: no build/px4_sitl_default/bin/px4 under PX4_DIR");
+        return;
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::env::temp_dir().join(format!("propguard-px4-sitl-{}", std::process::id()));
+    let run = Command::new(root.join("scripts/px4-sitl.sh"))
+        .args(["healthy:20", "fail:1:10"])
+        .env("OUT", &out)
+        .env("PROPGUARD", env!("CARGO_BIN_EXE_propguard"))
+        .output()
+        .expect("run scripts/px4-sitl.sh");
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "px4-sitl.sh failed: {}\n{stdout}\n{}",
+        run.status,
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let lines: Vec<serde_json::Value> = stdout
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    assert_eq!(lines.len(), 3, "two runs and a summary:\n{stdout}");
+    for run in &lines[..2] {
+        let rates = &run["onboard_link_rates_hz_during_hover"];
+        for name in [
+            "ATTITUDE_QUATERNION",
+            "LOCAL_POSITION_NED",
+            "ACTUATOR_OUTPUT_STATUS",
+        ] {
+            let hz = rates[name].as_f64().unwrap_or(0.0);
+            assert!(hz > 10.0, "{name} at {hz} Hz on the onboard link: {run}");
+        }
+    }
+    eprintln!("summary: {}", lines[2]);
+}
