@@ -164,6 +164,7 @@ fn healthy_soak(hours: f64) {
         "rss_mb": {"first": rss[0], "settled": settled, "last": last,
                    "max": rss.iter().copied().fold(f64::MIN, f64::max), "samples": rss.len()},
         "link": format!("{:?}", f.report.link),
+        "events": f.report.events.iter().take(8).map(|e| format!("{e:?}")).collect::<Vec<_>>(),
     });
     println!("{json}");
     eprintln!(
