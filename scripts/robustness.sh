@@ -29,8 +29,9 @@ fuzz = {}
 for m in re.finditer(r"^fuzz (\S+): (\d+) executions in ([\d.]+) s, (\d+) finding", open(f"{out}/fuzz.log").read(), re.M):
     fuzz[m[1]] = {"executions": int(m[2]), "seconds": float(m[3]), "findings": int(m[4])}
 faults = open(f"{out}/faults.log").read()
-passed = len(re.findall(r"^test \S+ \.\.\. ok$", faults, re.M))
-failed = len(re.findall(r"^test \S+ \.\.\. FAILED$", faults, re.M))
+results = re.findall(r"^test result: \w+\. (\d+) passed; (\d+) failed", faults, re.M)
+passed = sum(int(p) for p, _ in results)
+failed = sum(int(f) for _, f in results)
 def load(p):
     try:
         return json.loads(open(p).read())
