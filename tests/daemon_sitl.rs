@@ -8,11 +8,14 @@
 //! Needs ONNX Runtime: skipped with a message when ORT_DYLIB_PATH is unset.
 
 mod common;
+#[path = "common/flight.rs"]
+mod flight;
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Duration;
 
+use flight::{arm_and_take_off, setpoint};
 use mavlink::dialects::ardupilotmega::{self as dialect, MavCmd, MavMessage, MavResult};
 use propguard::config::{AfterFault, EngageMode};
 use propguard::core::supervisor::Event;
@@ -128,15 +131,6 @@ fn start_daemon(
         rt.block_on(propguard::run(config, stop)).expect("daemon run")
     });
     (token, handle)
-}
-
-async fn command(gcs: &mut GroundStation, cmd: MavCmd, params: [f32; 7]) -> Option<MavResult> {
-    for _ in 0..5 {
-        if let Some(r) = gcs.command(cmd, params, Duration::from_millis(500)).await {
-            return Some(r);
-        }
-    }
-    None
 }
 
 /// Vehicle time and altitude, asked for by speaking (the SITL answers its last peer).
@@ -294,22 +288,7 @@ fn fly_flight(flight: &Flight) -> Outcome {
         let mut gcs = GroundStation::connect_signed(gcs_addr, flight.signing_key)
             .await
             .expect("gcs");
-        // Let the daemon request its streams and settle first.
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        let arm = command(
-            &mut gcs,
-            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-            [1.0, 0., 0., 0., 0., 0., 0.],
-        )
-        .await;
-        assert_eq!(arm, Some(MavResult::MAV_RESULT_ACCEPTED), "arm");
-        let takeoff = command(
-            &mut gcs,
-            MavCmd::MAV_CMD_NAV_TAKEOFF,
-            [0., 0., 0., 0., 0., 0., 5.0],
-        )
-        .await;
-        assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
+        arm_and_take_off(&mut gcs).await;
         if let Some((t_s, [x, y, z])) = flight.setpoint {
             // Vehicle time, read from the ground station's own link (lock-step
             // may run it slower than SPEED times the wall clock).
@@ -321,24 +300,7 @@ fn fly_flight(flight: &Flight) -> Outcome {
                 );
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
-            let setpoint =
-                MavMessage::SET_POSITION_TARGET_LOCAL_NED(dialect::SET_POSITION_TARGET_LOCAL_NED_DATA {
-                    x,
-                    y,
-                    z,
-                    coordinate_frame: dialect::MavFrame::MAV_FRAME_LOCAL_NED,
-                    type_mask: dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VX_IGNORE
-                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VY_IGNORE
-                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_VZ_IGNORE
-                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AX_IGNORE
-                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AY_IGNORE
-                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_AZ_IGNORE
-                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_IGNORE
-                        | dialect::PositionTargetTypemask::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE,
-                    target_system: 1,
-                    target_component: 1,
-                    ..Default::default()
-                });
+            let setpoint = setpoint(x, y, z);
             // A few times over half a second of vehicle time, as a ground station would.
             for _ in 0..5 {
                 gcs.send(&setpoint).await.expect("setpoint");

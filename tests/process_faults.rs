@@ -14,12 +14,14 @@
 //!   after its override timeout.
 
 mod common;
+#[path = "common/flight.rs"]
+mod flight;
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use mavlink::dialects::ardupilotmega::{MavCmd, MavMessage, MavResult};
+use mavlink::dialects::ardupilotmega::MavMessage;
 use propguard_core::motors::Motor;
 use propguard_core::Airframe;
 use propguard_sitl::server::client::{status_text, GroundStation};
@@ -93,23 +95,7 @@ struct Mission {
 impl Mission {
     async fn take_off(addr: std::net::SocketAddr) -> Mission {
         let mut gcs = GroundStation::connect(addr).await.expect("gcs");
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        for (cmd, p) in [
-            (
-                MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
-                [1.0, 0., 0., 0., 0., 0., 0.],
-            ),
-            (MavCmd::MAV_CMD_NAV_TAKEOFF, [0., 0., 0., 0., 0., 0., 5.0]),
-        ] {
-            let mut answer = None;
-            for _ in 0..5 {
-                answer = gcs.command(cmd, p, Duration::from_millis(500)).await;
-                if answer.is_some() {
-                    break;
-                }
-            }
-            assert_eq!(answer, Some(MavResult::MAV_RESULT_ACCEPTED), "{cmd:?}");
-        }
+        flight::arm_and_take_off(&mut gcs).await;
         Mission {
             gcs,
             texts: Vec::new(),

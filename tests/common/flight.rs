@@ -93,43 +93,34 @@ pub async fn command(gcs: &mut GroundStation, cmd: MavCmd, params: [f32; 7]) -> 
 /// A ground station on `addr` that has armed the vehicle and sent it up to 5 m.
 pub async fn take_off(addr: std::net::SocketAddr) -> GroundStation {
     let mut gcs = GroundStation::connect(addr).await.expect("gcs");
+    arm_and_take_off(&mut gcs).await;
+    gcs
+}
+
+/// After letting the daemon request its streams and settle (300 ms), arm
+/// and take off to 5 m; both commands must be accepted.
+pub async fn arm_and_take_off(gcs: &mut GroundStation) {
     tokio::time::sleep(Duration::from_millis(300)).await;
     let arm = command(
-        &mut gcs,
+        gcs,
         MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
         [1.0, 0., 0., 0., 0., 0., 0.],
     )
     .await;
     assert_eq!(arm, Some(MavResult::MAV_RESULT_ACCEPTED), "arm");
-    let takeoff = command(
-        &mut gcs,
-        MavCmd::MAV_CMD_NAV_TAKEOFF,
-        [0., 0., 0., 0., 0., 0., 5.0],
-    )
-    .await;
+    let takeoff = command(gcs, MavCmd::MAV_CMD_NAV_TAKEOFF, [0., 0., 0., 0., 0., 0., 5.0]).await;
     assert_eq!(takeoff, Some(MavResult::MAV_RESULT_ACCEPTED), "takeoff");
-    gcs
 }
 
 /// Vehicle time (s) of the newest LOCAL_POSITION_NED on the ground station's link.
 pub async fn vehicle_time(gcs: &mut GroundStation) -> Option<f64> {
-    let newest = gcs
-        .drain()
-        .iter()
-        .filter_map(|m| match m {
-            MavMessage::LOCAL_POSITION_NED(d) => Some(f64::from(d.time_boot_ms) / 1e3),
-            _ => None,
-        })
-        .reduce(f64::max);
-    match newest {
+    let position_t = |m: &MavMessage| match m {
+        MavMessage::LOCAL_POSITION_NED(d) => Some(f64::from(d.time_boot_ms) / 1e3),
+        _ => None,
+    };
+    match gcs.drain().iter().filter_map(position_t).reduce(f64::max) {
         Some(t) => Some(t),
-        None => {
-            gcs.wait_for(Duration::from_millis(500), |m| match m {
-                MavMessage::LOCAL_POSITION_NED(d) => Some(f64::from(d.time_boot_ms) / 1e3),
-                _ => None,
-            })
-            .await
-        }
+        None => gcs.wait_for(Duration::from_millis(500), position_t).await,
     }
 }
 

@@ -351,10 +351,7 @@ impl Server {
         let end = 'run: loop {
             for (i, link) in links.iter_mut().enumerate() {
                 while let Some(incoming) = link.try_recv() {
-                    vehicle.handle(&incoming.header, &incoming.message, &mut out);
-                    if matches!(incoming.message, MavMessage::STATUSTEXT(_)) {
-                        forward.push((i, incoming));
-                    }
+                    take(&mut vehicle, i, incoming, &mut out, &mut forward);
                 }
             }
             for (from, incoming) in forward.drain(..) {
@@ -383,12 +380,7 @@ impl Server {
                         biased;
                         () = &mut shutdown => break 'run EndReason::Shutdown,
                         incoming = links[0].recv() => match incoming {
-                            Some(m) => {
-                                vehicle.handle(&m.header, &m.message, &mut out);
-                                if matches!(m.message, MavMessage::STATUSTEXT(_)) {
-                                    forward.push((0, m));
-                                }
-                            }
+                            Some(m) => take(&mut vehicle, 0, m, &mut out, &mut forward),
                             None => break,
                         },
                         () = tokio::time::sleep_until(give_up) => {
@@ -433,6 +425,21 @@ impl Server {
             inbox_dropped,
             lockstep_timeouts,
         })
+    }
+}
+
+/// One message received on link `from`: the vehicle handles it; a
+/// STATUSTEXT is also queued for forwarding to the other links.
+fn take(
+    vehicle: &mut Vehicle,
+    from: usize,
+    incoming: link::Incoming,
+    out: &mut Vec<MavMessage>,
+    forward: &mut Vec<(usize, link::Incoming)>,
+) {
+    vehicle.handle(&incoming.header, &incoming.message, out);
+    if matches!(incoming.message, MavMessage::STATUSTEXT(_)) {
+        forward.push((from, incoming));
     }
 }
 
