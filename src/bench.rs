@@ -76,6 +76,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
         core.push(&Telemetry::MotorOutputs {
             t,
             command: [hover; 4],
+            stopped: [false; 4],
         });
         let out = core.tick(t);
         let took = started.elapsed();

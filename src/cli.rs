@@ -33,6 +33,12 @@ pub struct RunArgs {
     /// Autopilot address, `udp:127.0.0.1:14540` or `serial:/dev/ttyS0:921600` (overrides link.connect).
     #[arg(long, value_name = "udp:HOST:PORT|serial:DEVICE:BAUD")]
     pub connect: Option<String>,
+    /// Which autopilot (overrides link.autopilot; default: from its HEARTBEAT).
+    #[arg(long, value_enum)]
+    pub autopilot: Option<crate::config::AutopilotKind>,
+    /// Residual detector threshold (overrides supervisor.residual_threshold).
+    #[arg(long, value_name = "SCORE")]
+    pub residual_threshold: Option<f64>,
     /// MAVLink 2 signing key file: 32 raw bytes or 64 hex digits, mode 0600
     /// (overrides link.signing_key).
     #[arg(long, value_name = "FILE")]
@@ -72,6 +78,12 @@ impl RunArgs {
         };
         if let Some(c) = &self.connect {
             f.link.connect = c.clone();
+        }
+        if let Some(a) = self.autopilot {
+            f.link.autopilot = a;
+        }
+        if let Some(t) = self.residual_threshold {
+            f.supervisor.residual_threshold = t;
         }
         if let Some(k) = &self.signing_key {
             f.link.signing_key = Some(k.clone());

@@ -18,6 +18,33 @@ pub enum EngageMode {
     OnFault,
     /// The paper's mode: the 4-motor policy flies from take-off.
     Always,
+    /// Detect and alert only; never command the motors and load no policy
+    /// (PX4 ≥ 1.14 takes no motor override over MAVLink).
+    Never,
+}
+
+/// Which autopilot the daemon talks to (`[link] autopilot`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum AutopilotKind {
+    /// From its HEARTBEAT (MAV_AUTOPILOT_PX4 or GENERIC: px4; ARDUPILOTMEGA: ardupilot).
+    #[default]
+    Auto,
+    /// PX4 (and PropGuard's SITL): ACTUATOR_OUTPUT_STATUS, SET_ACTUATOR_CONTROL_TARGET.
+    Px4,
+    /// ArduPilot: SERVO_OUTPUT_RAW, its motor parameters, the Lua bridge.
+    Ardupilot,
+}
+
+impl AutopilotKind {
+    /// The flavour it fixes (`None`: decided by the HEARTBEAT).
+    pub fn flavour(self) -> Option<crate::autopilot::Flavour> {
+        match self {
+            AutopilotKind::Auto => None,
+            AutopilotKind::Px4 => Some(crate::autopilot::Flavour::Px4),
+            AutopilotKind::Ardupilot => Some(crate::autopilot::Flavour::ArduPilot),
+        }
+    }
 }
 
 /// What the daemon flies towards once it has the motors after a fault.
@@ -106,6 +133,13 @@ pub struct LinkConfig {
     pub reclaim_after_ms: u64,
     /// Telemetry rate requested with MAV_CMD_SET_MESSAGE_INTERVAL (Hz).
     pub stream_hz: f64,
+    /// Which autopilot: `auto` (from its HEARTBEAT), `px4` or `ardupilot`.
+    pub autopilot: AutopilotKind,
+    /// PX4's reported motor outputs (ACTUATOR_OUTPUT_STATUS in PWM): the PWM
+    /// at zero thrust (PWM_MAIN_MIN, µs). Below it by 25 µs a motor is stopped.
+    pub pwm_min_us: f64,
+    /// The PWM at full thrust (PWM_MAIN_MAX, µs).
+    pub pwm_max_us: f64,
     /// Inbound datagrams decoded per second at most (UDP; 0 = no limit). The
     /// daemon needs about 400 at 100 Hz streams; the rest of a flood is dropped
     /// undecoded and counted. Raise it for a SITL faster than real time.
@@ -127,6 +161,9 @@ impl Default for LinkConfig {
             reclaim_after_ms: 15,
             stream_hz: 100.0,
             max_inbound_per_s: 5000,
+            autopilot: AutopilotKind::Auto,
+            pwm_min_us: 1000.0,
+            pwm_max_us: 2000.0,
         }
     }
 }
@@ -369,6 +406,21 @@ impl FileConfig {
         }
         if !(l.stream_hz.is_finite() && (10.0..=400.0).contains(&l.stream_hz)) {
             return Err(ConfigError::new("link.stream_hz", "must be 10..=400 Hz"));
+        }
+        if !(l.pwm_min_us.is_finite() && (500.0..=1500.0).contains(&l.pwm_min_us)) {
+            return Err(ConfigError::new(
+                "link.pwm_min_us",
+                format!("{} is outside 500..=1500", l.pwm_min_us),
+            ));
+        }
+        if !(l.pwm_max_us.is_finite() && l.pwm_max_us >= l.pwm_min_us + 100.0 && l.pwm_max_us <= 2500.0) {
+            return Err(ConfigError::new(
+                "link.pwm_max_us",
+                format!(
+                    "{} must be 100 µs above pwm_min_us and at most 2500",
+                    l.pwm_max_us
+                ),
+            ));
         }
         let s = &self.supervisor;
         for (field, v, lo, hi) in [

@@ -2,11 +2,18 @@
 //! every decision is the core's.
 //!
 //! Behaviour:
-//! - start: HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER), then MAV_CMD_SET_MESSAGE_INTERVAL
-//!   for ATTITUDE_QUATERNION, LOCAL_POSITION_NED and ACTUATOR_OUTPUT_STATUS at
+//! - start: HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER); once the autopilot's
+//!   flavour is known (`link.autopilot`, or its first HEARTBEAT,
+//!   [`crate::autopilot`]), MAV_CMD_SET_MESSAGE_INTERVAL for
+//!   ATTITUDE_QUATERNION, LOCAL_POSITION_NED and its motor outputs
+//!   (ACTUATOR_OUTPUT_STATUS on PX4, SERVO_OUTPUT_RAW on ArduPilot) at
 //!   `link.stream_hz` (plus EXTENDED_SYS_STATE and POSITION_TARGET_LOCAL_NED
 //!   slower); after each second of vehicle time the measured rates are
 //!   checked and the requests repeated while a stream is below 80 %;
+//! - ArduPilot: its motor curve parameters ([`MotorCurve::PARAMS`]) are read
+//!   (PARAM_REQUEST_READ, repeated each second until all are in); until then
+//!   its motor outputs are not read and a takeover is refused; then the
+//!   motors are commanded through its Lua bridge ([`ArduPilotBridge`]);
 //! - a tick runs once per attitude sample, after the other streams of the
 //!   same vehicle time have arrived (or the next attitude shows they will not);
 //! - no telemetry for `link.reclaim_after_ms`: a HEARTBEAT, so that an
@@ -32,7 +39,8 @@ use propguard_core::detect::VehicleTime;
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
-use crate::actuator::ActuatorBackend;
+use crate::actuator::{ActuatorBackend, ArduPilotBridge};
+use crate::autopilot::{self, Flavour, MotorCurve, OutputDecoder, OutputUnits};
 use crate::core::supervisor::{Core, Event, Mode};
 use crate::link::{self, LinkCounts, MavLink, Transport};
 use crate::notify::Notifier;
@@ -50,7 +58,9 @@ pub struct RunReport {
     pub commands_sent: u64,
     /// Link counters.
     pub link: LinkCounts,
-    /// Measured rate of ATTITUDE_QUATERNION, LOCAL_POSITION_NED, ACTUATOR_OUTPUT_STATUS (Hz, last check).
+    /// The autopilot's flavour, once known.
+    pub flavour: Option<Flavour>,
+    /// Measured rate of ATTITUDE_QUATERNION, LOCAL_POSITION_NED and the motor outputs (Hz, last check).
     pub stream_hz: [f64; 3],
     /// Last vehicle time seen.
     pub last_t: VehicleTime,
@@ -59,11 +69,10 @@ pub struct RunReport {
 /// Where the decision record goes.
 pub type Record = Option<Box<dyn Write + Send>>;
 
-/// Streams the core needs at full rate.
-const FAST_STREAMS: [u32; 3] = [
+/// Streams the core needs at full rate (with the flavour's motor outputs).
+const FAST_STREAMS: [u32; 2] = [
     dialect::ATTITUDE_QUATERNION_DATA::ID,
     dialect::LOCAL_POSITION_NED_DATA::ID,
-    dialect::ACTUATOR_OUTPUT_STATUS_DATA::ID,
 ];
 
 /// Settings of the loop (from the config's `[link]`).
@@ -75,6 +84,10 @@ pub struct LoopConfig {
     pub reclaim_after: Duration,
     /// Wall time without telemetry = link lost.
     pub link_timeout: Duration,
+    /// The autopilot's flavour if configured (`None`: from its HEARTBEAT).
+    pub flavour: Option<Flavour>,
+    /// PX4's PWM range of its reported motor outputs (µs).
+    pub pwm_range_us: (f64, f64),
 }
 
 /// Run the loop until `shutdown`.
@@ -106,9 +119,15 @@ pub async fn run_loop<T: Transport>(
     let mut counts = [0u64; 3];
     let mut window_start: Option<VehicleTime> = None;
     let mut requested = false;
-    let request = || {
+    let mut flavour = config.flavour;
+    report.flavour = flavour;
+    let mut outputs = OutputDecoder::new(config.pwm_range_us);
+    let mut params: std::collections::BTreeMap<String, f64> = Default::default();
+    let mut curve_error_said = false;
+    let request = |flavour: Flavour| {
         let mut msgs: Vec<MavMessage> = FAST_STREAMS
             .iter()
+            .chain(&[flavour.output_stream()])
             .map(|&id| link::set_message_interval(target, id, config.stream_hz))
             .collect();
         msgs.push(link::set_message_interval(
@@ -134,11 +153,17 @@ pub async fn run_loop<T: Transport>(
             let engaged = matches!(core.mode(), Mode::Engaged { .. });
             let _ = link.send(&link::heartbeat(engaged)).await;
             last_heartbeat = Instant::now();
-            if !requested {
-                for m in request() {
+            if let (false, Some(f)) = (requested, flavour) {
+                for m in request(f) {
                     let _ = link.send(&m).await;
                 }
                 requested = true;
+            }
+            let curve_known = matches!(outputs.units, Some(OutputUnits::ArduPilot(_)));
+            if flavour == Some(Flavour::ArduPilot) && !curve_known {
+                for name in MotorCurve::PARAMS.iter().filter(|n| !params.contains_key(**n)) {
+                    let _ = link.send(&autopilot::param_request(target, name)).await;
+                }
             }
         }
         let since = Instant::now() - last_telemetry;
@@ -178,7 +203,40 @@ pub async fn run_loop<T: Transport>(
             tracing::info!("link up: hearing the autopilot");
             say(&|n| n.ready("monitoring: hearing the autopilot"));
         }
-        let Some(sample) = link::telemetry(&message) else {
+        match &message {
+            MavMessage::HEARTBEAT(d) if flavour.is_none() => {
+                flavour = Flavour::from_heartbeat(d);
+                if let Some(f) = flavour {
+                    tracing::info!(autopilot = f.name(), "autopilot flavour from its HEARTBEAT");
+                    report.flavour = flavour;
+                    // Ask for the streams now rather than at the next heartbeat.
+                    last_heartbeat = Instant::now() - Duration::from_secs(10);
+                }
+            }
+            MavMessage::PARAM_VALUE(d) if flavour == Some(Flavour::ArduPilot) => {
+                if let Some((name, value)) = autopilot::param_value(d) {
+                    if MotorCurve::PARAMS.contains(&name.as_str()) && outputs.units.is_none() {
+                        params.insert(name, value);
+                        match MotorCurve::from_params(&params) {
+                            Ok(curve) => {
+                                tracing::info!(?curve, "ArduPilot motor curve read from its parameters");
+                                outputs.units = Some(OutputUnits::ArduPilot(curve));
+                                actuator = Box::new(ArduPilotBridge::new(curve));
+                            }
+                            Err(e) if params.len() == MotorCurve::PARAMS.len() && !curve_error_said => {
+                                tracing::error!(
+                                    "{e}: PropGuard cannot read or command this vehicle's motors"
+                                );
+                                curve_error_said = true;
+                            }
+                            Err(_) => {}
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+        let Some(sample) = outputs.telemetry(&message) else {
             continue;
         };
         last_telemetry = Instant::now();
@@ -192,7 +250,7 @@ pub async fn run_loop<T: Transport>(
         match &message {
             MavMessage::ATTITUDE_QUATERNION(_) => counts[0] += 1,
             MavMessage::LOCAL_POSITION_NED(_) => counts[1] += 1,
-            MavMessage::ACTUATOR_OUTPUT_STATUS(_) => counts[2] += 1,
+            MavMessage::ACTUATOR_OUTPUT_STATUS(_) | MavMessage::SERVO_OUTPUT_RAW(_) => counts[2] += 1,
             _ => {}
         }
         // A new attitude closes the previous tick's set of samples.
@@ -222,8 +280,10 @@ pub async fn run_loop<T: Transport>(
                         outputs_hz = report.stream_hz[2],
                         "telemetry below the requested rate: asking again"
                     );
-                    for m in request() {
-                        let _ = link.send(&m).await;
+                    if let Some(f) = flavour {
+                        for m in request(f) {
+                            let _ = link.send(&m).await;
+                        }
                     }
                 }
                 counts = [0; 3];

@@ -8,6 +8,7 @@
 //! (motor-command backend), wired by [`daemon`]. [`run`] is the whole service.
 
 pub mod actuator;
+pub mod autopilot;
 pub mod bench;
 pub mod cli;
 pub mod config;
@@ -54,11 +55,11 @@ pub enum RunError {
 
 /// Build the decision core of `config`: loads and checks every model.
 pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
-    let policies = policy::Policies::load(
-        &config.models,
-        &config.airframe,
-        config.supervisor.engage == config::EngageMode::Always,
-    )?;
+    let policies = match config.supervisor.engage {
+        // Detect-only: the motors are never commanded, no policy is needed.
+        config::EngageMode::Never => policy::Policies::default(),
+        e => policy::Policies::load(&config.models, &config.airframe, e == config::EngageMode::Always)?,
+    };
     let s = &config.supervisor;
     let residual = || {
         core::detector::Residual::new(
@@ -180,6 +181,8 @@ async fn serve<T: link::Transport>(
         stream_hz: l.stream_hz,
         reclaim_after: Duration::from_millis(l.reclaim_after_ms),
         link_timeout: Duration::from_millis(l.link_timeout_ms),
+        flavour: l.autopilot.flavour(),
+        pwm_range_us: (l.pwm_min_us, l.pwm_max_us),
     };
     let report = daemon::run_loop(
         mav,

@@ -648,10 +648,6 @@ pub fn telemetry(message: &MavMessage) -> Option<Telemetry> {
                 velocity_ned_m_s: v.into(),
             }
         }
-        MavMessage::ACTUATOR_OUTPUT_STATUS(d) if d.active >= 4 => Telemetry::MotorOutputs {
-            t: VehicleTime::from_us(d.time_usec),
-            command: std::array::from_fn(|i| f64::from(d.actuator[i])),
-        },
         MavMessage::POSITION_TARGET_LOCAL_NED(d)
             if d.coordinate_frame == dialect::MavFrame::MAV_FRAME_LOCAL_NED =>
         {

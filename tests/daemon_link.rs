@@ -13,7 +13,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
-use mavlink::{MavHeader, MavlinkReader, MavlinkVersion};
+use mavlink::{MavHeader, MavlinkReader, MavlinkVersion, MessageData};
+use propguard::autopilot::Flavour;
 use propguard::config::{EngageMode, SupervisorConfig};
 use propguard::core::supervisor::{Core, Event};
 use propguard::daemon::{run_loop, LoopConfig, RunReport};
@@ -266,6 +267,8 @@ fn loop_config() -> LoopConfig {
         stream_hz: 100.0,
         reclaim_after: Duration::from_millis(15),
         link_timeout: Duration::from_millis(500),
+        flavour: Some(Flavour::Px4),
+        pwm_range_us: (1000.0, 2000.0),
     }
 }
 
@@ -275,6 +278,17 @@ fn spawn_loop(
     core: Core,
     key: Option<SigningKey>,
     notifier: Option<Notifier>,
+) -> (CancellationToken, tokio::task::JoinHandle<RunReport>) {
+    spawn_loop_with(autopilot, core, key, notifier, loop_config())
+}
+
+/// [`spawn_loop`] with its loop settings.
+fn spawn_loop_with(
+    autopilot: SocketAddr,
+    core: Core,
+    key: Option<SigningKey>,
+    notifier: Option<Notifier>,
+    config: LoopConfig,
 ) -> (CancellationToken, tokio::task::JoinHandle<RunReport>) {
     let token = CancellationToken::new();
     let stop = token.clone();
@@ -286,7 +300,7 @@ fn spawn_loop(
             mav,
             core,
             Box::new(propguard::actuator::SetActuatorControlTarget),
-            loop_config(),
+            config,
             None,
             notifier,
             stop,
@@ -410,6 +424,120 @@ fn stale_telemetry_stops_the_commands_and_strangers_and_garbage_are_ignored() {
             "{:?}",
             report.events
         );
+    });
+}
+
+/// ArduCopter as it answers on its companion port: HEARTBEAT (ARDUPILOTMEGA,
+/// armed), PARAM_VALUE for the motor parameters asked, and, per 10 ms step,
+/// ATTITUDE_QUATERNION, LOCAL_POSITION_NED and SERVO_OUTPUT_RAW (PWM of a
+/// hover at 40 % thrust through the SITL's curve).
+#[test]
+fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_pwm() {
+    rt().block_on(async {
+        let ap = RawAutopilot::bind().await;
+        let config = LoopConfig {
+            flavour: None,
+            ..loop_config()
+        };
+        let (token, handle) = spawn_loop_with(ap.addr(), stand_in_core(EngageMode::Always), None, None, config);
+        ap.accept().await;
+        let params: [(&str, f32); 7] = [
+            ("MOT_PWM_MIN", 0.0), // 0: the throttle channel's range, RC3_MIN..RC3_MAX
+            ("MOT_PWM_MAX", 0.0),
+            ("MOT_SPIN_MIN", 0.15),
+            ("MOT_SPIN_MAX", 0.95),
+            ("MOT_THST_EXPO", 0.65),
+            ("RC3_MIN", 1000.0),
+            ("RC3_MAX", 2000.0),
+        ];
+        let mut asked_params = std::collections::BTreeSet::new();
+        let mut intervals = std::collections::BTreeSet::new();
+        let mut pwm_commands: Vec<[f32; 4]> = Vec::new();
+        let mut buf = vec![0u8; 2048];
+        let start = tokio::time::Instant::now();
+        for step in 0..300u32 {
+            let ms = 10 * (step + 1);
+            let mut out = vec![
+                MavMessage::ATTITUDE_QUATERNION(dialect::ATTITUDE_QUATERNION_DATA {
+                    time_boot_ms: ms,
+                    q1: 1.0,
+                    ..Default::default()
+                }),
+                MavMessage::LOCAL_POSITION_NED(dialect::LOCAL_POSITION_NED_DATA {
+                    time_boot_ms: ms,
+                    z: -5.0,
+                    ..Default::default()
+                }),
+                MavMessage::SERVO_OUTPUT_RAW(dialect::SERVO_OUTPUT_RAW_DATA {
+                    time_usec: ms * 1000,
+                    servo1_raw: 1617,
+                    servo2_raw: 1617,
+                    servo3_raw: 1617,
+                    servo4_raw: 1617,
+                    ..Default::default()
+                }),
+            ];
+            if ms.is_multiple_of(100) {
+                out.push(MavMessage::HEARTBEAT(dialect::HEARTBEAT_DATA {
+                    mavtype: dialect::MavType::MAV_TYPE_QUADROTOR,
+                    autopilot: dialect::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+                    base_mode: dialect::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
+                    system_status: dialect::MavState::MAV_STATE_ACTIVE,
+                    mavlink_version: 3,
+                    custom_mode: 4,
+                }));
+            }
+            for m in out {
+                ap.send(&frame(AUTOPILOT, &m, None)).await;
+            }
+            let next = start + Duration::from_millis(u64::from(ms));
+            while let Ok(Ok(n)) = tokio::time::timeout_at(next, ap.socket.recv(&mut buf)).await {
+                for (_, m) in decode_all(&buf[..n], None) {
+                    match m {
+                        MavMessage::PARAM_REQUEST_READ(d) => {
+                            let name = d.param_id.to_str().unwrap().trim_end_matches('\0').to_string();
+                            let (_, v) = *params.iter().find(|(k, _)| *k == name).expect("a known parameter");
+                            asked_params.insert(name.clone());
+                            let answer = MavMessage::PARAM_VALUE(dialect::PARAM_VALUE_DATA {
+                                param_value: v,
+                                param_count: 1000,
+                                param_index: 0,
+                                param_id: name.as_str().into(),
+                                param_type: dialect::MavParamType::MAV_PARAM_TYPE_REAL32,
+                            });
+                            ap.send(&frame(AUTOPILOT, &answer, None)).await;
+                        }
+                        MavMessage::COMMAND_LONG(d) if d.command == dialect::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                            intervals.insert(d.param1 as u32);
+                        }
+                        MavMessage::SET_ACTUATOR_CONTROL_TARGET(d) => {
+                            pwm_commands.push(d.controls[..4].try_into().unwrap());
+                        }
+                        _ => {}
+                    }
+                }
+            }
+        }
+        token.cancel();
+        let report = handle.await.unwrap();
+        eprintln!(
+            "flavour {:?}; params asked {asked_params:?}; intervals {intervals:?}; {} commands, first {:?}; events {:?}",
+            report.flavour,
+            pwm_commands.len(),
+            pwm_commands.first(),
+            report.events
+        );
+        assert_eq!(report.flavour, Some(Flavour::ArduPilot));
+        assert_eq!(asked_params.len(), 7, "{asked_params:?}");
+        assert!(intervals.contains(&dialect::SERVO_OUTPUT_RAW_DATA::ID), "{intervals:?}");
+        assert!(!intervals.contains(&dialect::ACTUATOR_OUTPUT_STATUS_DATA::ID), "{intervals:?}");
+        // Once the curve is in, the motors are commanded in PWM inside MOT_SPIN_MIN..MAX.
+        assert!(pwm_commands.len() > 150, "{} commands", pwm_commands.len());
+        for c in &pwm_commands {
+            assert!(c.iter().all(|&p| (1150.0..=1950.0).contains(&p)), "{c:?}");
+        }
+        // And the outputs were read through it: the residual saw a healthy hover, no fault.
+        assert!(!report.events.iter().any(|e| matches!(e, Event::Fault { .. })), "{:?}", report.events);
     });
 }
 

@@ -46,6 +46,7 @@ use std::time::{Duration, Instant};
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::{MavHeader, MavlinkReader, MavlinkVersion, Message, MessageData};
 use propguard::actuator::{ActuatorBackend, SetActuatorControlTarget};
+use propguard::autopilot::{Flavour, OutputDecoder};
 use propguard::config::{AfterFault, Config, DetectorKind, EngageMode, SupervisorConfig};
 use propguard::core::detector::Residual;
 use propguard::core::state::Telemetry;
@@ -764,6 +765,7 @@ fn target_link_bytes(cases: u32, random: bool) -> Outcome {
         // The synchronous core is fed as the loop feeds it.
         let mut core = make_core(case.core, false);
         let mut received = 0u64;
+        let mut outputs = OutputDecoder::new((1000.0, 2000.0));
         let r: Result<(), TestCaseError> = rt().block_on(async {
             loop {
                 let m = tokio::time::timeout(Duration::from_secs(5), mav.recv())
@@ -776,7 +778,7 @@ fn target_link_bytes(cases: u32, random: bool) -> Outcome {
                     Err(e) => return Err(TestCaseError::fail(format!("recv: {e}"))),
                 };
                 received += 1;
-                if let Some(sample) = link::telemetry(&m) {
+                if let Some(sample) = outputs.telemetry(&m) {
                     if let Some(t) = core.push(&sample) {
                         tick_checked(&mut core, t, &cov)?;
                     }
@@ -1204,6 +1206,8 @@ fn target_daemon_loop(cases: u32, random: bool) -> Outcome {
             stream_hz: 100.0,
             reclaim_after: Duration::from_millis(15),
             link_timeout: Duration::from_millis(500),
+            flavour: Some(Flavour::Px4),
+            pwm_range_us: (1000.0, 2000.0),
         };
         let report = rt().block_on(async {
             tokio::time::timeout(
@@ -1290,7 +1294,7 @@ fn telemetry() -> impl Strategy<Value = Telemetry> {
     prop_oneof![
         3 => (prop::array::uniform4(wild_f64()), v3()).prop_map(move |(q_wxyz, rate_body_rad_s)| Telemetry::Attitude { t, q_wxyz, rate_body_rad_s }),
         3 => (v3(), v3()).prop_map(move |(position_ned_m, velocity_ned_m_s)| Telemetry::Position { t, position_ned_m, velocity_ned_m_s }),
-        3 => prop::array::uniform4(prop_oneof![3 => 0.0f64..1.0, 1 => wild_f64()]).prop_map(move |command| Telemetry::MotorOutputs { t, command }),
+        3 => prop::array::uniform4(prop_oneof![3 => 0.0f64..1.0, 1 => wild_f64()]).prop_flat_map(move |command| prop::array::uniform4(prop::bool::weighted(0.05)).prop_map(move |stopped| Telemetry::MotorOutputs { t, command, stopped })),
         1 => v3().prop_map(|position_ned_m| Telemetry::PositionTarget { position_ned_m }),
         1 => (prop::option::weighted(0.5, prop::bool::weighted(0.9)), any::<Option<bool>>()).prop_map(|(armed, in_air)| Telemetry::Status { armed, in_air }),
     ]
@@ -1317,7 +1321,7 @@ fn stamped(sample: Telemetry, t: VehicleTime) -> Telemetry {
             position_ned_m,
             velocity_ned_m_s,
         },
-        Telemetry::MotorOutputs { command, .. } => Telemetry::MotorOutputs { t, command },
+        Telemetry::MotorOutputs { command, stopped, .. } => Telemetry::MotorOutputs { t, command, stopped },
         other => other,
     }
 }
@@ -1983,6 +1987,7 @@ fn a_time_beyond_i64_is_dropped_not_an_overflow() {
         let beyond = Telemetry::MotorOutputs {
             t: VehicleTime::from_us(1 << 63),
             command: [0.5; 4],
+            stopped: [false; 4],
         };
         assert_eq!(core.push(&beyond), None);
         assert_eq!(core.assembler.rejected_bad_time, 1);
@@ -2000,7 +2005,9 @@ fn a_time_beyond_i64_is_dropped_not_an_overflow() {
             active: 4,
             actuator: [0.5; 32],
         });
-        let sample = link::telemetry(&m).expect("telemetry");
+        let sample = OutputDecoder::new((1000.0, 2000.0))
+            .telemetry(&m)
+            .expect("telemetry");
         assert_eq!(core.push(&sample), None);
         assert_eq!(core.assembler.rejected_bad_time, 2);
     }

@@ -39,12 +39,15 @@ pub enum Telemetry {
         /// NED velocity (m/s).
         velocity_ned_m_s: [f64; 3],
     },
-    /// ACTUATOR_OUTPUT_STATUS: normalized motor outputs M1..M4.
+    /// The autopilot's motor outputs M1..M4 (ACTUATOR_OUTPUT_STATUS,
+    /// SERVO_OUTPUT_RAW), as thrust fractions (`crate::autopilot` converts).
     MotorOutputs {
         /// Vehicle time.
         t: VehicleTime,
         /// Outputs in [0, 1].
         command: [f64; MOTOR_COUNT],
+        /// Motors the autopilot reports stopped (an output below its PWM minimum).
+        stopped: [bool; MOTOR_COUNT],
     },
     /// The autopilot's position target (POSITION_TARGET_LOCAL_NED).
     PositionTarget {
@@ -128,6 +131,10 @@ pub struct StateAssembler {
     position: Option<(VehicleTime, [f64; 3], [f64; 3])>,
     /// Newest motor outputs not yet handed to a detector.
     pub pending_command: Option<(VehicleTime, [f64; MOTOR_COUNT])>,
+    /// Per motor: consecutive motor-output reports that said it is stopped …
+    pub stopped_reports: [u32; MOTOR_COUNT],
+    /// … since the report at this time.
+    pub stopped_since: [Option<VehicleTime>; MOTOR_COUNT],
     /// Newest attitude not yet handed to a detector (a new gyro sample).
     pub pending_gyro: Option<(VehicleTime, [f64; 3])>,
     /// The autopilot's latest position target.
@@ -150,6 +157,8 @@ impl StateAssembler {
             attitude: None,
             position: None,
             pending_command: None,
+            stopped_reports: [0; MOTOR_COUNT],
+            stopped_since: [None; MOTOR_COUNT],
             pending_gyro: None,
             position_target: None,
             armed: false,
@@ -192,7 +201,18 @@ impl StateAssembler {
                     self.position = Some((t, position_ned_m, velocity_ned_m_s));
                 }
             }
-            Telemetry::MotorOutputs { t, command } => self.pending_command = Some((t, command)),
+            Telemetry::MotorOutputs { t, command, stopped } => {
+                for i in 0..MOTOR_COUNT {
+                    if !stopped[i] {
+                        self.stopped_reports[i] = 0;
+                        self.stopped_since[i] = None;
+                    } else if self.stopped_since[i].is_none_or(|since| t > since) {
+                        self.stopped_reports[i] = self.stopped_reports[i].saturating_add(1);
+                        self.stopped_since[i].get_or_insert(t);
+                    }
+                }
+                self.pending_command = Some((t, command));
+            }
             Telemetry::PositionTarget { position_ned_m } => {
                 self.position_target = Some(Vector3::from(position_ned_m));
             }

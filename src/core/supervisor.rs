@@ -11,10 +11,16 @@
 //! policy, and produces no command (the autopilot's override timeout then
 //! takes the motors back); every command is finite and in [0, 1] (else the
 //! core releases the motors and says why); each transition is one [`Event`].
+//!
+//! Besides the detector, the autopilot itself may say a motor is gone: a
+//! motor it reports stopped ([`Telemetry::MotorOutputs`]`::stopped`, PX4's
+//! output below its PWM minimum) for [`STOPPED_REPORTS`] consecutive reports
+//! while airborne, with another motor still running, is a fault of detector
+//! `autopilot-output`. With `engage = never` faults are only reported.
 
 use nalgebra::Vector3;
 use propguard_core::actuation::ActionMap;
-use propguard_core::detect::{CommandSample, Fault, GyroSample, ResidualInput, VehicleTime, Verdict};
+use propguard_core::detect::{CommandSample, GyroSample, ResidualInput, VehicleTime, Verdict};
 use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
 use propguard_core::Airframe;
@@ -24,6 +30,8 @@ use super::state::{Staleness, StateAssembler, Telemetry, VehicleState};
 use crate::config::{AfterFault, EngageMode, SupervisorConfig};
 use crate::policy::Policies;
 
+/// Consecutive motor-output reports of a stopped motor that confirm its loss.
+pub const STOPPED_REPORTS: u32 = 2;
 /// Height above which the detector runs (m): below it ground contact is not in the model.
 const MIN_DETECT_HEIGHT_M: f64 = 0.3;
 /// `after_fault = land`: below this height (m) the descent slows down …
@@ -173,6 +181,8 @@ pub struct Core {
     detector: Box<dyn FaultDetector>,
     policies: Policies,
     mode: Mode,
+    /// Motors not (yet) confirmed lost, whether or not the daemon flies them.
+    health: MotorHealth,
     map: Option<ActionMap>,
     target: Option<(Vector3<f64>, VehicleTime)>,
     stale_reported: bool,
@@ -201,6 +211,7 @@ impl Core {
             detector,
             policies,
             mode: Mode::Monitoring,
+            health: MotorHealth::ALL_WORKING,
             map: None,
             target: None,
             stale_reported: false,
@@ -277,6 +288,18 @@ impl Core {
         let verdict = self.detector.update(&input, now);
         out.verdict = Some(verdict);
         self.on_verdict(&verdict, &state, &mut out.events);
+        if let Some((motor, since)) = self.reported_stop(airborne) {
+            let latency_s = now.secs_since(since);
+            self.on_fault(
+                motor,
+                now,
+                1.0,
+                latency_s,
+                "autopilot-output",
+                &state,
+                &mut out.events,
+            );
+        }
         if self.mode == Mode::Monitoring
             && self.config.engage == EngageMode::Always
             && airborne
@@ -301,30 +324,60 @@ impl Core {
 
     fn on_verdict(&mut self, v: &Verdict, state: &VehicleState, events: &mut Vec<Event>) {
         let Some(motor) = v.fault.motor() else { return };
-        let health = match self.mode {
-            Mode::Monitoring => MotorHealth::ALL_WORKING,
-            Mode::Engaged { health, .. } => health,
-            Mode::Released => return,
-        };
-        if !health.is_working(motor) {
-            return; // already known
-        }
         let latency_s = match (v.confirmed_at, v.first_exceeded) {
             (Some(c), Some(f)) => c.secs_since(f),
             _ => 0.0,
         };
-        events.push(Event::Fault {
-            t: v.confirmed_at.unwrap_or(state.t),
-            motor,
-            probability: v.probability,
-            latency_s,
-            detector: self.detector.name(),
-        });
-        if let Fault::MotorLost(m) = v.fault {
-            self.detector.enter_three_to_two(m);
+        let t = v.confirmed_at.unwrap_or(state.t);
+        let name = self.detector.name();
+        self.on_fault(motor, t, v.probability, latency_s, name, state, events);
+    }
+
+    /// A working motor the autopilot has reported stopped long enough, and
+    /// since when (only while airborne with another motor running).
+    fn reported_stop(&self, airborne: bool) -> Option<(Motor, VehicleTime)> {
+        let a = &self.assembler;
+        let stopped = |i: usize| a.stopped_reports[i] >= STOPPED_REPORTS;
+        let running = (0..MOTOR_COUNT).any(|i| a.stopped_reports[i] == 0);
+        if !airborne || !running || self.mode == Mode::Released {
+            return None;
         }
-        let new_health = health.with_failed(motor);
-        self.engage(new_health, state, events);
+        (0..MOTOR_COUNT).find_map(|i| {
+            let m = Motor::ALL[i];
+            (stopped(i) && self.health.is_working(m)).then_some(())?;
+            a.stopped_since[i].map(|since| (m, since))
+        })
+    }
+
+    /// `motor` is lost: say so, watch the next stage, and take over (unless `engage = never`).
+    #[allow(clippy::too_many_arguments)]
+    fn on_fault(
+        &mut self,
+        motor: Motor,
+        t: VehicleTime,
+        probability: f64,
+        latency_s: f64,
+        detector: &'static str,
+        state: &VehicleState,
+        events: &mut Vec<Event>,
+    ) {
+        if self.mode == Mode::Released || !self.health.is_working(motor) {
+            return; // released for good, or already known
+        }
+        events.push(Event::Fault {
+            t,
+            motor,
+            probability,
+            latency_s,
+            detector,
+        });
+        if self.health == MotorHealth::ALL_WORKING {
+            self.detector.enter_three_to_two(motor);
+        }
+        self.health = self.health.with_failed(motor);
+        if self.config.engage != EngageMode::Never {
+            self.engage(self.health, state, events);
+        }
     }
 
     fn engage(&mut self, health: MotorHealth, state: &VehicleState, events: &mut Vec<Event>) {

@@ -137,6 +137,7 @@ fn feed(c: &mut Core, ms: u64, with_position: bool) -> Option<VehicleTime> {
     c.push(&Telemetry::MotorOutputs {
         t,
         command: [0.45; 4],
+        stopped: [false; 4],
     });
     tick
 }
@@ -300,6 +301,7 @@ fn feed_at(
     c.push(&Telemetry::MotorOutputs {
         t,
         command: [0.45; 4],
+        stopped: [false; 4],
     });
     tick.unwrap()
 }
@@ -346,4 +348,111 @@ fn landing_cuts_the_motors_only_low_level_and_slow_and_for_good() {
     assert_eq!(step(&mut c, 0.03, (0.35, -2.0), 0.2), [0.0; 4]);
     assert_eq!(step(&mut c, 0.05, (0.5, 0.0), 0.5), [0.0; 4]);
     assert_eq!(step(&mut c, 0.0, (0.2, 0.0), 0.0), [0.0; 4]);
+}
+
+/// Hover telemetry at `ms` whose motor outputs report `stopped`.
+fn feed_stopped(c: &mut Core, ms: u64, stopped: [bool; 4]) -> VehicleTime {
+    let t = VehicleTime::from_ms(ms);
+    let tick = c.push(&Telemetry::Attitude {
+        t,
+        q_wxyz: [1.0, 0.0, 0.0, 0.0],
+        rate_body_rad_s: [0.0; 3],
+    });
+    c.push(&Telemetry::Position {
+        t,
+        position_ned_m: [0.0, 0.0, -5.0],
+        velocity_ned_m_s: [0.0; 3],
+    });
+    c.push(&Telemetry::MotorOutputs {
+        t,
+        command: stopped.map(|s| if s { 0.0 } else { 0.45 }),
+        stopped,
+    });
+    tick.unwrap()
+}
+
+fn faults(events: &[Event]) -> Vec<(Motor, &'static str, f64)> {
+    events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Fault {
+                motor,
+                detector,
+                latency_s,
+                ..
+            } => Some((*motor, *detector, *latency_s)),
+            _ => None,
+        })
+        .collect()
+}
+
+#[test]
+fn a_motor_the_autopilot_reports_stopped_is_a_fault_after_two_reports() {
+    let (mut c, _) = core(EngageMode::OnFault, vec![], 0.0);
+    let mut events = Vec::new();
+    for k in 0..10u64 {
+        let t = feed_stopped(&mut c, 1000 + 10 * k, [false; 4]);
+        events.extend(c.tick(t).events);
+    }
+    assert!(faults(&events).is_empty(), "all running: nothing");
+    let t = feed_stopped(&mut c, 1100, [false, false, true, false]);
+    assert!(faults(&c.tick(t).events).is_empty(), "one report is not enough");
+    let t = feed_stopped(&mut c, 1110, [false, false, true, false]);
+    let out = c.tick(t);
+    let f = faults(&out.events);
+    assert_eq!(f.len(), 1, "{:?}", out.events);
+    assert_eq!((f[0].0, f[0].1), (Motor::M3, "autopilot-output"));
+    assert!(
+        (f[0].2 - 0.010).abs() < 1e-9,
+        "latency from the first report: {}",
+        f[0].2
+    );
+    assert!(matches!(c.mode(), Mode::Engaged { health, .. } if health.working_count() == 3));
+    // Still reported stopped: not a second fault.
+    let t = feed_stopped(&mut c, 1120, [false, false, true, false]);
+    assert!(faults(&c.tick(t).events).is_empty());
+}
+
+#[test]
+fn all_motors_stopped_or_on_the_ground_is_no_fault() {
+    let (mut c, _) = core(EngageMode::OnFault, vec![], 0.0);
+    for k in 0..5u64 {
+        let t = feed_stopped(&mut c, 1000 + 10 * k, [true; 4]);
+        assert!(
+            faults(&c.tick(t).events).is_empty(),
+            "a disarm or kill, not a motor failure"
+        );
+    }
+    c.push(&Telemetry::Status {
+        armed: Some(false),
+        in_air: Some(false),
+    });
+    for k in 0..5u64 {
+        let t = feed_stopped(&mut c, 2000 + 10 * k, [true, false, false, false]);
+        assert!(faults(&c.tick(t).events).is_empty(), "not airborne");
+    }
+}
+
+#[test]
+fn engage_never_reports_both_faults_and_never_commands() {
+    let script = vec![
+        (VehicleTime::from_ms(1100), Fault::MotorLost(Motor::M1)),
+        (VehicleTime::from_ms(1300), Fault::OppositeLost(Motor::M2)),
+    ];
+    let config = SupervisorConfig {
+        engage: EngageMode::Never,
+        ..SupervisorConfig::default()
+    };
+    let (mut c, _) = core_with(config, script, 0.0);
+    let mut events = Vec::new();
+    for k in 0..50u64 {
+        let t = feed_stopped(&mut c, 1000 + 10 * k, [false; 4]);
+        let out = c.tick(t);
+        assert_eq!(out.command, None, "never commands");
+        events.extend(out.events);
+    }
+    let f: Vec<Motor> = faults(&events).iter().map(|f| f.0).collect();
+    assert_eq!(f, [Motor::M1, Motor::M2], "{events:?}");
+    assert!(!events.iter().any(|e| matches!(e, Event::Engaged { .. })));
+    assert_eq!(c.mode(), Mode::Monitoring);
 }
