@@ -25,8 +25,9 @@
 -- [PWM_MIN, PWM_MAX] µs, else it is ignored and counted. Messages are
 -- also ignored (and counted) while the vehicle is disarmed.
 --
--- Status: "PropGuard bridge: override on" once when an override starts,
--- "PropGuard bridge: override lapsed" once when it runs out. Once a second
+-- Status: "PropGuard bridge: override on 1500/1500/1500/1500" (the first
+-- PWM values) once when an override starts, "PropGuard bridge: override
+-- lapsed" once when it runs out (STATUSTEXT, severity WARNING). Once a second
 -- while messages arrive it sends NAMED_VALUE_FLOAT PGB_OK (messages
 -- applied) and PGB_REJ (messages rejected), both counted since boot.
 --
@@ -63,7 +64,7 @@ if param:add_table(PARAM_TABLE_KEY, "PGB_", 3) then
   p_sysid = Parameter("PGB_SYSID")
   p_compid = Parameter("PGB_COMPID")
 else
-  gcs:send_text(MAV_SEVERITY_WARNING, "PropGuard bridge: PGB_ params unavailable, using defaults")
+  gcs:send_text(MAV_SEVERITY_WARNING, "PropGuard bridge: no PGB_ params, defaults used")
 end
 
 local function timeout_ms()
@@ -191,7 +192,8 @@ local function update()
       last_ok_ms = now
       if not active then
         active = true
-        gcs:send_text(MAV_SEVERITY_WARNING, string.format("PropGuard bridge: override on (%d %d %d %d us)",
+        -- STATUSTEXT carries 50 characters: this is 49 at most
+        gcs:send_text(MAV_SEVERITY_WARNING, string.format("PropGuard bridge: override on %d/%d/%d/%d",
           newest[1], newest[2], newest[3], newest[4]))
       end
     else
@@ -200,7 +202,7 @@ local function update()
     end
   elseif active and now - last_ok_ms > timeout_ms() then
     active = false
-    gcs:send_text(MAV_SEVERITY_WARNING, "PropGuard bridge: override lapsed, autopilot has the motors")
+    gcs:send_text(MAV_SEVERITY_WARNING, "PropGuard bridge: override lapsed")
   end
 
   if now - last_report_ms >= REPORT_MS and (count_ok ~= last_reported_ok or count_rej ~= last_reported_rej) then
@@ -212,6 +214,6 @@ local function update()
   return update, PERIOD_MS
 end
 
-gcs:send_text(MAV_SEVERITY_INFO, string.format("PropGuard bridge: listening (sender %d/%d, timeout %d ms)",
+gcs:send_text(MAV_SEVERITY_INFO, string.format("PropGuard bridge: from %d/%d, timeout %d ms",
   sender_sysid(), sender_compid(), timeout_ms()))
 return update()
