@@ -154,8 +154,14 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Lstm<C> {
     }
 }
 
-/// The agreement thresholds of the fusion (`eval detection --detector fused`
-/// chooses them on calibration flights for zero false alarms).
+#[path = "fusion_rule.rs"]
+mod fusion_rule;
+pub use fusion_rule::{Agreement, AgreementRule};
+
+/// The agreement thresholds of the fusion as the config gives them
+/// (`supervisor.fused_residual_agree`, `supervisor.fused_lstm_agree`); the
+/// run length comes from [`Fused::with_rule`] or defaults to
+/// [`DEFAULT_AGREE_TICKS`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FusedRule {
     /// Residual score at or above which it agrees.
@@ -164,31 +170,57 @@ pub struct FusedRule {
     pub lstm_agree: f64,
 }
 
-/// Residual and LSTM detectors fused: a motor is confirmed when both lead it
-/// with scores at or above the agreement thresholds (lower than each
-/// detector's own), or when the residual confirms it alone with its own
-/// debounce. The LSTM alone confirms nothing: over 10 h of healthy gusty
-/// flight through MAVLink (tests/soak.rs) it cried wolf after 56 s, while
-/// the residual stayed quiet. When they lead different motors, agreement
-/// confirms nothing and the residual's own rule decides. The same rule as
-/// `propguard_train::detection::fused`, which measures it.
+/// Consecutive ticks of agreement that confirm a motor when the config does
+/// not say: the run length `eval detection --detector fused` chose on its
+/// calibration flights (one-tick agreement let a healthy coincidence through
+/// about once per flight-hour).
+pub const DEFAULT_AGREE_TICKS: u32 = 3;
+
+/// Residual and LSTM detectors fused ([`fusion_rule`], the same code
+/// `propguard_train::detection::fused` measures): a motor is confirmed when
+/// both lead it with scores at or above the agreement thresholds (lower
+/// than each detector's own) for `ticks` consecutive ticks, or when the
+/// residual confirms it alone with its own debounce. The LSTM alone confirms
+/// nothing: over 10 h of healthy gusty flight through MAVLink
+/// (tests/soak.rs) it cried wolf after 56 s, while the residual stayed
+/// quiet. When they lead different motors, agreement confirms nothing and
+/// the residual's own rule decides.
 #[derive(Debug)]
 pub struct Fused<C> {
     residual: Residual,
     lstm: Lstm<C>,
-    rule: FusedRule,
+    agreement: Agreement,
     latched: Option<Verdict>,
 }
 
 impl<C: WindowClassifier> Fused<C> {
-    /// Fuse `residual` and `lstm` with `rule`.
+    /// Fuse `residual` and `lstm` with the thresholds of `rule` and
+    /// [`DEFAULT_AGREE_TICKS`].
     pub fn new(residual: Residual, lstm: Lstm<C>, rule: FusedRule) -> Fused<C> {
+        Fused::with_rule(
+            residual,
+            lstm,
+            AgreementRule {
+                residual_agree: rule.residual_agree,
+                lstm_agree: rule.lstm_agree,
+                ticks: DEFAULT_AGREE_TICKS,
+            },
+        )
+    }
+
+    /// Fuse `residual` and `lstm` with the whole agreement rule.
+    pub fn with_rule(residual: Residual, lstm: Lstm<C>, rule: AgreementRule) -> Fused<C> {
         Fused {
             residual,
             lstm,
-            rule,
+            agreement: Agreement::new(rule),
             latched: None,
         }
+    }
+
+    /// The agreement rule flown.
+    pub fn rule(&self) -> AgreementRule {
+        self.agreement.rule()
     }
 }
 
@@ -216,23 +248,14 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
             .evaluated
             .then_some(l.candidate.motor().map(|m| (m, l.score)))
             .flatten();
-        let agreed = match (residual_lead, lstm_lead) {
-            (Some((rm, rs)), Some((lm, ls)))
-                if rm == lm && rs >= self.rule.residual_agree && ls >= self.rule.lstm_agree =>
-            {
-                Some(rm)
-            }
-            _ => None,
-        };
-        let verdict = if let Some(m) = agreed {
-            Verdict {
+        let verdict = match self.agreement.push(residual_lead, lstm_lead) {
+            Some(m) => Verdict {
                 fault: r.stage.fault(m),
                 candidate: r.stage.fault(m),
                 confirmed_at: Some(now),
                 ..r
-            }
-        } else {
-            r
+            },
+            _ => r,
         };
         if verdict.fault.is_fault() {
             self.latched = Some(verdict);
@@ -243,6 +266,7 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
     fn enter_three_to_two(&mut self, first_failed: Motor) {
         self.residual.enter_three_to_two(first_failed);
         self.lstm.enter_three_to_two(first_failed);
+        self.agreement.reset();
         self.latched = None;
     }
 }
@@ -333,5 +357,124 @@ mod tests {
             .all(|v| !v.evaluated && !v.fault.is_fault()));
         assert!(verdicts[settle + 2].evaluated);
         assert_eq!(verdicts[settle + 3].fault, Fault::OppositeLost(Motor::M2));
+    }
+
+    /// The daemon's `Fused`, fed a simulated flight tick by tick, confirms
+    /// the same motor at the same tick as the trainer's replay of the rule
+    /// (`propguard_train::detection::fused`, what `eval detection --detector
+    /// fused` measures), on flights where agreement, not the residual alone,
+    /// decides. Model mismatch (inertia +15 %, motor lag 45 ms against the
+    /// nominal model) slows the residual alone, so agreement matters.
+    #[test]
+    fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does() {
+        use propguard_train::detection::flights::{LossKind, Pilot, Scenario, StageKind};
+        use propguard_train::detection::fused;
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx/detector_4to3.onnx");
+        let file = propguard_train::onnx::DetectorFile::read(&path).unwrap();
+        let airframe = Airframe::resolve("paper").unwrap();
+        let scenario = Scenario {
+            nominal: airframe.clone(),
+            stage: StageKind::FourToThree,
+            pilot: Pilot::Fc,
+            loss: LossKind::Total,
+            misalign_ticks: 0,
+            inertia_scale: 1.15,
+            true_lag_s: Some(0.045),
+            efficiency_spread: 0.05,
+            healthy_flight_s: 60.0,
+            paper_step: false,
+        };
+        let (threshold, ticks) = (400.0, 2);
+        let rule = AgreementRule {
+            residual_agree: 40.0,
+            lstm_agree: 0.5,
+            ticks: 2,
+        };
+        let model = ResidualModel::from_airframe(&airframe, 0.02, 0.01);
+        let config = ResidualConfig {
+            debounce: DebounceConfig { threshold, ticks },
+            ..ResidualConfig::default()
+        };
+        let lstm_debounce = DebounceConfig {
+            threshold: 9.6,
+            ticks: 1,
+        };
+        let side = fused::LstmSide {
+            net: &file.net,
+            steps: file.steps,
+            debounce: lstm_debounce,
+        };
+        // The same rule in the trainer's copy of the type.
+        let trainer_rule = fused::AgreementRule {
+            residual_agree: rule.residual_agree,
+            lstm_agree: rule.lstm_agree,
+            ticks: rule.ticks,
+        };
+        let mut by_agreement = 0;
+        for spec in scenario.specs(77, 3, 0.0) {
+            let fault = spec.fault.unwrap();
+            // The trainer: record, replay; its first confirmation (a false alarm or the detection).
+            let recorded = fused::fly(&scenario, &model, config, &side, &spec).unwrap();
+            let (s, alarms) = fused::score_events(
+                &recorded,
+                Some(fault),
+                lstm_debounce,
+                Some(&trainer_rule),
+                true,
+                false,
+            );
+            let trainer = match alarms.first() {
+                Some(a) => Some((Motor::from_number(a.motor).unwrap(), a.t_s)),
+                None => s.failure.unwrap().1.map(|(m, l)| (m, fault.0 + l)),
+            };
+            let alone = fused::score(&recorded, Some(fault), lstm_debounce, None, true, false);
+            // The daemon, tick by tick.
+            let four = WindowDetector::new(
+                propguard_train::lstm::OnlineClassifier::new(file.net.clone(), file.steps),
+                FeatureLayout::V1Commands,
+                file.steps,
+                Stage::FourToThree,
+                lstm_debounce,
+            )
+            .unwrap();
+            let residual = Residual::new(&airframe, 0.02, threshold, ticks).unwrap();
+            let mut d = Fused::with_rule(residual, Lstm::new(four, None), rule);
+            let mut daemon = None;
+            scenario
+                .fly(&spec, &scenario.pilot, |tick| {
+                    let input = DetectorInput {
+                        residual: tick.input,
+                        observation: Some(tick.observation),
+                    };
+                    let v = d.update(&input, tick.t);
+                    if let (Some(m), None) = (v.fault.motor(), daemon) {
+                        daemon = Some((m, tick.t.as_secs_f64()));
+                    }
+                    daemon.is_none()
+                })
+                .unwrap();
+            let (tm, tt) = trainer.expect("the trainer's replay confirmed");
+            let (dm, dt) = daemon.expect("the daemon confirmed");
+            assert_eq!(dm, tm, "seed {}", spec.seed);
+            assert!(
+                (dt - tt).abs() < 1e-6,
+                "seed {}: daemon {dt} s, trainer {tt} s",
+                spec.seed
+            );
+            eprintln!(
+                "seed {}: {fault:?}, fused {tm:?} at {tt:.2} s, residual alone {:?}",
+                spec.seed,
+                alone.failure.unwrap().1
+            );
+            if alone
+                .failure
+                .unwrap()
+                .1
+                .is_none_or(|(_, l)| fault.0 + l > tt + 1e-6)
+            {
+                by_agreement += 1;
+            }
+        }
+        assert!(by_agreement > 0, "no flight was decided by agreement");
     }
 }

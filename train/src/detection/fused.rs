@@ -1,26 +1,39 @@
 //! `eval detection --detector fused`: the residual and LSTM detectors over the
 //! same flights, and their fusion (issue 8).
 //!
-//! Fusion rule (the supervisor's, [`FusedRule`]): a motor is confirmed lost
-//! at the first tick at which
+//! Fusion rule (the daemon's `Fused`; one implementation, `src/core/fusion_rule.rs`,
+//! compiled into both crates): a motor is confirmed lost at the first tick at which
 //! 1. the residual detector confirms it alone (its own debounce, calibrated
 //!    for zero false alarms), or
 //! 2. (not in the rule: the LSTM detector confirming alone — it false-alarmed
 //!    56 s into a 10 h healthy soak through MAVLink with gusts and
 //!    manoeuvres, tests/soak.rs; `score` can still replay it), or
-//! 3. both *agree*: the residual's leading motor and the LSTM's leading motor
-//!    are the same, the residual's score is at least `residual_agree` and the
-//!    LSTM's log-odds at least `lstm_agree` — thresholds below each
-//!    detector's own, so agreement confirms sooner than either alone.
+//! 3. both *agree* for `ticks` consecutive ticks: at each, the residual's
+//!    leading motor and the LSTM's leading motor are the same, the residual's
+//!    score is at least `residual_agree` and the LSTM's log-odds at least
+//!    `lstm_agree` — thresholds below each detector's own, so agreement
+//!    confirms sooner than either alone.
 //!
 //! A disagreement (the two lead different motors) confirms nothing by rule 3
-//! and waits for one detector's own, stricter confirmation. The agreement
-//! thresholds are chosen on calibration flights (other seeds) for zero false
-//! alarms: for each `residual_agree` on a grid of fractions of the residual
-//! threshold, `lstm_agree` = the largest healthy LSTM log-odds at a tick of
-//! agreement with the residual above `residual_agree`, plus the margin; the
-//! pair with no calibration miss or wrong motor and the lowest median + p95
-//! latency wins.
+//! and waits for the residual's own, stricter confirmation.
+//!
+//! Calibration ([`choose`], on calibration flights of other seeds): for each
+//! `residual_agree` on a grid of fractions of the residual threshold and each
+//! run length `ticks` in 1..=4, `lstm_agree` = the largest LSTM log-odds that
+//! a healthy run of `ticks` agreeing ticks held throughout (the smallest
+//! threshold that lets none through), plus the margin. That maximum comes from
+//! few coincidences (at half the residual threshold about 20 healthy agreeing
+//! ticks in 0.7 h), so it is checked out of sample before it is trusted: the
+//! calibration flights are split in two, each half's `lstm_agree` is replayed
+//! on the other half, and only grid points with no false alarm, miss or wrong
+//! motor there are admissible. Among those that are faster than the residual
+//! alone (median + p95 on the calibration flights), the full calibration
+//! set's thresholds with the lowest median + p95 win, ties to the stricter
+//! point; with none, agreement never confirms (the fusion is the residual
+//! alone: a risk for no gain is not taken). One-tick
+//! agreement, the earlier rule, let one healthy coincidence through per
+//! evaluation flight-hour (seed 2001, nominal and mismatched): a single tick
+//! at which both detectors spiked on the same motor.
 //!
 //! Every flight is flown twice (the simulation is deterministic per seed and
 //! the detectors are passive): once recorded for the LSTM's windows, once
@@ -34,6 +47,10 @@ use propguard_core::motors::Motor;
 use rayon::prelude::*;
 use serde::Serialize;
 
+#[path = "../../../src/core/fusion_rule.rs"]
+mod fusion_rule;
+pub use fusion_rule::{Agreement, AgreementRule};
+
 use super::campaign::{self, Scored, Stats};
 use super::dataset;
 use super::flights::{FlightSpec, Scenario, DETECT_WITHIN_S};
@@ -42,15 +59,6 @@ use crate::lstm::LstmClassifier;
 
 /// One flown flight: its ticks and its fault (time s, motor).
 pub type FlownFlight = (Vec<FusedTick>, Option<(f64, Motor)>);
-
-/// The agreement thresholds of rule 3.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-pub struct FusedRule {
-    /// Residual score at or above which the residual counts as agreeing.
-    pub residual_agree: f64,
-    /// LSTM log-odds at or above which the LSTM counts as agreeing.
-    pub lstm_agree: f64,
-}
 
 /// Everything known at one tick of one flight.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -128,10 +136,40 @@ pub fn score(
     ticks: &[FusedTick],
     fault: Option<(f64, Motor)>,
     lstm_debounce: propguard_core::detect::DebounceConfig,
-    rule: Option<&FusedRule>,
+    rule: Option<&AgreementRule>,
     use_residual: bool,
     use_lstm: bool,
 ) -> Scored {
+    score_events(ticks, fault, lstm_debounce, rule, use_residual, use_lstm).0
+}
+
+/// One false alarm: when, which motor, which rule fired and both detectors' evidence then.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FalseAlarm {
+    /// Vehicle time (s).
+    pub t_s: f64,
+    /// Motor named.
+    pub motor: u8,
+    /// "agreement", "residual" or "lstm".
+    pub by: &'static str,
+    /// The residual's leading motor and score at that tick.
+    pub residual: Option<(u8, f64)>,
+    /// The LSTM's leading motor and log-odds at that tick.
+    pub lstm: Option<(u8, f64)>,
+    /// Consecutive agreement ticks then.
+    pub agreement_ticks: u32,
+}
+
+/// [`score`], with every false alarm described.
+pub fn score_events(
+    ticks: &[FusedTick],
+    fault: Option<(f64, Motor)>,
+    lstm_debounce: propguard_core::detect::DebounceConfig,
+    rule: Option<&AgreementRule>,
+    use_residual: bool,
+    use_lstm: bool,
+) -> (Scored, Vec<FalseAlarm>) {
+    let mut events = Vec::new();
     let mut s = Scored {
         failure: fault.map(|(_, m)| (m, None)),
         command_at_fault: f64::NAN,
@@ -141,6 +179,7 @@ pub fn score(
         alignment: Default::default(),
     };
     let mut lstm_deb = Debouncer::new(lstm_debounce);
+    let mut agreement = rule.map(|r| Agreement::new(*r));
     let mut residual_alarm_counted = false;
     // After a false alarm: mute until no rule fires (one alarm per episode).
     let mut muted = false;
@@ -158,14 +197,9 @@ pub fn score(
         }
         .map(|c| c.0)
         .filter(|_| use_lstm);
-        let agreed = match (rule, tick.residual, tick.lstm) {
-            (Some(rule), Some((rm, rs)), Some(l))
-                if rm == l.candidate && rs >= rule.residual_agree && l.score >= rule.lstm_agree =>
-            {
-                Some(rm)
-            }
-            _ => None,
-        };
+        let agreed = agreement
+            .as_mut()
+            .and_then(|a| a.push(tick.residual, tick.lstm.map(|l| (l.candidate, l.score))));
         let residual = tick
             .residual_confirmed
             .filter(|_| use_residual && !residual_alarm_counted);
@@ -193,88 +227,187 @@ pub fn score(
             break;
         }
         s.false_alarms += 1;
+        events.push(FalseAlarm {
+            t_s: tick.t_s,
+            motor: m.number(),
+            by: if agreed.is_some() {
+                "agreement"
+            } else if residual.is_some() {
+                "residual"
+            } else {
+                "lstm"
+            },
+            residual: tick.residual.map(|(m, s)| (m.number(), s)),
+            lstm: tick.lstm.map(|l| (l.candidate.number(), l.score)),
+            agreement_ticks: agreement.as_ref().map_or(0, Agreement::held),
+        });
         lstm_deb.reset();
         muted = true;
         if residual.is_some() {
             residual_alarm_counted = true;
         }
     }
-    s
+    (s, events)
 }
 
 /// The grid of `residual_agree` as fractions of the residual's own threshold.
 const AGREE_FRACTIONS: [f64; 6] = [0.1, 0.2, 0.3, 0.5, 0.7, 1.0];
 
+/// The grid of agreement run lengths (ticks).
+const AGREE_TICKS: [u32; 4] = [1, 2, 3, 4];
+
+/// The lowest `lstm_agree` there is: agreement needs the LSTM to lean to the motor.
+const LSTM_AGREE_FLOOR: f64 = 0.5;
+
+/// One point of the calibration grid.
+#[derive(Debug, Clone, Serialize)]
+pub struct GridPoint {
+    /// The rule from the whole calibration set.
+    pub rule: AgreementRule,
+    /// Errors (false alarms, misses, wrong motors) on the calibration set.
+    pub errors: usize,
+    /// Errors on each half when its thresholds came from the other half.
+    pub held_out_errors: usize,
+    /// Calibration latency median and p95 (s).
+    pub median_s: f64,
+    /// p95 (s).
+    pub p95_s: f64,
+}
+
 /// What calibration chose, with its evidence.
 #[derive(Debug, Clone, Serialize)]
 pub struct FusedChoice {
     /// The rule.
-    pub rule: FusedRule,
-    /// Per grid point: (residual_agree, lstm_agree, errors, median s).
-    pub grid: Vec<(f64, f64, usize, f64)>,
+    pub rule: AgreementRule,
+    /// Every grid point.
+    pub grid: Vec<GridPoint>,
 }
 
-/// Choose the agreement thresholds on calibration flights.
+/// The largest LSTM log-odds held throughout a run of `ticks` consecutive
+/// ticks at which both lead one motor and the residual scores at least
+/// `residual_agree`, over the healthy part of `flights` (−∞ if there is no
+/// such run): `lstm_agree` above it lets no healthy run through.
+pub fn healthy_run_max<'a>(
+    flights: impl IntoIterator<Item = &'a FlownFlight>,
+    residual_agree: f64,
+    ticks: u32,
+) -> f64 {
+    let k = ticks.max(1) as usize;
+    let mut worst = f64::NEG_INFINITY;
+    let mut run: std::collections::VecDeque<f64> = std::collections::VecDeque::with_capacity(k);
+    for (flight, fault) in flights {
+        let mut motor = None;
+        run.clear();
+        for t in flight {
+            if fault.is_some_and(|(ft, _)| t.t_s >= ft) {
+                break;
+            }
+            match (t.residual, t.lstm) {
+                (Some((rm, rs)), Some(l)) if rm == l.candidate && rs >= residual_agree => {
+                    if motor != Some(rm) {
+                        run.clear();
+                        motor = Some(rm);
+                    }
+                    if run.len() == k {
+                        run.pop_front();
+                    }
+                    run.push_back(l.score);
+                    if run.len() == k {
+                        worst = worst.max(run.iter().copied().fold(f64::INFINITY, f64::min));
+                    }
+                }
+                _ => {
+                    run.clear();
+                    motor = None;
+                }
+            }
+        }
+    }
+    worst
+}
+
+/// The rule for (`residual_agree`, `ticks`) from `flights`.
+fn rule_from<'a>(
+    flights: impl IntoIterator<Item = &'a FlownFlight>,
+    residual_agree: f64,
+    ticks: u32,
+    margin: f64,
+) -> AgreementRule {
+    AgreementRule {
+        residual_agree,
+        lstm_agree: (healthy_run_max(flights, residual_agree, ticks) + margin).max(LSTM_AGREE_FLOOR),
+        ticks,
+    }
+}
+
+/// Errors (false alarms, misses, wrong motors) and the correct detections' latencies of `rule`.
+fn replay<'a>(
+    flights: impl IntoIterator<Item = &'a FlownFlight>,
+    lstm_debounce: propguard_core::detect::DebounceConfig,
+    rule: &AgreementRule,
+) -> (usize, Vec<f64>) {
+    let mut errors = 0;
+    let mut lat = Vec::new();
+    for (ticks, fault) in flights {
+        let s = score(ticks, *fault, lstm_debounce, Some(rule), true, false);
+        errors += s.false_alarms;
+        match s.failure {
+            Some((m, Some((n, l)))) if m == n => lat.push(l),
+            Some(_) => errors += 1,
+            None => {}
+        }
+    }
+    (errors, lat)
+}
+
+/// Choose the agreement rule on calibration flights (see the module docs).
 pub fn choose(
     flights: &[FlownFlight],
     residual_threshold: f64,
     lstm_debounce: propguard_core::detect::DebounceConfig,
     margin: f64,
 ) -> FusedChoice {
-    let mut grid = Vec::new();
-    let mut best: Option<(usize, f64, FusedRule)> = None;
-    for f in AGREE_FRACTIONS {
-        let residual_agree = f * residual_threshold;
-        let mut healthy_max = f64::NEG_INFINITY;
-        for (ticks, fault) in flights {
-            for t in ticks {
-                if fault.is_some_and(|(ft, _)| t.t_s >= ft) {
-                    break;
-                }
-                if let (Some((rm, rs)), Some(l)) = (t.residual, t.lstm) {
-                    if rm == l.candidate && rs >= residual_agree {
-                        healthy_max = healthy_max.max(l.score);
-                    }
-                }
-            }
-        }
-        let rule = FusedRule {
-            residual_agree,
-            lstm_agree: (healthy_max + margin).max(0.5),
-        };
-        let scored: Vec<Scored> = flights
+    let half = |h: usize| {
+        flights
             .iter()
-            .map(|(ticks, fault)| score(ticks, *fault, lstm_debounce, Some(&rule), true, false))
-            .collect();
-        let mut lat = Vec::new();
-        let mut errors = 0;
-        for s in &scored {
-            match s.failure {
-                Some((m, Some((n, l)))) if m == n => lat.push(l),
-                Some(_) => errors += 1,
-                None => {}
+            .enumerate()
+            .filter(move |(i, _)| i % 2 == h)
+            .map(|(_, f)| f)
+    };
+    // The residual alone: agreement is worth its risk only where it is faster.
+    let alone = Stats::of(replay(flights, lstm_debounce, &AgreementRule::NEVER).1);
+    let alone_key = alone.median + alone.p95;
+    let mut grid = Vec::new();
+    let mut best: Option<(f64, AgreementRule)> = None;
+    for ticks in AGREE_TICKS {
+        for f in AGREE_FRACTIONS {
+            let residual_agree = f * residual_threshold;
+            let held_out_errors: usize = (0..2)
+                .map(|h| {
+                    let rule = rule_from(half(1 - h), residual_agree, ticks, margin);
+                    replay(half(h), lstm_debounce, &rule).0
+                })
+                .sum();
+            let rule = rule_from(flights, residual_agree, ticks, margin);
+            let (errors, lat) = replay(flights, lstm_debounce, &rule);
+            let st = Stats::of(lat);
+            grid.push(GridPoint {
+                rule,
+                errors,
+                held_out_errors,
+                median_s: st.median,
+                p95_s: st.p95,
+            });
+            let key = st.median + st.p95;
+            // Ties go to the later, stricter grid point (longer run, higher residual threshold).
+            let faster = key.is_finite() && (alone_key.is_nan() || key < alone_key - 1e-9);
+            if errors == 0 && held_out_errors == 0 && faster && best.is_none_or(|b| key <= b.0) {
+                best = Some((key, rule));
             }
-        }
-        errors += scored.iter().map(|s| s.false_alarms).sum::<usize>();
-        let st = Stats::of(lat);
-        grid.push((rule.residual_agree, rule.lstm_agree, errors, st.median));
-        let key = st.median + st.p95;
-        if key.is_finite()
-            && best
-                .as_ref()
-                .is_none_or(|b| errors < b.0 || (errors == b.0 && key < b.1))
-        {
-            best = Some((errors, key, rule));
         }
     }
     FusedChoice {
-        rule: best.map_or(
-            FusedRule {
-                residual_agree: f64::INFINITY,
-                lstm_agree: f64::INFINITY,
-            },
-            |b| b.2,
-        ),
+        rule: best.map_or(AgreementRule::NEVER, |b| b.1),
         grid,
     }
 }
@@ -296,6 +429,30 @@ pub fn fly_all(
             Ok((ticks, spec.fault))
         })
         .collect()
+}
+
+/// Every tick of `flights` as CSV rows (`set,flight,t_s,airborne,fault_t_s,fault_motor,
+/// residual_motor,residual_score,residual_confirmed,lstm_motor,lstm_score`), for analysis.
+pub fn write_ticks(w: &mut impl std::io::Write, set: &str, flights: &[FlownFlight]) -> std::io::Result<()> {
+    let num = |m: Option<Motor>| m.map_or(0, |m| m.number());
+    for (i, (ticks, fault)) in flights.iter().enumerate() {
+        for t in ticks {
+            writeln!(
+                w,
+                "{set},{i},{:.2},{},{},{},{},{:.3},{},{},{:.3}",
+                t.t_s,
+                u8::from(t.airborne),
+                fault.map_or(-1.0, |f| f.0),
+                num(fault.map(|f| f.1)),
+                num(t.residual.map(|r| r.0)),
+                t.residual.map_or(f64::NAN, |r| r.1),
+                num(t.residual_confirmed),
+                num(t.lstm.map(|l| l.candidate)),
+                t.lstm.map_or(f64::NAN, |l| l.score),
+            )?;
+        }
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -321,9 +478,10 @@ mod tests {
         threshold: 10.0,
         ticks: 3,
     };
-    const RULE: FusedRule = FusedRule {
+    const RULE: AgreementRule = AgreementRule {
         residual_agree: 5.0,
         lstm_agree: 2.0,
+        ticks: 1,
     };
 
     #[test]
@@ -332,10 +490,27 @@ mod tests {
         let mut ticks: Vec<FusedTick> = (0..10).map(|k| tick(k, None, Some((Motor::M1, -3.0)))).collect();
         ticks.push(tick(10, Some((Motor::M2, 6.0)), Some((Motor::M3, 3.0)))); // disagree
         ticks.push(tick(11, Some((Motor::M2, 6.0)), Some((Motor::M2, 2.5)))); // agree
+        ticks.push(tick(12, Some((Motor::M2, 7.0)), Some((Motor::M2, 3.0)))); // agree again
         let s = score(&ticks, fault, STRICT, Some(&RULE), true, true);
         let (m, l) = s.failure.unwrap().1.unwrap();
         assert_eq!(m, Motor::M2);
         assert!((l - 0.01).abs() < 1e-9, "{l}");
+        // Two ticks of agreement: one tick later; three: not within these ticks.
+        let two = AgreementRule { ticks: 2, ..RULE };
+        let (_, l2) = score(&ticks, fault, STRICT, Some(&two), true, true)
+            .failure
+            .unwrap()
+            .1
+            .unwrap();
+        assert!((l2 - 0.02).abs() < 1e-9, "{l2}");
+        let three = AgreementRule { ticks: 3, ..RULE };
+        assert_eq!(
+            score(&ticks, fault, STRICT, Some(&three), true, true)
+                .failure
+                .unwrap()
+                .1,
+            None
+        );
         // Without rule 3 nothing confirms within these ticks.
         let alone = score(&ticks, fault, STRICT, None, true, true);
         assert_eq!(alone.failure.unwrap().1, None);
@@ -346,14 +521,23 @@ mod tests {
         let healthy: Vec<FusedTick> = (0..50)
             .map(|k| tick(k, Some((Motor::M4, 6.0)), Some((Motor::M4, 2.5))))
             .collect();
-        // 50 ticks of agreement: one episode, one false alarm.
+        // 50 ticks of agreement: one episode, one false alarm, described.
+        let (s, events) = score_events(&healthy, None, STRICT, Some(&RULE), true, true);
+        assert_eq!(s.false_alarms, 1);
+        assert_eq!(events.len(), 1);
         assert_eq!(
-            score(&healthy, None, STRICT, Some(&RULE), true, true).false_alarms,
-            1
+            (events[0].by, events[0].motor, events[0].agreement_ticks),
+            ("agreement", 4, 1)
         );
         let mut failure: Vec<FusedTick> = (0..20).map(|k| tick(k, None, None)).collect();
         failure.extend((20..30).map(|k| tick(k, Some((Motor::M1, 50.0)), Some((Motor::M1, 8.0)))));
-        let flights = vec![(healthy, None), (failure, Some((0.2, Motor::M1)))];
+        // The same healthy flight in both halves of the calibration set.
+        let flights = vec![
+            (healthy.clone(), None),
+            (healthy, None),
+            (failure.clone(), Some((0.2, Motor::M1))),
+            (failure, Some((0.2, Motor::M1))),
+        ];
         let c = choose(&flights, 40.0, STRICT, 1.0);
         assert!(
             c.rule.lstm_agree >= 3.5 || c.rule.residual_agree > 6.0,
@@ -365,5 +549,95 @@ mod tests {
             .map(|(t, f)| score(t, *f, STRICT, Some(&c.rule), true, true).false_alarms)
             .sum();
         assert_eq!(again, 0);
+    }
+
+    #[test]
+    fn the_healthy_run_maximum_is_the_largest_lstm_score_a_whole_run_held() {
+        // Agreement on M2 with LSTM scores 1, 5, 3, then M3 at 9 (a new run), then a gap.
+        let ticks = vec![
+            tick(0, Some((Motor::M2, 20.0)), Some((Motor::M2, 1.0))),
+            tick(1, Some((Motor::M2, 20.0)), Some((Motor::M2, 5.0))),
+            tick(2, Some((Motor::M2, 20.0)), Some((Motor::M2, 3.0))),
+            tick(3, Some((Motor::M3, 20.0)), Some((Motor::M3, 9.0))),
+            tick(4, None, Some((Motor::M3, 9.0))),
+            tick(5, Some((Motor::M3, 2.0)), Some((Motor::M3, 9.0))), // residual below 10
+        ];
+        let flights = vec![(ticks, None)];
+        assert_eq!(healthy_run_max(&flights, 10.0, 1), 9.0);
+        assert_eq!(healthy_run_max(&flights, 10.0, 2), 3.0);
+        assert_eq!(healthy_run_max(&flights, 10.0, 3), 1.0);
+        assert_eq!(healthy_run_max(&flights, 10.0, 4), f64::NEG_INFINITY);
+        assert_eq!(healthy_run_max(&flights, 1.0, 1), 9.0);
+        // The healthy part of a failure flight only.
+        let fail = vec![(flights[0].0.clone(), Some((0.015, Motor::M2)))];
+        assert_eq!(healthy_run_max(&fail, 10.0, 1), 5.0);
+    }
+
+    /// The false alarms of the one-tick rule (seed 2001, nominal and
+    /// mismatched): both detectors spiked on the same motor for one tick.
+    /// Calibration with such a spike in one half only finds the one-tick rule
+    /// wrong out of sample and chooses a longer run, which the spike cannot
+    /// fool, while a failure is still confirmed by agreement.
+    #[test]
+    fn calibration_rejects_a_one_tick_rule_that_fails_out_of_sample_and_picks_a_run() {
+        let healthy = |spike: f64| -> Vec<FusedTick> {
+            let mut t: Vec<FusedTick> = (0..100).map(|k| tick(k, None, Some((Motor::M1, -6.0)))).collect();
+            t[50] = tick(50, Some((Motor::M2, 35.0)), Some((Motor::M2, spike)));
+            t[51] = tick(51, Some((Motor::M3, 15.0)), Some((Motor::M2, spike)));
+            t
+        };
+        // The residual's own threshold (40) is never reached: only agreement detects.
+        let failure = || -> Vec<FusedTick> {
+            let mut t: Vec<FusedTick> = (0..20).map(|k| tick(k, None, Some((Motor::M1, -6.0)))).collect();
+            t.extend((20..40).map(|k| tick(k, Some((Motor::M4, 30.0)), Some((Motor::M4, 6.0)))));
+            t
+        };
+        let fault = Some((0.2, Motor::M4));
+        let flights = vec![
+            (healthy(4.0), None),
+            (healthy(-1.0), None),
+            (failure(), fault),
+            (failure(), fault),
+        ];
+        let c = choose(&flights, 40.0, STRICT, 1.0);
+        let one_tick_at_half = c
+            .grid
+            .iter()
+            .find(|g| g.rule.ticks == 1 && g.rule.residual_agree == 20.0)
+            .unwrap();
+        assert_eq!(
+            one_tick_at_half.errors, 0,
+            "in sample the one-tick rule looks clean"
+        );
+        assert!(one_tick_at_half.held_out_errors > 0, "{one_tick_at_half:?}");
+        assert!(c.rule.ticks >= 2, "{:?}", c.rule);
+        // A new healthy flight with a bigger spike: no false alarm; the failure is found.
+        let fresh = healthy(12.0);
+        assert_eq!(
+            score(&fresh, None, STRICT, Some(&c.rule), true, false).false_alarms,
+            0
+        );
+        let (m, l) = score(&failure(), fault, STRICT, Some(&c.rule), true, false)
+            .failure
+            .unwrap()
+            .1
+            .unwrap();
+        assert_eq!(m, Motor::M4);
+        assert!(l < 0.05, "{l}");
+        // With no failure to find, agreement never confirms.
+        let never = choose(&flights[..2], 40.0, STRICT, 1.0);
+        assert_eq!(never.rule, AgreementRule::NEVER);
+        // Nor where the residual alone confirms as soon as agreement could.
+        let mut quick = failure();
+        quick[20..]
+            .iter_mut()
+            .for_each(|t| t.residual_confirmed = Some(Motor::M4));
+        let flights = vec![
+            (healthy(-1.0), None),
+            (healthy(-1.0), None),
+            (quick.clone(), fault),
+            (quick, fault),
+        ];
+        assert_eq!(choose(&flights, 40.0, STRICT, 1.0).rule, AgreementRule::NEVER);
     }
 }

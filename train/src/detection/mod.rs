@@ -185,6 +185,9 @@ pub struct DetectionArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+    /// Fused only: write every flown tick (calibration and evaluation) to this CSV, for analysis.
+    #[arg(long, hide = true)]
+    pub dump_ticks: Option<PathBuf>,
 }
 
 /// Latency statistics (s).
@@ -763,6 +766,15 @@ fn run_fused_eval(
     let bar = campaign::progress(ctx.cal_specs.len(), "fusion calibration flights", args.quiet);
     let cal = fused::fly_all(scenario, ctx.model, ctx.config, &lstm, ctx.cal_specs, &bar)?;
     bar.finish_and_clear();
+    let mut dump = match &args.dump_ticks {
+        Some(p) => Some(std::io::BufWriter::new(
+            std::fs::File::create(p).with_context(|| format!("{}", p.display()))?,
+        )),
+        None => None,
+    };
+    if let Some(w) = dump.as_mut() {
+        fused::write_ticks(w, "cal", &cal)?;
+    }
     let fchoice = fused::choose(
         &cal,
         ctx.config.debounce.threshold,
@@ -773,12 +785,28 @@ fn run_fused_eval(
     let bar = campaign::progress(ctx.specs.len(), "evaluation flights", args.quiet);
     let flights = fused::fly_all(scenario, ctx.model, ctx.config, &lstm, ctx.specs, &bar)?;
     bar.finish_and_clear();
-    let run = |rule: Option<&fused::FusedRule>, r: bool, l: bool| -> Vec<Scored> {
+    if let Some(mut w) = dump.take() {
+        fused::write_ticks(&mut w, "eval", &flights)?;
+        std::io::Write::flush(&mut w)?;
+    }
+    let run = |rule: Option<&fused::AgreementRule>, r: bool, l: bool| -> Vec<Scored> {
         flights
             .iter()
             .map(|(ticks, fault)| fused::score(ticks, *fault, lstm_debounce, rule, r, l))
             .collect()
     };
+    // Every false alarm of the fusion, with the flight (index into the evaluation specs and its seed).
+    let fused_false_alarms: Vec<serde_json::Value> = flights
+        .iter()
+        .zip(ctx.specs)
+        .enumerate()
+        .flat_map(|(i, ((ticks, fault), spec))| {
+            fused::score_events(ticks, *fault, lstm_debounce, Some(&fchoice.rule), true, false)
+                .1
+                .into_iter()
+                .map(move |e| serde_json::json!({"flight": i, "seed": spec.seed, "event": e}))
+        })
+        .collect();
     // The fused rule: residual alone or agreement (never the LSTM alone; see fused.rs).
     let fused_scored = run(Some(&fchoice.rule), true, false);
     let residual_scored = run(None, true, false);
@@ -815,6 +843,7 @@ fn run_fused_eval(
     json["residual_alone"] = serde_json::to_value(&results[1])?;
     json["lstm_alone"] = serde_json::to_value(&results[2])?;
     json["fusion_rule"] = serde_json::to_value(fchoice.rule)?;
+    json["false_alarm_events"] = serde_json::Value::Array(fused_false_alarms);
     let text = serde_json::to_string(&json)?;
     if let Some(out) = &args.out {
         if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
