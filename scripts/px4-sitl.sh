@@ -3,8 +3,9 @@
 #
 # PX4 >= 1.14 takes no actuator override from a companion over MAVLink (its
 # direct motor control is the DDS bridge), so on PX4 the daemon can only
-# detect and alert: it runs in its default on-fault mode, and the
-# SET_ACTUATOR_CONTROL_TARGET it sends after a detection is ignored by PX4.
+# detect and alert: it runs with --engage never (no policy loaded, no motor
+# command sent). It reads PX4's ACTUATOR_OUTPUT_STATUS in PWM (units told
+# apart by range) and names a motor PX4 reports stopped (below PWM min).
 #
 # Usage:
 #   PX4_DIR=/path/to/PX4-Autopilot scripts/px4-sitl.sh [RUN ...]
@@ -55,69 +56,6 @@ cleanup() {
 }
 trap cleanup EXIT
 
-# The daemon loads its recovery policies even when it will never be obeyed,
-# and refuses policies whose metadata names another airframe. There are no
-# policies trained for the SIH quadrotor (and PX4 would ignore them), so
-# for detect-only runs we hand it copies of onnx/policy_*.onnx whose
-# `airframe` metadata says px4_sih_quadx and whose `base_thrust_n` is
-# dropped. They are never obeyed: PX4 ignores SET_ACTUATOR_CONTROL_TARGET.
-# (A detect-only mode that loads no policy would make this unnecessary.)
-mkdir -p "$TMP/models"
-"$PYTHON" - "$REPO/onnx" "$TMP/models" "$AIRFRAME" <<'PY'
-import sys, pathlib, tomllib
-src, dst, airframe = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2]), sys.argv[3]
-name = tomllib.load(open(airframe, "rb"))["name"]
-
-def varint(b, i):
-    v = s = 0
-    while True:
-        c = b[i]; i += 1; v |= (c & 0x7F) << s; s += 7
-        if c < 0x80: return v, i
-
-def enc_varint(v):
-    out = bytearray()
-    while True:
-        c = v & 0x7F; v >>= 7
-        out.append(c | (0x80 if v else 0))
-        if not v: return bytes(out)
-
-def fields(b):
-    i = 0
-    while i < len(b):
-        start = i
-        key, i = varint(b, i)
-        num, wt = key >> 3, key & 7
-        if wt == 0: _, i = varint(b, i)
-        elif wt == 1: i += 8
-        elif wt == 5: i += 4
-        elif wt == 2:
-            n, i = varint(b, i); i += n
-        else: raise SystemExit(f"unsupported wire type {wt}")
-        yield num, wt, b[start:i]
-
-def ld(num, payload):
-    return enc_varint(num << 3 | 2) + enc_varint(len(payload)) + payload
-
-def entry_kv(raw):
-    # raw: a whole metadata_props field (14); its payload holds key (1), value (2)
-    _, i = varint(raw, 0); n, i = varint(raw, i); payload = raw[i:i + n]
-    kv = {}
-    for num, wt, f in fields(payload):
-        _, j = varint(f, 0); m, j = varint(f, j); kv[num] = f[j:j + m].decode()
-    return kv.get(1), kv.get(2)
-
-for p in sorted(src.glob("policy_*.onnx")):
-    b = p.read_bytes()
-    out = bytearray()
-    for num, wt, raw in fields(b):
-        if num == 14 and wt == 2:
-            k, v = entry_kv(raw)
-            if k in ("airframe", "base_thrust_n"):
-                continue
-        out += raw
-    out += ld(14, ld(1, b"airframe") + ld(2, name.encode()))
-    (dst / p.name).write_bytes(bytes(out))
-PY
 
 # The mission client, the onboard-link tap and the report.
 cat > "$TMP/mission.py" <<'PY'
@@ -351,7 +289,7 @@ for run in "${RUNS[@]}"; do
       -w "$work" "$PX4_BUILD/etc" >"$OUT/$tag.px4.log" 2>&1) &
   px4=$!; PIDS+=("$px4")
   sleep 3
-  "$PROPGUARD" run --connect udp:127.0.0.1:14541 --models "$TMP/models" --airframe "$AIRFRAME" \
+  "$PROPGUARD" run --connect udp:127.0.0.1:14541 --engage never --airframe "$AIRFRAME" \
       --log-format json $DAEMON_ARGS >"$OUT/$tag.daemon.log" 2>&1 &
   dmn=$!; PIDS+=("$dmn")
   set +e

@@ -35,13 +35,23 @@ pub enum ActuationError {
     },
 }
 
-/// The PD gains used for a motor health: the paper's for four motors,
-/// roll/pitch only once a rotor is lost (the vehicle must then spin).
-pub fn pd_gains_for(health: MotorHealth) -> PdGains {
+/// The PD gains used for a motor health on `airframe`: the paper's for four
+/// motors, roll/pitch only once a rotor is lost (the vehicle must then
+/// spin); per axis scaled by the airframe's inertia over the paper
+/// airframe's, so that the inner loop gives every vehicle the paper's
+/// angular response (the same angular acceleration per radian and rad/s of
+/// error). On airframe `paper` they are the paper's exactly.
+pub fn pd_gains_for(airframe: &Airframe, health: MotorHealth) -> PdGains {
+    let paper = Airframe::paper().inertia_kg_m2;
+    let scale = |g: [f64; 3]| std::array::from_fn(|i| g[i] * (airframe.inertia_kg_m2[i] / paper[i]));
+    let gains = PdGains {
+        kp: scale(PdGains::PAPER.kp),
+        kd: scale(PdGains::PAPER.kd),
+    };
     if health.working_count() == MOTOR_COUNT {
-        PdGains::PAPER
+        gains
     } else {
-        PdGains::PAPER.roll_pitch_only()
+        gains.roll_pitch_only()
     }
 }
 
@@ -90,7 +100,7 @@ impl ActionMap {
             health,
             symmetry: Symmetry::IDENTITY,
             allocator: TorqueAllocator::new(airframe, health, axes),
-            gains: pd_gains_for(health),
+            gains: pd_gains_for(airframe, health),
             base_thrust_n: airframe.weight_n() / health.working_count() as f64,
             action_scale_n,
             action_delay_steps: 0,
@@ -155,5 +165,28 @@ impl ActionMap {
         compose_motor_commands(&self.airframe, &base, &torque, &self.allocator)
             .map(|c| c.0)
             .unwrap_or([0.0; MOTOR_COUNT])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pd_gains_are_the_papers_on_its_airframe_and_give_any_airframe_its_angular_response() {
+        let paper = Airframe::paper();
+        assert_eq!(pd_gains_for(&paper, MotorHealth::ALL_WORKING), PdGains::PAPER);
+        let one_lost = MotorHealth::ALL_WORKING.with_failed(crate::motors::Motor::M1);
+        assert_eq!(pd_gains_for(&paper, one_lost), PdGains::PAPER.roll_pitch_only());
+        let mut heavy = Airframe::paper();
+        heavy.inertia_kg_m2 = [0.023, 0.023, 0.046];
+        let g = pd_gains_for(&heavy, MotorHealth::ALL_WORKING);
+        for i in 0..3 {
+            // Angular acceleration per radian (and per rad/s) of error is the paper's.
+            let want_kp = PdGains::PAPER.kp[i] / paper.inertia_kg_m2[i];
+            let want_kd = PdGains::PAPER.kd[i] / paper.inertia_kg_m2[i];
+            assert!((g.kp[i] / heavy.inertia_kg_m2[i] - want_kp).abs() < 1e-9 * want_kp.abs());
+            assert!((g.kd[i] / heavy.inertia_kg_m2[i] - want_kd).abs() < 1e-9 * want_kd.abs());
+        }
     }
 }

@@ -146,6 +146,10 @@ struct ExportArgs {
     /// Extra metadata `key=value` (e.g. measured metrics), repeatable.
     #[arg(long = "meta")]
     meta: Vec<String>,
+    /// Airframe preset or TOML file it was trained for (default: the agent's
+    /// airframe name, which must then be a preset).
+    #[arg(long)]
+    airframe: Option<String>,
 }
 
 #[derive(Debug, clap::Args)]
@@ -349,7 +353,17 @@ fn export(args: &ExportArgs) -> anyhow::Result<()> {
     let agent: propguard_train::ppo::Agent = serde_json::from_str(&text)?;
     let health = MotorHealth::from_mask(agent.health_mask).context("agent has a bad health mask")?;
     let commit = git_commit();
-    let mut meta = propguard_train::onnx::policy_metadata(&agent, health, &args.training_command, &commit);
+    let airframe = Airframe::resolve(args.airframe.as_deref().unwrap_or(&agent.airframe))
+        .context("--airframe: the airframe the agent was trained for")?;
+    anyhow::ensure!(
+        airframe.name == agent.airframe,
+        "--airframe {} is `{}`, but the agent was trained for `{}`",
+        args.airframe.as_deref().unwrap_or(""),
+        airframe.name,
+        agent.airframe
+    );
+    let mut meta =
+        propguard_train::onnx::policy_metadata(&agent, &airframe, health, &args.training_command, &commit);
     for kv in &args.meta {
         let (k, v) = kv
             .split_once('=')

@@ -374,14 +374,14 @@ impl PolicyFile {
 /// The metadata DESIGN.md asks of a policy model.
 pub fn policy_metadata(
     agent: &Agent,
+    airframe: &propguard_core::Airframe,
     health: propguard_core::motors::MotorHealth,
     training_command: &str,
     commit: &str,
 ) -> Vec<(String, String)> {
-    let airframe = propguard_core::Airframe::resolve(&agent.airframe).ok();
-    let map = airframe.as_ref().map(|a| match agent.action_scale_n {
-        Some(scale) => crate::env::ActionMap::with_scale(a, health, scale),
-        None => crate::env::ActionMap::new(a, health),
+    let map = Some(match agent.action_scale_n {
+        Some(scale) => crate::env::ActionMap::with_scale(airframe, health, scale),
+        None => crate::env::ActionMap::new(airframe, health),
     });
     let failed: Vec<String> = health.failed().map(|m| m.number().to_string()).collect();
     let mut meta = vec![
@@ -397,7 +397,7 @@ pub fn policy_metadata(
             "control".into(),
             "thrust_n = base_thrust_n + action_scale_n * action + allocate(PD torque) on working motors, clamped".into(),
         ),
-        ("pd_gains".into(), format!("{:?}", crate::env::pd_gains_for(health))),
+        ("pd_gains".into(), format!("{:?}", crate::env::pd_gains_for(airframe, health))),
         ("training_command".into(), training_command.into()),
         ("commit".into(), commit.into()),
     ];

@@ -54,7 +54,7 @@ fn exported_policy_equals_the_trainers_network() {
     }
     let agent = &trainer.agent;
     assert!(agent.norm.count > 1.0, "normalization was fitted");
-    let meta = policy_metadata(agent, health, "test", "test");
+    let meta = policy_metadata(agent, &airframe, health, "test", "test");
     let model = policy_model(agent, &meta);
     let dir = check_dir();
     let path = dir.join("smoke_policy_3.onnx");
