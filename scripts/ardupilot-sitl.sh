@@ -17,9 +17,13 @@
 #   SEED=N           seed of random:N (default 1); HOVER_MIN/HOVER_MAX (5/20 s).
 #   PROPGUARD        the daemon (default target/release/propguard).
 #   CONFIG           a TOML file for the daemon (--config), optional.
-#   DAEMON_ARGS      extra daemon flags (word-split), e.g. "--engage on-fault".
-#   AIRFRAME         daemon airframe (preset name or TOML; default: none given,
-#                    i.e. the daemon's own default or the CONFIG file's).
+#   DAEMON_ARGS      extra daemon flags (word-split), e.g. "--engage never"
+#                    (detect only: no policy is trained for ardupilot_quadx yet).
+#   AIRFRAME         daemon airframe (preset or TOML; default
+#                    airframes/ardupilot_quadx.toml; empty: the CONFIG file's).
+#   AUTOPILOT        daemon --autopilot (default ardupilot; empty: none given).
+#   RETRIES          reruns of a run whose ArduPilot died before the failure
+#                    was injected (default 1; SITL rarely dies at boot).
 #   POST_S           seconds watched after a failure (default 12).
 #   CRASH_CHECK      FS_CRASH_CHECK (default: 0 with the daemon, 1 = ArduPilot's
 #                    default in BASELINE=1): ArduPilot's crash check disarms a
@@ -39,7 +43,8 @@
 #                     SIM_ENGINE_* failure injection, 50-100 Hz telemetry.
 #   SERIAL1 (onboard) --serial1 udpclient:127.0.0.1:14560  -> tap (the mission
 #                     client's thread, counts and timestamps both ways)
-#                     <- 127.0.0.1:14561 <- daemon (--connect udp:127.0.0.1:14561)
+#                     <- 127.0.0.1:14561 <- daemon (--connect udp:127.0.0.1:14561
+#                     --autopilot ardupilot --airframe airframes/ardupilot_quadx.toml)
 #   SERIAL2 off (SERIAL2_PROTOCOL=-1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -57,7 +62,9 @@ PYTHON=${PYTHON:-$REPO/target/pyenv/bin/python}
 OUT=${OUT:-$REPO/out/ardupilot-sitl}
 DAEMON_ARGS=${DAEMON_ARGS:-}
 CONFIG=${CONFIG:-}
-AIRFRAME=${AIRFRAME:-}
+AIRFRAME=${AIRFRAME-$REPO/airframes/ardupilot_quadx.toml}
+AUTOPILOT=${AUTOPILOT-ardupilot}
+RETRIES=${RETRIES:-1}
 POST_S=${POST_S:-12}
 SEED=${SEED:-1}
 HOVER_MIN=${HOVER_MIN:-5}
@@ -117,9 +124,12 @@ for run in "${RUNS[@]}"; do
     bridge) motor=0; hover=0; tag="$i-bridge" ;;
     *) echo "unknown run $run" >&2; exit 2 ;;
   esac
+  attempt=0
+  while :; do
+  attempt=$((attempt + 1))
   # A fresh ArduPilot each run: its own working dir (no saved parameters,
   # eeprom.bin and logs stay there), the bridge in ./scripts.
-  work="$TMP/ap-$i"; mkdir -p "$work/scripts"
+  work="$TMP/ap-$i-$attempt"; rm -rf "$work"; mkdir -p "$work/scripts"
   cp "$REPO/ardupilot/propguard_bridge.lua" "$work/scripts/"
   cat >"$work/propguard.parm" <<EOF
 FRAME_CLASS 1
@@ -135,32 +145,52 @@ EOF
       --serial0 "udpclient:127.0.0.1:$GCS_PORT" --serial1 "udpclient:127.0.0.1:$TAP_AP_PORT" \
       >"$OUT/$tag.ardupilot.log" 2>&1) &
   ap=$!; PIDS+=("$ap")
+  ready="$work/tap-ready"
+  "$PYTHON" "$REPO/scripts/ardupilot_mission.py" --kind "$kind" --motor "$motor" --hover "$hover" \
+      --post "$POST_S" --gcs-port $GCS_PORT --tap-ap-port $TAP_AP_PORT --tap-daemon-port $TAP_DAEMON_PORT \
+      --ready-file "$ready" >"$OUT/$tag.mission.json" 2>"$OUT/$tag.mission.log" &
+  mission=$!; PIDS+=("$mission")
   dmn=
   if [[ $BASELINE != 1 && $kind != bridge ]]; then
+    # The daemon asks for its streams when it starts: start it once the tap
+    # relays to ArduPilot, or the requests are lost.
+    for _ in $(seq 600); do [[ -e $ready ]] || ! kill -0 "$mission" 2>/dev/null && break; sleep 0.1; done
     dargs=(run --connect "udp:127.0.0.1:$TAP_DAEMON_PORT" --log-format json)
     [[ -n $CONFIG ]] && dargs+=(--config "$CONFIG")
     [[ -n $AIRFRAME ]] && dargs+=(--airframe "$AIRFRAME")
+    [[ -n $AUTOPILOT ]] && dargs+=(--autopilot "$AUTOPILOT")
     # shellcheck disable=SC2086
     "$PROPGUARD" "${dargs[@]}" $DAEMON_ARGS >"$OUT/$tag.daemon.log" 2>&1 &
     dmn=$!; PIDS+=("$dmn")
   fi
   set +e
-  "$PYTHON" "$REPO/scripts/ardupilot_mission.py" --kind "$kind" --motor "$motor" --hover "$hover" \
-      --post "$POST_S" --gcs-port $GCS_PORT --tap-ap-port $TAP_AP_PORT --tap-daemon-port $TAP_DAEMON_PORT \
-      >"$OUT/$tag.mission.json" 2>"$OUT/$tag.mission.log"
+  wait "$mission"
   rc=$?
   set -e
+  ap_alive=0; kill -0 "$ap" 2>/dev/null && ap_alive=1
   [[ -n $dmn ]] && { kill "$dmn" 2>/dev/null || true; wait "$dmn" 2>/dev/null || true; }
   kill "$ap" 2>/dev/null || true; wait "$ap" 2>/dev/null || true
-  "$PYTHON" - "$OUT/$tag.mission.json" "$OUT/$tag.daemon.log" "$rc" "$run" "$BASELINE" <<'PY' | tee "$OUT/$tag.json"
+  # ArduPilot died (e.g. "Floating point exception" at boot, seen once in 11
+  # boots) before the mission got anywhere: keep its log, run again.
+  if [[ $rc != 0 && $ap_alive == 0 && $attempt -le $RETRIES ]]; then
+    mv "$OUT/$tag.ardupilot.log" "$OUT/$tag.attempt$attempt.ardupilot.log"
+    mv "$OUT/$tag.mission.log" "$OUT/$tag.attempt$attempt.mission.log"
+    echo "run $run: ArduPilot exited during attempt $attempt, running it again" >&2
+    continue
+  fi
+  break
+  done
+  "$PYTHON" - "$OUT/$tag.mission.json" "$OUT/$tag.daemon.log" "$rc" "$run" "$BASELINE" "$attempt" <<'PY' | tee "$OUT/$tag.json"
 import json, sys
 mission, daemon_log, rc, run, baseline = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4], sys.argv[5] == "1"
+attempts = int(sys.argv[6])
 try:
     r = json.load(open(mission))
 except Exception:
     r = {"error": "mission client failed", "rc": rc}
 r["run"] = run
 r["baseline"] = baseline
+r["attempts"] = attempts
 faults, other = [], []
 try:
     for line in open(daemon_log, errors="replace"):

@@ -48,6 +48,7 @@ P.add_argument("--tap-ap-port", type=int, default=14560)
 P.add_argument("--tap-daemon-port", type=int, default=14561)
 P.add_argument("--boot-timeout", type=float, default=240.0)
 P.add_argument("--bridge-timeout-ms", type=int, default=100)
+P.add_argument("--ready-file", help="created once the tap relays to ArduPilot (then start the daemon)")
 A = P.parse_args()
 
 T0 = time.time()
@@ -115,6 +116,8 @@ class Tap(threading.Thread):
                     continue
                 now = time.time()
                 if s is self.ap:
+                    if self.ap_addr is None and A.ready_file:
+                        open(A.ready_file, "w").close()
                     self.ap_addr = addr
                     if self.dmn_addr:
                         self.dmn.sendto(data, self.dmn_addr)
@@ -453,6 +456,8 @@ if A.kind == "fail":
                       detect_correct_motor=bool(mm and int(mm.group(1)) == A.motor))
     else:
         result["detect_t_s"] = None
+    engaged = [(t, s) for t, s in daemon_text if t is not None and t >= t_fail and "flying" in s]
+    result["daemon_engaged_after_fail_ms"] = rel(engaged[0][0]) if engaged else None
     takeover = [x for x in ap_texts if "override on" in x["text"] and x["t_s"] is not None and x["t_s"] >= t_fail]
     result["bridge_override_after_fail_ms"] = rel(takeover[0]["t_s"]) if takeover else None
     post_att = [a for a in st["att"] if t_fail <= a[0] <= t_fail + 0.5]
