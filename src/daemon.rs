@@ -18,8 +18,10 @@
 //!   same vehicle time have arrived (or the next attitude shows they will not);
 //! - no telemetry for `link.reclaim_after_ms`: a HEARTBEAT, so that an
 //!   autopilot that answers only its last peer streams to us again; none for
-//!   `link.link_timeout_ms`: link lost — the daemon stops overriding (the
-//!   autopilot's override timeout gives it the motors) and says so;
+//!   `link.link_timeout_ms`, and a receive timed out with nothing waiting:
+//!   link lost — the daemon stops overriding (the autopilot's override
+//!   timeout gives it the motors) and says so (a daemon descheduled that
+//!   long finds the telemetry of that time waiting, and goes on);
 //! - systemd (when started with `Type=notify`, see [`crate::notify`]): READY=1
 //!   at the first packet accepted from the autopilot (the link is up), STATUS=
 //!   on link loss and return, WATCHDOG=1 from this loop every half
@@ -115,6 +117,7 @@ pub async fn run_loop<T: Transport>(
     let mut last_telemetry = Instant::now();
     let mut last_reclaim = Instant::now();
     let mut link_lost = false;
+    let mut drained = false;
     let mut untick: Option<VehicleTime> = None;
     let mut counts = [0u64; 3];
     let mut window_start: Option<VehicleTime> = None;
@@ -171,7 +174,10 @@ pub async fn run_loop<T: Transport>(
             let _ = link.send(&link::heartbeat(false)).await;
             last_reclaim = Instant::now();
         }
-        if since >= config.link_timeout && !link_lost {
+        // Only a receive that found nothing waiting can show the link is gone:
+        // after the daemon itself was descheduled for a while, the socket
+        // holds the telemetry of that time, and the link is fine.
+        if since >= config.link_timeout && !link_lost && drained {
             link_lost = true;
             let t = report.last_t;
             let mut events: Vec<Event> = core.release(t, "link lost").into_iter().collect();
@@ -190,6 +196,7 @@ pub async fn run_loop<T: Transport>(
             () = shutdown.cancelled() => break,
             m = link.recv() => m?,
         };
+        drained = message.is_none();
         let Some(message) = message else {
             // Receive timeout: tick what is waiting.
             if let Some(t) = untick.take() {

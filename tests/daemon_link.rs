@@ -740,3 +740,106 @@ fn a_bad_connect_url_or_a_missing_serial_device_is_a_clear_error() {
     );
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// UDP that stalls the whole daemon (a blocking sleep on its runtime's only
+/// thread, as a descheduled process) once, at its `stall_at`-th send.
+struct StallingUdp {
+    inner: UdpTransport,
+    sends: u32,
+    stall_at: u32,
+    stall: Duration,
+}
+
+impl link::Transport for StallingUdp {
+    async fn send(&mut self, bytes: &[u8]) -> std::io::Result<()> {
+        self.sends += 1;
+        if self.sends == self.stall_at {
+            std::thread::sleep(self.stall);
+        }
+        self.inner.send(bytes).await
+    }
+
+    async fn recv(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        self.inner.recv(buf).await
+    }
+}
+
+/// A daemon descheduled for 700 ms (longer than `link_timeout_ms`) while the
+/// autopilot streams on finds that telemetry waiting: the link is not lost,
+/// and it keeps commanding.
+#[test]
+fn a_daemon_stalled_longer_than_the_link_timeout_does_not_call_the_link_lost() {
+    let ap = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let addr = ap.local_addr().unwrap();
+    // The autopilot on its own thread: 3 s of hover at 100 Hz to whoever spoke first.
+    let sender = std::thread::spawn(move || {
+        let mut buf = [0u8; 2048];
+        let (_, daemon) = ap.recv_from(&mut buf).unwrap();
+        ap.set_nonblocking(true).unwrap();
+        let start = std::time::Instant::now();
+        let mut overrides = Vec::new();
+        for step in 0..300u32 {
+            let ms = 10 * (step + 1);
+            for m in hover_step(ms, true) {
+                ap.send_to(&frame(AUTOPILOT, &m, None), daemon).unwrap();
+            }
+            let next = start + Duration::from_millis(u64::from(ms));
+            while std::time::Instant::now() < next {
+                while let Ok(n) = ap.recv(&mut buf) {
+                    if decode_all(&buf[..n], None)
+                        .iter()
+                        .any(|(_, m)| matches!(m, MavMessage::SET_ACTUATOR_CONTROL_TARGET(_)))
+                    {
+                        overrides.push(step);
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        overrides
+    });
+    let report = rt().block_on(async {
+        let token = CancellationToken::new();
+        let stop = token.clone();
+        let handle = tokio::spawn(async move {
+            let transport = StallingUdp {
+                inner: UdpTransport::connect(addr).await.unwrap(),
+                sends: 0,
+                stall_at: 100, // a command about 1 s in: engaged by then
+                stall: Duration::from_millis(700),
+            };
+            let mav = MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(20));
+            let core = stand_in_core(EngageMode::Always);
+            run_loop(
+                mav,
+                core,
+                Box::new(propguard::actuator::SetActuatorControlTarget),
+                loop_config(),
+                None,
+                None,
+                stop,
+            )
+            .await
+            .expect("loop")
+        });
+        tokio::time::sleep(Duration::from_millis(3300)).await;
+        token.cancel();
+        handle.await.unwrap()
+    });
+    let overrides = sender.join().unwrap();
+    let late = overrides.iter().filter(|&&s| s >= 250).count();
+    eprintln!(
+        "overrides {} (last 0.5 s: {late}); events {:?}",
+        overrides.len(),
+        report.events
+    );
+    assert!(
+        !report
+            .events
+            .iter()
+            .any(|e| matches!(e, Event::Released { reason, .. } if reason == "link lost")),
+        "a stall of the daemon is not a link loss: {:?}",
+        report.events
+    );
+    assert!(late > 30, "still commanding at the end: {late}");
+}

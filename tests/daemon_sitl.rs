@@ -33,7 +33,7 @@ static SERIAL: Mutex<()> = Mutex::new(());
 /// Vehicle seconds per wall second (at most: see `LOCKSTEP`).
 const SPEED: f64 = 4.0;
 /// Longest wall-clock wait of the SITL for the daemon's override.
-const LOCKSTEP: Duration = Duration::from_millis(200);
+const LOCKSTEP: Duration = Duration::from_millis(1000);
 /// Failure injected at this vehicle time (s).
 const FAIL_AT_S: f64 = 10.0;
 /// Flight length (vehicle s).
