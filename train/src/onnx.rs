@@ -405,6 +405,9 @@ pub fn policy_metadata(
         meta.push(("base_thrust_n".into(), format!("{}", map.base_thrust_n)));
         meta.push(("action_scale_n".into(), format!("{}", map.action_scale_n)));
     }
+    if agent.action_delay_steps > 0 {
+        meta.push(("action_delay_steps".into(), agent.action_delay_steps.to_string()));
+    }
     meta
 }
 

@@ -190,6 +190,10 @@ pub struct Agent {
     /// Thrust per unit of action (N).
     #[serde(default)]
     pub action_scale_n: Option<f64>,
+    /// Control periods between an action and the motors in training (the
+    /// daemon's round trip); written to the model's metadata at export.
+    #[serde(default)]
+    pub action_delay_steps: u32,
 }
 
 /// Serializable network (sizes + flat parameters).
@@ -384,6 +388,7 @@ impl Trainer {
             value: Net::from(&value),
             norm: ObsNorm::new(LAYOUT_V1_LEN),
             action_scale_n: Some(config.action_scale_fraction * airframe.motor_max_thrust_n),
+            action_delay_steps: config.action_delay_steps,
         };
         Self::with_agent(airframe, agent, config, seed, 0, 0, None, Vec::new(), 0.0)
     }
