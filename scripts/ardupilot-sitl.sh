@@ -17,8 +17,10 @@
 #   SEED=N           seed of random:N (default 1); HOVER_MIN/HOVER_MAX (5/20 s).
 #   PROPGUARD        the daemon (default target/release/propguard).
 #   CONFIG           a TOML file for the daemon (--config), optional.
-#   DAEMON_ARGS      extra daemon flags (word-split), e.g. "--engage never"
-#                    (detect only: no policy is trained for ardupilot_quadx yet).
+#   DAEMON_ARGS      extra daemon flags (word-split; default "--engage never",
+#                    detect only, because no recovery policy is trained for
+#                    ardupilot_quadx yet: the daemon refuses the `paper` ones).
+#                    For recovery: DAEMON_ARGS="--engage on-fault --models DIR".
 #   AIRFRAME         daemon airframe (preset or TOML; default
 #                    airframes/ardupilot_quadx.toml; empty: the CONFIG file's).
 #   AUTOPILOT        daemon --autopilot (default ardupilot; empty: none given).
@@ -60,7 +62,7 @@ PYTHON=${PYTHON:-$REPO/target/pyenv/bin/python}
 [[ -x "$PYTHON" ]] || PYTHON=$(scripts/python-env.sh --tests-only)
 "$PYTHON" -c 'import pymavlink' || { echo "$PYTHON has no pymavlink" >&2; exit 2; }
 OUT=${OUT:-$REPO/out/ardupilot-sitl}
-DAEMON_ARGS=${DAEMON_ARGS:-}
+DAEMON_ARGS=${DAEMON_ARGS-"--engage never"}
 CONFIG=${CONFIG:-}
 AIRFRAME=${AIRFRAME-$REPO/airframes/ardupilot_quadx.toml}
 AUTOPILOT=${AUTOPILOT-ardupilot}
@@ -168,7 +170,11 @@ EOF
   rc=$?
   set -e
   ap_alive=0; kill -0 "$ap" 2>/dev/null && ap_alive=1
-  [[ -n $dmn ]] && { kill "$dmn" 2>/dev/null || true; wait "$dmn" 2>/dev/null || true; }
+  dmn_alive=1
+  if [[ -n $dmn ]]; then
+    kill -0 "$dmn" 2>/dev/null || dmn_alive=0
+    kill "$dmn" 2>/dev/null || true; wait "$dmn" 2>/dev/null || true
+  fi
   kill "$ap" 2>/dev/null || true; wait "$ap" 2>/dev/null || true
   # ArduPilot died (e.g. "Floating point exception" at boot, seen once in 11
   # boots) before the mission got anywhere: keep its log, run again.
@@ -180,10 +186,10 @@ EOF
   fi
   break
   done
-  "$PYTHON" - "$OUT/$tag.mission.json" "$OUT/$tag.daemon.log" "$rc" "$run" "$BASELINE" "$attempt" <<'PY' | tee "$OUT/$tag.json"
+  "$PYTHON" - "$OUT/$tag.mission.json" "$OUT/$tag.daemon.log" "$rc" "$run" "$BASELINE" "$attempt" "$dmn_alive" <<'PY' | tee "$OUT/$tag.json"
 import json, sys
 mission, daemon_log, rc, run, baseline = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4], sys.argv[5] == "1"
-attempts = int(sys.argv[6])
+attempts, daemon_alive = int(sys.argv[6]), sys.argv[7] == "1"
 try:
     r = json.load(open(mission))
 except Exception:
@@ -209,6 +215,10 @@ except FileNotFoundError:
 if not baseline and r.get("kind") != "bridge":
     r["daemon_faults"] = faults
     r["daemon_warnings"] = sorted(set(m for m in other if m))[:10]
+    if not daemon_alive:
+        # it exited before the flight ended: say why (its last lines)
+        tail = [l.strip() for l in open(daemon_log, errors="replace")][-3:]
+        r["daemon_exited"] = tail
 print(json.dumps(r))
 PY
   runs_json+=("$OUT/$tag.json")
