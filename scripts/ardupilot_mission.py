@@ -185,6 +185,8 @@ def handle(m):
         st["params"][m.param_id] = m.param_value
     elif n == "NAMED_VALUE_FLOAT":
         st["named"][m.name] = m.value
+    elif n == "POSITION_TARGET_LOCAL_NED":
+        st["target"] = (round(m.x, 2), round(m.y, 2), round(m.z, 2), m.type_mask)
     elif n == "EKF_STATUS_REPORT":
         st["ekf_flags"] = m.flags
     elif n == "GPS_RAW_INT":
@@ -390,6 +392,15 @@ if A.kind == "bridge":
 r = command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, A.alt)
 log("takeoff ack", r)
 wait_until(lambda: st["pos"] and -st["pos"][-1][3] > A.alt - 0.3, 60, f"take-off to {A.alt} m")
+# Hold here with an explicit GUIDED position target: in its TakeOff submode
+# ArduPilot reports POSITION_TARGET_LOCAL_NED as (0, 0, 0), the ground,
+# which is what a companion holding "the autopilot's target" would fly to.
+_, x0, y0, _ = st["pos"][-1]
+hold = (round(x0, 2), round(y0, 2), -A.alt)
+gcs.mav.set_position_target_local_ned_send(
+    0, AP_SYS, AP_COMP, M.MAV_FRAME_LOCAL_NED, 0b0000_1111_1111_1000, *hold, 0, 0, 0, 0, 0, 0, 0, 0)
+result["hold_target_ned_m"] = list(hold)
+interval(M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED, 10)
 pump(3.0)
 t_hover0 = clock.now()
 log(f"hovering at {-st['pos'][-1][3]:.2f} m from t={t_hover0:.2f}")
@@ -397,6 +408,7 @@ end = time.time() + A.hover
 while time.time() < end:
     pump(0.2)
 t_hover1 = clock.now()
+result["ardupilot_target_ned_m"] = st.get("target")
 result.update(hover_start_t_s=t_hover0, hover_end_t_s=t_hover1, healthy_hover_s=round(t_hover1 - t_hover0, 2))
 ref_pts = [p for p in st["pos"] if t_hover1 - 1.0 <= p[0] <= t_hover1]
 ref = [sum(p[i] for p in ref_pts) / len(ref_pts) for i in (1, 2, 3)]
@@ -433,7 +445,11 @@ def rel(t):
     return None if t is None else round((t - t_ref) * 1e3, 1)
 
 
-ap_texts = [x for x in texts if x["src"] == f"{AP_SYS}/{AP_COMP}"]
+ap_all = [x for x in texts if x["src"] == f"{AP_SYS}/{AP_COMP}"]
+# the bridge's own texts come from the autopilot too: reported apart
+result["bridge_texts"] = [dict(x, after_fail_ms=rel(x["t_s"])) for x in ap_all
+                          if x["text"].startswith("PropGuard bridge") and x["t_s"] is not None and x["t_s"] >= t_ref]
+ap_texts = [x for x in ap_all if not x["text"].startswith("PropGuard bridge")]
 result["ardupilot_warnings"] = [dict(x, after_fail_ms=rel(x["t_s"])) for x in ap_texts
                                 if x["t_s"] is not None and x["t_s"] >= t_ref and x["severity"] <= 4]
 result["ardupilot_texts_after"] = [dict(x, after_fail_ms=rel(x["t_s"])) for x in ap_texts
@@ -458,7 +474,7 @@ if A.kind == "fail":
         result["detect_t_s"] = None
     engaged = [(t, s) for t, s in daemon_text if t is not None and t >= t_fail and "flying" in s]
     result["daemon_engaged_after_fail_ms"] = rel(engaged[0][0]) if engaged else None
-    takeover = [x for x in ap_texts if "override on" in x["text"] and x["t_s"] is not None and x["t_s"] >= t_fail]
+    takeover = [x for x in ap_all if "override on" in x["text"] and x["t_s"] is not None and x["t_s"] >= t_fail]
     result["bridge_override_after_fail_ms"] = rel(takeover[0]["t_s"]) if takeover else None
     post_att = [a for a in st["att"] if t_fail <= a[0] <= t_fail + 0.5]
     if post_att:
