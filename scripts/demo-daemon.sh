@@ -9,6 +9,8 @@
 #   SPEED=1 MOTOR=3 scripts/demo-daemon.sh # real time, motor 3
 #   DOUBLE=1 scripts/demo-daemon.sh        # and the opposing motor 5 s later (two-motor policy)
 #   NO_DAEMON=1 scripts/demo-daemon.sh     # the same flight without PropGuard (crashes)
+#   AIRFRAME=airframes/ardupilot_quadx.toml MODELS=onnx/ardupilot_quadx scripts/demo-daemon.sh
+#                                          # another vehicle and its policies
 #
 # Files: out/demo-daemon/{truth.csv,flight.png,sitl.json,daemon.log,record.jsonl}.
 set -euo pipefail
@@ -18,6 +20,8 @@ SPEED=${SPEED:-5}
 # its answer to each attitude, so a busy machine cannot make it late (0 = off).
 LOCKSTEP_MS=${LOCKSTEP_MS:-200}
 MOTOR=${MOTOR:-1}
+AIRFRAME=${AIRFRAME:-paper}
+MODELS=${MODELS:-onnx}
 DURATION=${DURATION:-30}
 PORT=${PORT:-14540}
 GCS_PORT=${GCS_PORT:-14550}
@@ -30,12 +34,13 @@ py=$(scripts/python-env.sh --tests-only)
 export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$(scripts/ort-path.sh)}
 
 cat > "$out/propguard.toml" <<EOF
+airframe = "$AIRFRAME"
 [link]
 connect = "udp:127.0.0.1:$PORT"
 # The SITL (like PX4's UDP server mode) streams to whoever spoke last: take it back fast.
 reclaim_after_ms = 3
 [models]
-dir = "onnx"
+dir = "$MODELS"
 [log]
 format = "json"
 record = "$out/record.jsonl"
@@ -45,7 +50,7 @@ pids=()
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
 trap cleanup EXIT
 
-target/release/propguard-sitl --listen "udp:127.0.0.1:$PORT" --also-listen "udp:127.0.0.1:$GCS_PORT" --speed "$SPEED" --lockstep-ms "$LOCKSTEP_MS" \
+target/release/propguard-sitl --airframe "$AIRFRAME" --listen "udp:127.0.0.1:$PORT" --also-listen "udp:127.0.0.1:$GCS_PORT" --speed "$SPEED" --lockstep-ms "$LOCKSTEP_MS" \
   --allow-failure-injection --log "$out/truth.csv" --duration-s "$DURATION" --exit-on-crash \
   > "$out/sitl.json" 2> "$out/sitl.log" &
 sitl=$!

@@ -47,6 +47,17 @@ pub struct Airframe {
     /// Motor arrangement.
     #[serde(default)]
     pub layout: MotorLayout,
+    /// Whether the rigid body's gyroscopic coupling `ω × (Iω + h)` acts
+    /// (default true: physics). `false` only to match a simulator that
+    /// integrates `ω̇ = τ / I` without it — ArduPilot's SITL does
+    /// (libraries/SITL/SIM_Aircraft.cpp); a spinning 3-motor vehicle
+    /// depends on the coupling, so a policy trained with it tumbles there.
+    #[serde(default = "coupled")]
+    pub rigid_body_coupling: bool,
+}
+
+fn coupled() -> bool {
+    true
 }
 
 /// A bad airframe: which field, and why.
@@ -106,6 +117,7 @@ impl Airframe {
             rotor_inertia_kg_m2: 1.2e-5,
             rotor_thrust_coefficient_n_s2: 1e-6,
             layout: MotorLayout::QuadX,
+            rigid_body_coupling: true,
         }
     }
 

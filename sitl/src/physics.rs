@@ -41,6 +41,8 @@ pub struct PhysicsParams {
     pub spin_z: [f64; MOTOR_COUNT],
     /// Rotor inertia (kg·m²).
     pub rotor_inertia_kg_m2: f64,
+    /// Whether `ω × (Iω + h)` acts ([`Airframe::rigid_body_coupling`]).
+    pub rigid_body_coupling: bool,
     /// 1 / thrust coefficient (rad²/(N·s²)).
     pub inv_thrust_coefficient: f64,
     /// Linear drag (N·s/m).
@@ -73,6 +75,7 @@ impl PhysicsParams {
             torque_per_thrust: Motor::ALL.map(|m| Vector3::from(airframe.torque_per_thrust(m))),
             spin_z: Motor::ALL.map(|m| m.spin().z_sign()),
             rotor_inertia_kg_m2: airframe.rotor_inertia_kg_m2,
+            rigid_body_coupling: airframe.rigid_body_coupling,
             inv_thrust_coefficient: 1.0 / airframe.rotor_thrust_coefficient_n_s2,
             linear_drag_n_s_m: airframe.linear_drag_n_s_m,
             rotational_drag_n_m_s_rad: airframe.rotational_drag_n_m_s_rad,
@@ -217,7 +220,9 @@ pub fn step(
     }
     let h = Vector3::new(0.0, 0.0, h_z);
     let momentum = p.inertia_kg_m2.component_mul(&w) + h;
-    torque -= w.cross(&momentum);
+    if p.rigid_body_coupling {
+        torque -= w.cross(&momentum);
+    }
     torque.z -= h_dot_z;
     let w_dot = p.inertia_inv.component_mul(&torque);
 

@@ -378,3 +378,30 @@ fn bad_rates_are_rejected() {
         assert!(err.is_err(), "{physics_hz}/{control_hz}");
     }
 }
+
+#[test]
+fn a_torque_free_body_spinning_off_its_principal_axes_changes_its_rates_only_when_coupled() {
+    // Euler's equations without torque: I ω̇ = −ω × Iω. With Izz ≠ Ixx a body
+    // spinning about z and x at once exchanges rate between x and y; without
+    // the coupling (ArduPilot's SITL: ω̇ = τ / I) the rates never change.
+    let mut a = Airframe::paper();
+    a.rotational_drag_n_m_s_rad = 0.0;
+    let run = |coupled: bool| {
+        let mut a = a.clone();
+        a.rigid_body_coupling = coupled;
+        let mut sim = Sim::new(SimConfig::new(a)).unwrap();
+        let mut s = BodyState::hovering(Vector3::new(0.0, 0.0, -100.0), 0.0);
+        s.rate_body_rad_s = Vector3::new(1.0, 0.0, 10.0);
+        sim.set_state(s);
+        for _ in 0..10 {
+            sim.physics_step(&[0.0; 4]);
+        }
+        sim.state().rate_body_rad_s
+    };
+    let (with, without) = (run(true), run(false));
+    assert!(with.y.abs() > 0.05, "coupled: x rate turns into y rate: {with:?}");
+    assert!(
+        (without - Vector3::new(1.0, 0.0, 10.0)).norm() < 1e-12,
+        "uncoupled: {without:?}"
+    );
+}
