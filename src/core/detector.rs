@@ -171,10 +171,11 @@ pub struct FusedRule {
 }
 
 /// Consecutive ticks of agreement that confirm a motor when the config does
-/// not say: the run length `eval detection --detector fused` chose on its
-/// calibration flights (one-tick agreement let a healthy coincidence through
-/// about once per flight-hour).
-pub const DEFAULT_AGREE_TICKS: u32 = 3;
+/// not say. `eval detection --detector fused` (seed 2001 calibration grid,
+/// 3.2 healthy h) admits 2 ticks at the config's default thresholds (residual
+/// 12 ≈ 0.3 of its threshold, LSTM 3): one tick there let healthy
+/// coincidences through out of sample; under model mismatch it chose 2 ticks.
+pub const DEFAULT_AGREE_TICKS: u32 = 2;
 
 /// Residual and LSTM detectors fused ([`fusion_rule`], the same code
 /// `propguard_train::detection::fused` measures): a motor is confirmed when
