@@ -237,6 +237,9 @@ pub struct SupervisorConfig {
     pub fused_residual_agree: f64,
     /// Fusion: LSTM log-odds at or above which it agrees with the residual.
     pub fused_lstm_agree: f64,
+    /// Fusion: consecutive ticks of agreement on one motor that confirm it
+    /// (a one-tick agreement false-alarmed in the healthy evaluation hours).
+    pub fused_agree_ticks: u32,
     /// Residual detector threshold (twice the log-likelihood ratio).
     pub residual_threshold: f64,
     /// Evaluations the threshold must hold to confirm a fault.
@@ -260,6 +263,7 @@ impl Default for SupervisorConfig {
             detector: DetectorKind::Residual,
             fused_residual_agree: 12.0,
             fused_lstm_agree: 3.0,
+            fused_agree_ticks: 2,
             residual_threshold: 40.0,
             residual_ticks: 3,
             gyro_noise_rad_s: 0.02,
@@ -447,6 +451,12 @@ impl FileConfig {
         }
         if !(1..=100).contains(&s.residual_ticks) {
             return Err(ConfigError::new("supervisor.residual_ticks", "must be 1..=100"));
+        }
+        if !(1..=100).contains(&s.fused_agree_ticks) {
+            return Err(ConfigError::new(
+                "supervisor.fused_agree_ticks",
+                "must be 1..=100",
+            ));
         }
         if !self.models.dir.is_dir() {
             return Err(ConfigError::new(

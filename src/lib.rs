@@ -73,12 +73,13 @@ pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
     let detector: Box<dyn core::detector::FaultDetector> = match s.detector {
         config::DetectorKind::Residual => Box::new(residual()?),
         config::DetectorKind::Lstm => Box::new(load_lstm(config)?),
-        config::DetectorKind::Fused => Box::new(core::detector::Fused::new(
+        config::DetectorKind::Fused => Box::new(core::detector::Fused::with_rule(
             residual()?,
             load_lstm(config)?,
-            core::detector::FusedRule {
+            core::detector::AgreementRule {
                 residual_agree: s.fused_residual_agree,
                 lstm_agree: s.fused_lstm_agree,
+                ticks: s.fused_agree_ticks,
             },
         )),
     };
