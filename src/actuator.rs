@@ -39,21 +39,26 @@ impl ActuatorBackend for SetActuatorControlTarget {
     }
 
     fn message(&mut self, command: &[f32; MOTOR_COUNT], target: (u8, u8), t_us: u64) -> Option<MavMessage> {
-        if command.iter().any(|c| !c.is_finite() || !(0.0..=1.0).contains(c)) {
-            return None;
-        }
-        let mut controls = [0.0f32; 8];
-        controls[..MOTOR_COUNT].copy_from_slice(command);
-        Some(MavMessage::SET_ACTUATOR_CONTROL_TARGET(
-            dialect::SET_ACTUATOR_CONTROL_TARGET_DATA {
-                time_usec: t_us,
-                controls,
-                group_mlx: 0,
-                target_system: target.0,
-                target_component: target.1,
-            },
-        ))
+        usable(command).then(|| control_target(*command, target, t_us))
     }
+}
+
+/// Every command finite and in [0, 1].
+fn usable(command: &[f32; MOTOR_COUNT]) -> bool {
+    command.iter().all(|c| c.is_finite() && (0.0..=1.0).contains(c))
+}
+
+/// SET_ACTUATOR_CONTROL_TARGET group 0 with `motors` in `controls[0..4]`.
+fn control_target(motors: [f32; MOTOR_COUNT], target: (u8, u8), t_us: u64) -> MavMessage {
+    let mut controls = [0.0f32; 8];
+    controls[..MOTOR_COUNT].copy_from_slice(&motors);
+    MavMessage::SET_ACTUATOR_CONTROL_TARGET(dialect::SET_ACTUATOR_CONTROL_TARGET_DATA {
+        time_usec: t_us,
+        controls,
+        group_mlx: 0,
+        target_system: target.0,
+        target_component: target.1,
+    })
 }
 
 /// SET_ACTUATOR_CONTROL_TARGET group 0 carrying PWM µs, for ArduPilot's Lua bridge.
@@ -75,22 +80,8 @@ impl ActuatorBackend for ArduPilotBridge {
     }
 
     fn message(&mut self, command: &[f32; MOTOR_COUNT], target: (u8, u8), t_us: u64) -> Option<MavMessage> {
-        if command.iter().any(|c| !c.is_finite() || !(0.0..=1.0).contains(c)) {
-            return None;
-        }
-        let mut controls = [0.0f32; 8];
-        for (c, &t) in controls.iter_mut().zip(command) {
-            *c = self.curve.thrust_to_pwm(f64::from(t)).round() as f32;
-        }
-        Some(MavMessage::SET_ACTUATOR_CONTROL_TARGET(
-            dialect::SET_ACTUATOR_CONTROL_TARGET_DATA {
-                time_usec: t_us,
-                controls,
-                group_mlx: 0,
-                target_system: target.0,
-                target_component: target.1,
-            },
-        ))
+        let pwm = command.map(|t| self.curve.thrust_to_pwm(f64::from(t)).round() as f32);
+        usable(command).then(|| control_target(pwm, target, t_us))
     }
 }
 
