@@ -8,8 +8,9 @@
 //!   ATTITUDE_QUATERNION, LOCAL_POSITION_NED and its motor outputs
 //!   (ACTUATOR_OUTPUT_STATUS on PX4, SERVO_OUTPUT_RAW on ArduPilot) at
 //!   `link.stream_hz` (plus EXTENDED_SYS_STATE and POSITION_TARGET_LOCAL_NED
-//!   slower); after each second of vehicle time the measured rates are
-//!   checked and the requests repeated while a stream is below 80 %;
+//!   slower), repeated each second while no attitude arrives; after each
+//!   second of vehicle time the measured rates are checked and the requests
+//!   repeated while a stream is below 80 %;
 //! - ArduPilot: its motor curve parameters ([`MotorCurve::PARAMS`]) are read
 //!   (PARAM_REQUEST_READ, repeated each second until all are in); until then
 //!   its motor outputs are not read and a takeover is refused; then the
@@ -122,6 +123,7 @@ pub async fn run_loop<T: Transport>(
     let mut counts = [0u64; 3];
     let mut window_start: Option<VehicleTime> = None;
     let mut requested = false;
+    let mut last_attitude: Option<Instant> = None;
     let mut flavour = config.flavour;
     report.flavour = flavour;
     let mut outputs = OutputDecoder::new(config.pwm_range_us);
@@ -156,7 +158,12 @@ pub async fn run_loop<T: Transport>(
             let engaged = matches!(core.mode(), Mode::Engaged { .. });
             let _ = link.send(&link::heartbeat(engaged)).await;
             last_heartbeat = Instant::now();
-            if let (false, Some(f)) = (requested, flavour) {
+            // Ask once the flavour is known, and again each second while no
+            // attitude arrives (a request sent before a relay or the
+            // autopilot's link was up is lost).
+            let no_attitude =
+                last_attitude.is_none_or(|t: Instant| Instant::now() - t > Duration::from_secs(2));
+            if let (true, Some(f)) = (!requested || no_attitude, flavour) {
                 for m in request(f) {
                     let _ = link.send(&m).await;
                 }
@@ -255,7 +262,10 @@ pub async fn run_loop<T: Transport>(
             }
         }
         match &message {
-            MavMessage::ATTITUDE_QUATERNION(_) => counts[0] += 1,
+            MavMessage::ATTITUDE_QUATERNION(_) => {
+                counts[0] += 1;
+                last_attitude = Some(Instant::now());
+            }
             MavMessage::LOCAL_POSITION_NED(_) => counts[1] += 1,
             MavMessage::ACTUATOR_OUTPUT_STATUS(_) | MavMessage::SERVO_OUTPUT_RAW(_) => counts[2] += 1,
             _ => {}

@@ -843,3 +843,49 @@ fn a_daemon_stalled_longer_than_the_link_timeout_does_not_call_the_link_lost() {
     );
     assert!(late > 30, "still commanding at the end: {late}");
 }
+
+/// An autopilot that heard the first stream requests too early (before a
+/// relay was up, say) sends only HEARTBEAT: the daemon asks again each
+/// second until attitude arrives, and no more once it does.
+#[test]
+fn stream_requests_are_repeated_while_no_attitude_arrives() {
+    rt().block_on(async {
+        let ap = RawAutopilot::bind().await;
+        let (token, handle) = spawn_loop(ap.addr(), stand_in_core(EngageMode::OnFault), None, None);
+        ap.accept().await;
+        let mut asked_at = Vec::new();
+        let mut buf = vec![0u8; 2048];
+        let start = tokio::time::Instant::now();
+        for step in 0..600u32 {
+            let ms = 10 * (step + 1);
+            // Heartbeats only for 3 s, then a hovering vehicle's streams.
+            let mut out = hover_step(ms, true);
+            if step < 300 {
+                out.retain(|m| matches!(m, MavMessage::HEARTBEAT(_)));
+            }
+            for m in out {
+                ap.send(&frame(AUTOPILOT, &m, None)).await;
+            }
+            let next = start + Duration::from_millis(u64::from(ms));
+            while let Ok(Ok(n)) = tokio::time::timeout_at(next, ap.socket.recv(&mut buf)).await {
+                for (_, m) in decode_all(&buf[..n], None) {
+                    if let MavMessage::COMMAND_LONG(d) = m {
+                        if d.command == dialect::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL
+                            && d.param1 as u32 == dialect::ATTITUDE_QUATERNION_DATA::ID
+                        {
+                            asked_at.push(step);
+                        }
+                    }
+                }
+            }
+        }
+        token.cancel();
+        handle.await.unwrap();
+        eprintln!("ATTITUDE_QUATERNION requested at steps {asked_at:?}");
+        assert!(asked_at.iter().filter(|&&s| s < 300).count() >= 2, "{asked_at:?}");
+        assert!(
+            asked_at.iter().all(|&s| s < 350),
+            "asked again while attitude flows: {asked_at:?}"
+        );
+    });
+}
