@@ -16,7 +16,9 @@
 //! motor it reports stopped ([`Telemetry::MotorOutputs`]`::stopped`, PX4's
 //! output below its PWM minimum) for [`STOPPED_REPORTS`] consecutive reports
 //! while airborne, with another motor still running, is a fault of detector
-//! `autopilot-output`. With `engage = never` faults are only reported.
+//! `autopilot-output`. With `engage = never` faults are only reported. A
+//! second fault that no loaded policy serves is reported (`Unserved`) and
+//! the 3-motor policy flies on: the autopilot could not fly that vehicle.
 
 use nalgebra::Vector3;
 use propguard_core::actuation::ActionMap;
@@ -227,6 +229,16 @@ impl Core {
         self.mode
     }
 
+    /// Forget the `motors`-motor policy (tests: a case no policy serves).
+    #[cfg(test)]
+    pub(crate) fn drop_policy(&mut self, motors: usize) {
+        match motors {
+            4 => self.policies.four = None,
+            3 => self.policies.three = None,
+            _ => self.policies.two = None,
+        }
+    }
+
     /// Take one telemetry sample; returns the vehicle time of a new attitude (time to tick).
     pub fn push(&mut self, sample: &Telemetry) -> Option<VehicleTime> {
         self.assembler.push(sample)
@@ -402,6 +414,13 @@ impl Core {
             }
             _ => {
                 events.push(Event::Unserved { t: state.t, health });
+                if matches!(self.mode, Mode::Engaged { .. }) && self.map.is_some() {
+                    // Already flying a lost motor: handing the vehicle back
+                    // to the autopilot would crash it for sure, so the
+                    // current policy flies on (it may still hold, and the
+                    // second verdict may be wrong).
+                    return;
+                }
                 let reason = format!("no policy serves {health}");
                 events.extend(self.release(state.t, &reason));
             }

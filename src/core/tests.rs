@@ -456,3 +456,33 @@ fn engage_never_reports_both_faults_and_never_commands() {
     assert!(!events.iter().any(|e| matches!(e, Event::Engaged { .. })));
     assert_eq!(c.mode(), Mode::Monitoring);
 }
+
+#[test]
+fn a_second_fault_no_policy_serves_keeps_the_three_motor_policy_flying() {
+    let script = vec![
+        (VehicleTime::from_ms(1000), Fault::MotorLost(Motor::M3)),
+        (VehicleTime::from_ms(2000), Fault::OppositeLost(Motor::M4)),
+    ];
+    let (mut c, _) = core(EngageMode::OnFault, script, 0.0);
+    // No 2-motor policy, as for airframes with only a 3-motor one.
+    let (mut events, mut commands_after) = (Vec::new(), 0);
+    c.drop_policy(2);
+    for ms in (10..=3000).step_by(10) {
+        let t = feed(&mut c, ms, true).unwrap();
+        let out = c.tick(t);
+        if ms > 2000 && out.command.is_some() {
+            commands_after += 1;
+        }
+        events.extend(out.events);
+    }
+    assert!(
+        events.iter().any(|e| matches!(e, Event::Unserved { .. })),
+        "{events:?}"
+    );
+    assert!(
+        !events.iter().any(|e| matches!(e, Event::Released { .. })),
+        "{events:?}"
+    );
+    assert!(matches!(c.mode(), Mode::Engaged { health, .. } if health.working_count() == 3));
+    assert_eq!(commands_after, 100, "the 3-motor policy flies on");
+}
