@@ -263,7 +263,7 @@ impl Default for SupervisorConfig {
             detector: DetectorKind::Residual,
             fused_residual_agree: 12.0,
             fused_lstm_agree: 3.0,
-            fused_agree_ticks: 2,
+            fused_agree_ticks: crate::core::detector::DEFAULT_AGREE_TICKS,
             residual_threshold: 40.0,
             residual_ticks: 3,
             gyro_noise_rad_s: 0.02,

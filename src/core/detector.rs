@@ -158,20 +158,8 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Lstm<C> {
 mod fusion_rule;
 pub use fusion_rule::{Agreement, AgreementRule};
 
-/// The agreement thresholds of the fusion as the config gives them
-/// (`supervisor.fused_residual_agree`, `supervisor.fused_lstm_agree`); the
-/// run length comes from [`Fused::with_rule`] or defaults to
-/// [`DEFAULT_AGREE_TICKS`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct FusedRule {
-    /// Residual score at or above which it agrees.
-    pub residual_agree: f64,
-    /// LSTM log-odds at or above which it agrees.
-    pub lstm_agree: f64,
-}
-
 /// Consecutive ticks of agreement that confirm a motor when the config does
-/// not say. `eval detection --detector fused` (seed 2001 calibration grid,
+/// not say (`supervisor.fused_agree_ticks`' default). `eval detection --detector fused` (seed 2001 calibration grid,
 /// 3.2 healthy h) admits 2 ticks at the config's default thresholds (residual
 /// 12 ≈ 0.3 of its threshold, LSTM 3): one tick there let healthy
 /// coincidences through out of sample; under model mismatch it chose 2 ticks.
@@ -195,20 +183,6 @@ pub struct Fused<C> {
 }
 
 impl<C: WindowClassifier> Fused<C> {
-    /// Fuse `residual` and `lstm` with the thresholds of `rule` and
-    /// [`DEFAULT_AGREE_TICKS`].
-    pub fn new(residual: Residual, lstm: Lstm<C>, rule: FusedRule) -> Fused<C> {
-        Fused::with_rule(
-            residual,
-            lstm,
-            AgreementRule {
-                residual_agree: rule.residual_agree,
-                lstm_agree: rule.lstm_agree,
-                ticks: DEFAULT_AGREE_TICKS,
-            },
-        )
-    }
-
     /// Fuse `residual` and `lstm` with the whole agreement rule.
     pub fn with_rule(residual: Residual, lstm: Lstm<C>, rule: AgreementRule) -> Fused<C> {
         Fused {
