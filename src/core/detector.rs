@@ -353,6 +353,7 @@ mod tests {
             pilot: Pilot::Fc,
             loss: LossKind::Total,
             misalign_ticks: 0,
+            sample_loss: 0.0,
             inertia_scale: 1.15,
             true_lag_s: Some(0.045),
             efficiency_spread: 0.05,

@@ -26,6 +26,7 @@ fn scenario(loss: LossKind, misalign_ticks: i32) -> Scenario {
         pilot: Pilot::Fc,
         loss,
         misalign_ticks,
+        sample_loss: 0.0,
         inertia_scale: 1.0,
         true_lag_s: None,
         efficiency_spread: 0.05,
@@ -308,4 +309,41 @@ fn wind_alone_makes_no_torque_the_model_misses() {
         let rms = (sum_sq[a] / n).sqrt();
         assert!(rms < 1.3, "axis {a}: healthy residual {rms} σ");
     }
+}
+
+#[test]
+fn a_lossy_link_costs_little_latency_and_raises_no_alarm() {
+    // 10 % of the gyro and of the command samples lost, some in bursts of
+    // four: every failure still named, the slowest within 150 ms; a healthy
+    // aggressive minute stays quiet at the default debounce.
+    let mut s = scenario(LossKind::Total, 0);
+    s.sample_loss = 0.1;
+    let mut latencies = vec![];
+    for (i, motor) in Motor::ALL.into_iter().enumerate() {
+        let spec = failure_spec(400 + i as u64, 5.0 + 0.41 * i as f64, motor);
+        let mut det =
+            ResidualDetector::new(nominal_model(), ResidualConfig::default(), Stage::FourToThree).unwrap();
+        let (fault, latency) = detect(&s, &spec, &mut det).expect("detected");
+        assert_eq!(fault, Fault::MotorLost(motor));
+        assert!(latency >= 0.0);
+        latencies.push(latency);
+        let report = det.alignment();
+        assert!(
+            report.samples_bridged > 0 && report.intervals_skipped_gap > 0,
+            "{report:?}"
+        );
+    }
+    latencies.sort_by(f64::total_cmp);
+    eprintln!("10 % loss: latencies {latencies:?} s");
+    assert!(latencies[3] <= 0.15, "{latencies:?}");
+    let healthy = FlightSpec {
+        seed: 410,
+        duration_s: 60.0,
+        first_failed: None,
+        fault: None,
+        detector_on_s: 0.0,
+    };
+    let mut det =
+        ResidualDetector::new(nominal_model(), ResidualConfig::default(), Stage::FourToThree).unwrap();
+    assert_eq!(detect(&s, &healthy, &mut det), None, "{:?}", det.alignment());
 }

@@ -12,9 +12,18 @@
 //! Out-of-order, duplicate and non-finite samples are dropped and counted;
 //! a gap longer than `max_interval_s` between gyro samples is skipped.
 //! A lost command sample leaves a hole in the zero-order hold: the motors
-//! did something the history does not know. [`CommandHistory::largest_hold_us`]
-//! finds such holes (longer than `max_command_gap_s`), and the detector does
-//! not judge the intervals they reach (see [`super::residual`]).
+//! did something the history does not know. A short hole — up to
+//! `max_bridged_hole_s`, two lost samples at 100 Hz — is bridged: the
+//! missing samples are taken on the line between their neighbours, at the
+//! stream's own period (the shortest stamp step seen), and counted
+//! (`samples_bridged`). An autopilot's commands are a smooth controller
+//! output sampled at 100 Hz, so one interpolated 10 ms sample is off by
+//! less than the thrust noise, while holding the old command for 20 ms is
+//! not; and without bridging, 5 % loss left a third of the intervals
+//! unjudged and once delayed a detection to 350 ms. A longer hole stays a
+//! hole: [`CommandHistory::largest_hold_us`] finds it (longer than
+//! `max_command_gap_s`), and the detector does not judge the intervals it
+//! reaches (see [`super::residual`]).
 //! Nothing assumes the two streams run at the same rate.
 //!
 //! A one-tick (10 ms) error in the assumed command delay costs about 100 ms
@@ -64,6 +73,9 @@ pub struct AlignmentReport {
     pub intervals_skipped_command_gap: u64,
     /// Samples dropped as out of order, duplicate or non-finite.
     pub samples_dropped: u64,
+    /// Lost command samples bridged by interpolation.
+    #[serde(default)]
+    pub samples_bridged: u64,
     /// Mean gyro interval evaluated (s).
     pub interval_mean_s: f64,
     /// Standard deviation of the gyro interval (s): the stream's jitter.
@@ -103,20 +115,41 @@ pub struct AlignConfig {
     /// means a sample was lost.
     #[serde(default = "default_max_command_gap_s")]
     pub max_command_gap_s: f64,
+    /// Longest hole between two command samples that is bridged by
+    /// interpolation (s); 0 bridges nothing.
+    #[serde(default = "default_max_bridged_hole_s")]
+    pub max_bridged_hole_s: f64,
+    /// The residual's standard deviation is multiplied by this on intervals
+    /// a bridged command reaches (it is an estimate, not a report).
+    #[serde(default = "default_bridged_std_scale")]
+    pub bridged_std_scale: f64,
+}
+
+fn default_bridged_std_scale() -> f64 {
+    AlignConfig::default().bridged_std_scale
 }
 
 fn default_max_command_gap_s() -> f64 {
     AlignConfig::default().max_command_gap_s
 }
 
+fn default_max_bridged_hole_s() -> f64 {
+    AlignConfig::default().max_bridged_hole_s
+}
+
 impl Default for AlignConfig {
-    /// 35 ms gaps, 25 ms wait, 25 ms command age, 15 ms command holds: for 100 Hz streams.
+    /// 35 ms gaps, 25 ms wait, 25 ms command age, 15 ms command holds, 35 ms
+    /// bridged holes weighed with 1.5x the residual std: for 100 Hz streams.
+    /// The 1.5 was chosen on `eval detection --seed 3001` flights (10 h,
+    /// 5 % and 20 % loss) against 1, 1.25 and 2.
     fn default() -> Self {
         AlignConfig {
             max_interval_s: 0.035,
             max_wait_s: 0.025,
             max_command_age_s: 0.025,
             max_command_gap_s: 0.015,
+            max_bridged_hole_s: 0.035,
+            bridged_std_scale: 1.5,
         }
     }
 }
@@ -130,23 +163,71 @@ const PENDING: usize = 8;
 #[derive(Debug, Clone, Default)]
 pub struct CommandHistory {
     buf: VecDeque<(i64, [f64; MOTOR_COUNT])>,
+    /// Bridged holes: stamps of the samples either side.
+    bridged: VecDeque<(i64, i64)>,
 }
 
 impl CommandHistory {
-    /// Add a command; false (dropped) when out of order, a duplicate stamp, or non-finite.
-    pub fn push(&mut self, c: &CommandSample) -> bool {
+    /// Add a command; `None` (dropped) when out of order, a duplicate stamp,
+    /// or non-finite. A hole of up to `bridge_us` before it, a whole number
+    /// (≥ 2) of the stream's periods long, is first filled with samples on
+    /// the line between its ends; returns how many.
+    pub fn push(&mut self, c: &CommandSample, bridge_us: i64) -> Option<u32> {
         if c.command.iter().any(|v| !v.is_finite()) {
-            return false;
+            return None;
         }
         let t = c.t.as_us() as i64;
-        if self.buf.back().is_some_and(|(last, _)| *last >= t) {
-            return false;
+        let command = c.command.map(|v| v.clamp(0.0, 1.0));
+        let Some(&(last_t, last)) = self.buf.back() else {
+            self.buf.push_back((t, command));
+            return Some(0);
+        };
+        if last_t >= t {
+            return None;
         }
+        let hole = t - last_t;
+        let mut bridged = 0;
+        if hole <= bridge_us {
+            if let Some(period) = self.period_us() {
+                let n = (hole as f64 / period as f64).round() as i64;
+                if n >= 2 && (hole - n * period).abs() * 4 <= period {
+                    for j in 1..n {
+                        let f = j as f64 / n as f64;
+                        let at = last_t + (hole * j) / n;
+                        self.append((at, std::array::from_fn(|m| last[m] + f * (command[m] - last[m]))));
+                        bridged += 1;
+                    }
+                    let oldest = self.buf.front().map_or(last_t, |b| b.0);
+                    while self.bridged.front().is_some_and(|h| h.1 < oldest) {
+                        self.bridged.pop_front();
+                    }
+                    self.bridged.push_back((last_t, t));
+                }
+            }
+        }
+        self.append((t, command));
+        Some(bridged)
+    }
+
+    fn append(&mut self, sample: (i64, [f64; MOTOR_COUNT])) {
         if self.buf.len() == HISTORY {
             self.buf.pop_front();
         }
-        self.buf.push_back((t, c.command.map(|v| v.clamp(0.0, 1.0))));
-        true
+        self.buf.push_back(sample);
+    }
+
+    /// The stream's period: the shortest stamp step in the history (losses
+    /// only lengthen steps), once there are at least four steps.
+    fn period_us(&self) -> Option<i64> {
+        if self.buf.len() < 5 {
+            return None;
+        }
+        let steps = self
+            .buf
+            .iter()
+            .zip(self.buf.iter().skip(1))
+            .map(|(a, b)| b.0 - a.0);
+        steps.filter(|&d| d > 0).min()
     }
 
     /// Stamp of the newest command (µs).
@@ -157,6 +238,15 @@ impl CommandHistory {
     /// Forget everything.
     pub fn clear(&mut self) {
         self.buf.clear();
+        self.bridged.clear();
+    }
+
+    /// Whether a bridged command acts anywhere in `[from_us, to_us]`
+    /// (acting time = stamp + `delay_us`).
+    pub fn bridged_within(&self, from_us: i64, to_us: i64, delay_us: i64) -> bool {
+        self.bridged
+            .iter()
+            .any(|&(a, b)| a + delay_us < to_us && b + delay_us > from_us)
     }
 
     /// Whether empty.
@@ -338,6 +428,17 @@ impl Aligner {
         &self.report
     }
 
+    /// How much less an interval over `[from_us, to_us]` weighs: the
+    /// residual std's multiplier, `bridged_std_scale` where a bridged
+    /// command acts, else 1.
+    pub fn std_scale(&self, from_us: i64, to_us: i64, delay_us: i64) -> f64 {
+        if self.history.bridged_within(from_us, to_us, delay_us) {
+            self.config.bridged_std_scale
+        } else {
+            1.0
+        }
+    }
+
     /// Whether the commands acting over `[from_us, to_us]` are all known: no
     /// hold longer than `max_command_gap_s` (a lost sample). When not, the
     /// caller skips the interval and it is counted here.
@@ -356,8 +457,10 @@ impl Aligner {
     /// Take this tick's samples.
     pub fn push(&mut self, gyro: Option<&GyroSample>, command: Option<&CommandSample>) {
         if let Some(c) = command {
-            if !self.history.push(c) {
-                self.report.samples_dropped += 1;
+            let bridge_us = (self.config.max_bridged_hole_s * 1e6).round() as i64;
+            match self.history.push(c, bridge_us) {
+                Some(bridged) => self.report.samples_bridged += u64::from(bridged),
+                None => self.report.samples_dropped += 1,
             }
         }
         if let Some(g) = gyro {
@@ -460,8 +563,8 @@ mod tests {
     #[test]
     fn motor_lag_mean_matches_the_closed_form() {
         let mut h = CommandHistory::default();
-        h.push(&cmd(0, 0.0));
-        h.push(&cmd(10, 1.0));
+        h.push(&cmd(0, 0.0), 0);
+        h.push(&cmd(10, 1.0), 0);
         let mut lag = MotorLag::default();
         lag.advance(&h, 0, 0, 0.03, 4.0);
         lag.advance(&h, 10_000, 0, 0.03, 4.0);
@@ -477,8 +580,8 @@ mod tests {
     #[test]
     fn a_delay_shifts_the_command_in_time() {
         let mut h = CommandHistory::default();
-        h.push(&cmd(0, 0.0));
-        h.push(&cmd(10, 1.0));
+        h.push(&cmd(0, 0.0), 0);
+        h.push(&cmd(10, 1.0), 0);
         let mut lag = MotorLag::default();
         lag.advance(&h, 0, 5_000, 0.03, 4.0);
         lag.advance(&h, 10_000, 5_000, 0.03, 4.0);
@@ -507,6 +610,29 @@ mod tests {
         // Out of order and duplicate samples are dropped.
         a.push(Some(&gyro(55)), Some(&cmd(60, 0.5)));
         assert_eq!(a.report().samples_dropped, 2);
+    }
+
+    #[test]
+    fn a_short_hole_is_bridged_on_the_line_and_a_long_one_is_left() {
+        let mut h = CommandHistory::default();
+        for ms in [0, 10, 20, 30, 40] {
+            assert_eq!(h.push(&cmd(ms, 0.5), 35_000), Some(0));
+        }
+        // 50 lost: bridged at 0.6 between 0.5 and 0.7.
+        assert_eq!(h.push(&cmd(60, 0.7), 35_000), Some(1));
+        assert_eq!(h.largest_hold_us(40_000, 60_000, 0), Some(10_000));
+        let mid = h.buf[h.acting_at(50_000, 0).unwrap()];
+        assert_eq!(mid.0, 50_000);
+        assert!((mid.1[0] - 0.6).abs() < 1e-12, "{mid:?}");
+        // Two lost: bridged; three lost (40 ms) is more than 35 ms: a hole.
+        assert_eq!(h.push(&cmd(90, 0.7), 35_000), Some(2));
+        assert_eq!(h.push(&cmd(130, 0.7), 35_000), Some(0));
+        assert_eq!(h.largest_hold_us(90_000, 130_000, 0), Some(40_000));
+        // Not a whole number of periods (a stamp off the grid): not bridged.
+        assert_eq!(h.push(&cmd(145, 0.7), 35_000), Some(0));
+        // Bridging off.
+        assert_eq!(h.push(&cmd(165, 0.7), 0), Some(0));
+        assert_eq!(h.push(&cmd(165, 0.7), 35_000), None);
     }
 
     #[test]

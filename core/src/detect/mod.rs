@@ -44,7 +44,7 @@ pub mod window;
 #[cfg(test)]
 mod testplant;
 
-pub use align::{AlignmentReport, CommandSample, GyroSample};
+pub use align::{AlignConfig, AlignmentReport, CommandSample, GyroSample};
 pub use debounce::{DebounceConfig, Debouncer};
 pub use identify::{Identified, Identifier, IdentifyConfig, IdentifyError};
 pub use model::{AxisModel, ResidualModel};

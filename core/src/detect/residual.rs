@@ -155,6 +155,13 @@ impl ResidualDetector {
         if !(config.debounce.threshold.is_finite() && config.debounce.threshold > 0.0) {
             return Err(ResidualError::Config("debounce.threshold"));
         }
+        let a = &config.align;
+        if !(a.max_bridged_hole_s.is_finite() && a.max_bridged_hole_s >= 0.0) {
+            return Err(ResidualError::Config("align.max_bridged_hole_s"));
+        }
+        if !(a.bridged_std_scale.is_finite() && a.bridged_std_scale >= 1.0) {
+            return Err(ResidualError::Config("align.bridged_std_scale (≥ 1)"));
+        }
         if !(config.warmup_s.is_finite() && config.warmup_s >= 0.0) {
             return Err(ResidualError::Config("warmup_s"));
         }
@@ -224,6 +231,19 @@ impl ResidualDetector {
     /// Evaluate one interval; returns its evidence.
     fn evaluate(&mut self, iv: &super::align::Interval) -> Option<Evidence> {
         let m = &self.model;
+        if self.lag.t_us.is_some_and(|t| t < iv.t0_us) {
+            // After a skipped gap the motor state is still at the gap's start:
+            // bring it to the interval's, or the thrust would be the mean over
+            // the gap and the interval together (at 5 % loss with bursts, that
+            // made healthy scores of 1200 where the threshold is 40).
+            self.lag.advance(
+                &self.aligner.history,
+                iv.t0_us,
+                m.command_delay_us(),
+                m.motor_time_constant_s,
+                m.max_thrust_n,
+            );
+        }
         let thrust0 = self.lag.thrust_n;
         let had_state = self.lag.t_us.is_some();
         let mean = self.lag.advance(
@@ -254,7 +274,14 @@ impl ResidualDetector {
         let working = self.stage.working();
         let predicted = x.predict(m, working);
         let measured = iv.accel_rad_s2();
-        let scale = m.nominal_interval_s / dt;
+        // Gyro noise in a finite difference scales as 1/dt, but the model's
+        // own error (wind, mismatch) does not: a long interval (a lost gyro
+        // sample) is weighted as a nominal one, never more (weighted 2x, one
+        // lost sample made healthy scores of 1700 at 5 % loss, threshold 38).
+        let scale = (m.nominal_interval_s / dt).max(1.0)
+            * self
+                .aligner
+                .std_scale(iv.t0_us - settle_us, iv.t1_us, m.command_delay_us());
         let inv_std: [f64; 3] = std::array::from_fn(|a| 1.0 / (m.residual_std_rad_s2[a] * scale));
         let mut entry = Entry::default();
         for a in 0..3 {

@@ -111,14 +111,14 @@ pub struct HeldTick {
     pub held: [f64; MAX_TICKS],
 }
 
-fn raw_config(window: usize) -> ResidualConfig {
+/// `base` with the debounce off: every evaluation's raw evidence.
+fn raw_config(base: &ResidualConfig) -> ResidualConfig {
     ResidualConfig {
-        window_ticks: window,
         debounce: DebounceConfig {
             threshold: f64::MAX,
             ticks: 1,
         },
-        ..ResidualConfig::default()
+        ..*base
     }
 }
 
@@ -126,7 +126,7 @@ fn raw_config(window: usize) -> ResidualConfig {
 pub fn trace(
     scenario: &Scenario,
     model: &ResidualModel,
-    window: usize,
+    base: &ResidualConfig,
     specs: &[FlightSpec],
     quiet: bool,
 ) -> anyhow::Result<Vec<Trace>> {
@@ -134,7 +134,7 @@ pub fn trace(
     let out = specs
         .par_iter()
         .map(|spec| {
-            let mut det = ResidualDetector::new(model.clone(), raw_config(window), stage_of(scenario, spec))?;
+            let mut det = ResidualDetector::new(model.clone(), raw_config(base), stage_of(scenario, spec))?;
             let mut last: Vec<(Option<Motor>, f64)> = Vec::with_capacity(MAX_TICKS);
             let mut tr = Trace {
                 healthy_max: [0.0; MAX_TICKS],

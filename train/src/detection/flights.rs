@@ -22,7 +22,10 @@
 //! The detector's input is the measured body rate and the commands stamped
 //! with the measurement's vehicle time, shifted by `misalign_ticks` ticks
 //! (positive: commands stamped late), and `airborne` from ground contact;
-//! before `detector_on_s` it is fed `airborne = false`.
+//! before `detector_on_s` it is fed `airborne = false`. With `sample_loss`,
+//! gyro and command samples are lost on their own ([`SampleLoss`]) from a
+//! random stream of their own, so a flight is the same flight with and
+//! without loss.
 
 use std::sync::Arc;
 
@@ -82,6 +85,10 @@ pub struct Scenario {
     pub loss: LossKind,
     /// Command stamps shifted by this many 10 ms ticks.
     pub misalign_ticks: i32,
+    /// Telemetry loss: each gyro and each command sample is lost with this
+    /// probability, on its own; one loss in ten starts a burst of 3 more
+    /// (the lossy link of tests/link_faults.rs).
+    pub sample_loss: f64,
     /// The real vehicle's inertia relative to the nominal.
     pub inertia_scale: f64,
     /// The real vehicle's motor time constant (s), if not the nominal.
@@ -93,6 +100,43 @@ pub struct Scenario {
     /// The paper's step scenario instead of random manoeuvres (FC only): take
     /// off to 5 m, +1 m step in Y at t = 10 s, the fault at t = 10 s.
     pub paper_step: bool,
+}
+
+/// Loss of one telemetry stream's samples: independent, and in bursts.
+#[derive(Debug, Clone, Copy)]
+pub struct SampleLoss {
+    probability: f64,
+    burst_left: u32,
+}
+
+impl SampleLoss {
+    /// Probability that a loss starts a burst.
+    pub const BURST_PROBABILITY: f64 = 0.1;
+    /// Samples more a burst loses.
+    pub const BURST: u32 = 3;
+
+    /// Each sample lost with `probability` (clamped to [0, 1]).
+    pub fn new(probability: f64) -> SampleLoss {
+        SampleLoss {
+            probability: probability.clamp(0.0, 1.0),
+            burst_left: 0,
+        }
+    }
+
+    /// Whether the next sample is lost.
+    pub fn lost(&mut self, rng: &mut impl Rng) -> bool {
+        if self.burst_left > 0 {
+            self.burst_left -= 1;
+            return true;
+        }
+        if self.probability > 0.0 && rng.gen_bool(self.probability) {
+            if rng.gen_bool(Self::BURST_PROBABILITY) {
+                self.burst_left = Self::BURST;
+            }
+            return true;
+        }
+        false
+    }
 }
 
 /// One flight to fly.
@@ -263,6 +307,9 @@ impl Scenario {
         let mut sim = Sim::new(config)?;
         let ticks = (spec.duration_s * 100.0).round() as usize;
         let misalign_us = i64::from(self.misalign_ticks) * 10_000;
+        let mut loss_rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x1055);
+        let mut gyro_loss = SampleLoss::new(self.sample_loss);
+        let mut command_loss = SampleLoss::new(self.sample_loss);
         let mut emit = |sim: &Sim,
                         m: &propguard_sitl::sim::Measurement,
                         target: &Vector3<f64>,
@@ -271,12 +318,14 @@ impl Scenario {
             let on = m.t_s >= spec.detector_on_s - 1e-9;
             let stamp = (t.as_us() as i64 + misalign_us).max(0) as u64;
             let q = m.attitude.quaternion();
+            let gyro_lost = gyro_loss.lost(&mut loss_rng);
+            let command_lost = command_loss.lost(&mut loss_rng);
             let input = ResidualInput {
-                gyro: Some(GyroSample {
+                gyro: (!gyro_lost).then_some(GyroSample {
                     t,
                     rate_body_rad_s: m.rate_body_rad_s.into(),
                 }),
-                command: Some(CommandSample {
+                command: (!command_lost).then_some(CommandSample {
                     t: VehicleTime::from_us(stamp),
                     command,
                 }),

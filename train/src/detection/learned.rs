@@ -754,6 +754,7 @@ pub fn default_scenario(
         pilot,
         loss: super::flights::LossKind::Total,
         misalign_ticks: 0,
+        sample_loss: 0.0,
         inertia_scale: 1.0,
         true_lag_s: None,
         efficiency_spread: 0.05,

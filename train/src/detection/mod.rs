@@ -29,7 +29,8 @@
 //! Scenario switches for the robustness cases: `--loss
 //! total|partial|gradual` (partial keeps 50 %; gradual ramps to zero over
 //! 0.5 s), `--misalign-ticks N` (command stamps N ticks late; negative
-//! early), `--inertia-scale`, `--lag-s` (the real vehicle differs from the
+//! early), `--sample-loss P` (gyro and command samples lost, in bursts),
+//! `--inertia-scale`, `--lag-s` (the real vehicle differs from the
 //! airframe), `--efficiency-spread` (±5 % per motor by default).
 
 pub mod campaign;
@@ -43,7 +44,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
-use propguard_core::detect::{DebounceConfig, ResidualConfig, ResidualModel};
+use propguard_core::detect::{AlignConfig, DebounceConfig, ResidualConfig, ResidualModel};
 use propguard_core::Airframe;
 use serde::Serialize;
 
@@ -155,6 +156,15 @@ pub struct DetectionArgs {
     /// Command stamps this many 10 ms ticks late (negative: early).
     #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
     pub misalign_ticks: i32,
+    /// Telemetry loss: each gyro and command sample lost with this probability (bursts of 4 in 10 % of losses).
+    #[arg(long, default_value_t = 0.0)]
+    pub sample_loss: f64,
+    /// Longest lost-command hole bridged by interpolation (ms; 0: none, the old command held and not judged).
+    #[arg(long, default_value_t = AlignConfig::default().max_bridged_hole_s * 1e3)]
+    pub bridge_ms: f64,
+    /// The residual std's multiplier on intervals a bridged command reaches.
+    #[arg(long, default_value_t = AlignConfig::default().bridged_std_scale)]
+    pub bridged_std_scale: f64,
     /// The real vehicle's inertia relative to the airframe's.
     #[arg(long, default_value_t = 1.0)]
     pub inertia_scale: f64,
@@ -295,6 +305,14 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     );
     anyhow::ensure!(args.threshold_margin >= 1.0, "--threshold-margin must be ≥ 1");
     anyhow::ensure!(
+        args.bridge_ms.is_finite() && (0.0..=100.0).contains(&args.bridge_ms),
+        "--bridge-ms must be in [0, 100]"
+    );
+    anyhow::ensure!(
+        (0.0..0.5).contains(&args.sample_loss),
+        "--sample-loss must be in [0, 0.5)"
+    );
+    anyhow::ensure!(
         args.inertia_scale.is_finite() && args.inertia_scale > 0.0,
         "--inertia-scale must be > 0"
     );
@@ -327,6 +345,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         pilot,
         loss,
         misalign_ticks: args.misalign_ticks,
+        sample_loss: args.sample_loss,
         inertia_scale: args.inertia_scale,
         true_lag_s: args.lag_s,
         efficiency_spread: args.efficiency_spread,
@@ -370,19 +389,27 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     let cal_flights = args.calibration_flights.unwrap_or((args.flights / 2).max(100));
     let cal_hours = args.calibration_hours.unwrap_or(args.healthy_hours);
     let cal_specs = scenario.specs(calibration_seed, cal_flights, cal_hours);
-    let traces = campaign::trace(&scenario, &model, args.window, &cal_specs, quiet)?;
+    let base = ResidualConfig {
+        window_ticks: args.window,
+        align: AlignConfig {
+            max_bridged_hole_s: args.bridge_ms * 1e-3,
+            bridged_std_scale: args.bridged_std_scale,
+            ..AlignConfig::default()
+        },
+        ..ResidualConfig::default()
+    };
+    let traces = campaign::trace(&scenario, &model, &base, &cal_specs, quiet)?;
     let margin = args.threshold_margin;
     let choice = campaign::choose(&traces, |m| (m * margin).max(10.0));
     drop(traces);
 
     // 3. Evaluation.
     let config = ResidualConfig {
-        window_ticks: args.window,
         debounce: DebounceConfig {
             threshold: choice.threshold,
             ticks: choice.ticks,
         },
-        ..ResidualConfig::default()
+        ..base
     };
     let specs = scenario.specs(args.seed, args.flights, args.healthy_hours);
     if args.detector == DetectorArg::Fused {
@@ -563,6 +590,9 @@ fn summarize(
             "paper_step": scenario.paper_step,
             "loss": format!("{:?}", scenario.loss),
             "misalign_ticks": scenario.misalign_ticks,
+            "sample_loss": scenario.sample_loss,
+            "bridge_ms": args.bridge_ms,
+            "bridged_std_scale": args.bridged_std_scale,
             "inertia_scale": scenario.inertia_scale,
             "lag_s": scenario.true_lag_s,
             "efficiency_spread": scenario.efficiency_spread,

@@ -281,16 +281,20 @@ fn posterior_is_a_probability() {
 }
 
 /// Lost command samples (a lossy link: 20 % lost, some in bursts of three)
-/// leave the motors' thrust unknown for a few time constants; those
-/// intervals are not judged. Judged anyway (the check switched off), the
-/// same healthy flight scores far higher — the false alarm a 20 %-loss link
-/// caused through MAVLink (tests/link_faults.rs).
+/// leave the motors' thrust unknown for a few time constants. Holes of one
+/// or two samples are bridged on the line between their neighbours; the
+/// intervals longer holes reach are not judged. Judged anyway (the check and
+/// the bridge switched off: the old command held), the same healthy flight
+/// scores far higher — the false alarm a 20 %-loss link caused through
+/// MAVLink (tests/link_faults.rs). Bridged, it scores no higher than guarded
+/// alone and judges more of the flight.
 #[test]
-fn intervals_after_a_lost_command_are_not_judged() {
-    let fly = |max_command_gap_s: f64| {
+fn intervals_after_a_lost_command_are_bridged_or_not_judged() {
+    let fly = |max_command_gap_s: f64, max_bridged_hole_s: f64| {
         let mut plant = Plant::new(Airframe::paper(), 7);
         let mut config = ResidualConfig::default();
         config.align.max_command_gap_s = max_command_gap_s;
+        config.align.max_bridged_hole_s = max_bridged_hole_s;
         let mut det = ResidualDetector::new(nominal(), config, Stage::FourToThree).unwrap();
         let mut rng = crate::detect::testplant::Rng::new(5);
         let (mut burst, mut max_score, mut alarms) = (0, 0.0f64, 0);
@@ -311,19 +315,66 @@ fn intervals_after_a_lost_command_are_not_judged() {
         }
         (max_score, alarms, *det.alignment())
     };
-    let (guarded, alarms, report) = fly(ResidualConfig::default().align.max_command_gap_s);
+    let gap = ResidualConfig::default().align.max_command_gap_s;
+    let (guarded, alarms, report) = fly(gap, 0.0);
     assert_eq!(alarms, 0, "false alarm with the guard: {report:?}");
     assert!(guarded < 40.0, "max score {guarded}");
     assert!(report.intervals_skipped_command_gap > 1000, "{report:?}");
     assert!(report.intervals_evaluated > 2000, "{report:?}");
-    let (unguarded, unguarded_alarms, _) = fly(1.0);
+    let bridge = ResidualConfig::default().align.max_bridged_hole_s;
+    let (bridged, bridged_alarms, bridged_report) = fly(gap, bridge);
+    assert_eq!(bridged_alarms, 0, "false alarm bridged: {bridged_report:?}");
+    assert!(bridged_report.samples_bridged > 500, "{bridged_report:?}");
+    let judged = |r: &AlignmentReport| r.intervals_evaluated - r.intervals_skipped_command_gap;
+    assert!(
+        judged(&bridged_report) > judged(&report) + 1000,
+        "bridging should judge more: {bridged_report:?} vs {report:?}"
+    );
+    let (unguarded, unguarded_alarms, _) = fly(1.0, 0.0);
     eprintln!(
         "20 % commands lost: max score {guarded:.1} guarded ({alarms} alarm ticks, {} intervals not judged), \
-         {unguarded:.1} unguarded ({unguarded_alarms} alarm ticks)",
-        report.intervals_skipped_command_gap
+         {bridged:.1} bridged ({} not judged, {} samples bridged), {unguarded:.1} unguarded ({unguarded_alarms} alarm ticks)",
+        report.intervals_skipped_command_gap,
+        bridged_report.intervals_skipped_command_gap,
+        bridged_report.samples_bridged,
+    );
+    assert!(
+        bridged < 1.5 * guarded,
+        "bridging should not cost: max score {bridged} vs {guarded}"
     );
     assert!(
         unguarded > 2.0 * guarded,
         "judging intervals after lost commands should cost: max score {unguarded} vs {guarded}"
     );
+}
+
+/// Lost gyro samples: a single one makes a 20 ms interval; a burst makes a
+/// gap, skipped. After the gap the motor state must be brought to the next
+/// interval's start — it once stayed at the gap's start, the thrust was the
+/// mean over gap and interval together, and 20 % gyro loss made healthy
+/// scores of 130 here (1200 in the FC campaigns) where the threshold is 40.
+#[test]
+fn lost_gyro_samples_raise_no_healthy_score() {
+    let fly = |p: f64| {
+        let mut plant = Plant::new(Airframe::paper(), 7);
+        let mut det =
+            ResidualDetector::new(nominal(), ResidualConfig::default(), Stage::FourToThree).unwrap();
+        let mut rng = crate::detect::testplant::Rng::new(5);
+        let mut max_score = 0.0f64;
+        for _ in 0..6000 {
+            let (mut input, now) = plant.tick();
+            if rng.uniform() < p {
+                input.gyro = None;
+            }
+            det.update(&input, now);
+            max_score = max_score.max(det.last_evidence().map_or(0.0, |e| e.score));
+        }
+        (max_score, *det.alignment())
+    };
+    let (clean, _) = fly(0.0);
+    let (lossy, report) = fly(0.2);
+    eprintln!("max healthy score: {clean:.1} clean, {lossy:.1} with 20 % gyro loss; {report:?}");
+    assert!(report.intervals_skipped_gap > 10, "no gap was made: {report:?}");
+    assert!(report.interval_max_s > 0.025, "no long interval: {report:?}");
+    assert!(lossy < 1.5 * clean.max(10.0), "{lossy} vs {clean}");
 }
