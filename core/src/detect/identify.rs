@@ -13,10 +13,13 @@
 //! intervals earlier, correlated with the current ones through the dynamics
 //! but not with the current gyro noise ([`IdentifyConfig::instrumental`]).
 //! [`Identifier::solve`] picks the candidate with the smallest roll and
-//! pitch residual (lag and delay chosen by fit), solves each axis
-//! regularized towards the nominal model (a prior worth
-//! `prior_samples` intervals, so that a poorly excited coefficient stays
-//! nominal), clamps every coefficient into physical bounds (inertia within
+//! pitch residual (lag and delay chosen by fit), solves each axis as the
+//! posterior mean under a Gaussian prior centred on the nominal model
+//! ([`PriorStd`], weighed against the nominal residual noise), so that a
+//! coefficient the flight did not excite stays nominal however long the
+//! flight — a hover says little about the rigid-body coupling or the yaw
+//! inertia, and a model fitted there must still hold in a spinning
+//! three-motor flight — clamps every coefficient into physical bounds (inertia within
 //! `inertia_scale_bounds` of nominal, |coupling| ≤ 1, …) and takes the
 //! healthy residual's standard deviation from the fit.
 //!
@@ -48,8 +51,8 @@ pub struct IdentifyConfig {
     pub delay_max_s: f64,
     /// Step of the delay grid (s).
     pub delay_step_s: f64,
-    /// Weight of the nominal model as a prior, in intervals' worth of data.
-    pub prior_samples: f64,
+    /// Prior standard deviations of the coefficients around the nominal ones.
+    pub prior_std: PriorStd,
     /// Identified inertia stays within these factors of nominal.
     pub inertia_scale_bounds: [f64; 2],
     /// Fewest intervals for a solution.
@@ -69,7 +72,7 @@ pub struct IdentifyConfig {
 
 impl Default for IdentifyConfig {
     /// Lag 10–120 ms in 2.5 ms steps, delay −20…+20 ms in 2.5 ms steps,
-    /// prior worth 20 intervals, inertia within ×0.5…×2, at least 1,000 intervals (10 s).
+    /// the default [`PriorStd`], inertia within ×0.5…×2, at least 1,000 intervals (10 s).
     fn default() -> Self {
         IdentifyConfig {
             lag_min_s: 0.010,
@@ -78,13 +81,57 @@ impl Default for IdentifyConfig {
             delay_min_s: -0.015,
             delay_max_s: 0.015,
             delay_step_s: 0.00125,
-            prior_samples: 20.0,
+            prior_std: PriorStd::default(),
             inertia_scale_bounds: [0.5, 2.0],
             min_samples: 1000,
             warmup_s: 0.15,
             instrumental: true,
             align: AlignConfig::default(),
         }
+    }
+}
+
+/// How far each coefficient may plausibly be from the nominal model, as the
+/// standard deviation of a Gaussian prior. Against the nominal residual
+/// noise σ it adds `σ²/std²` to the normal equations' diagonal: the data
+/// move a coefficient only as far as they carry information about it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PriorStd {
+    /// Inverse inertia, relative to nominal.
+    pub inv_inertia_rel: f64,
+    /// Rigid-body coupling coefficient (dimensionless).
+    pub coupling: f64,
+    /// Damping (1/s).
+    pub damping_per_s: f64,
+    /// Rotor coefficient, relative to nominal (at least 1e-4 absolute).
+    pub rotor_rel: f64,
+    /// Constant angular-acceleration bias (rad/s²).
+    pub bias_rad_s2: f64,
+}
+
+impl Default for PriorStd {
+    /// Inertia ±30 %, coupling ±0.3, damping ±1 /s, rotor ±100 %, bias ±1 rad/s².
+    fn default() -> Self {
+        PriorStd {
+            inv_inertia_rel: 0.3,
+            coupling: 0.3,
+            damping_per_s: 1.0,
+            rotor_rel: 1.0,
+            bias_rad_s2: 1.0,
+        }
+    }
+}
+
+impl PriorStd {
+    /// The standard deviations of axis coefficients `nominal` (regressor order).
+    fn of(&self, nominal: &[f64; REGRESSORS]) -> [f64; REGRESSORS] {
+        [
+            self.inv_inertia_rel * nominal[0].abs(),
+            self.coupling,
+            self.damping_per_s,
+            self.rotor_rel * nominal[3].abs().max(1e-4),
+            self.bias_rad_s2,
+        ]
     }
 }
 
@@ -405,15 +452,17 @@ impl Identifier {
     }
 
     fn ridge(&self, c: &Candidate, a: usize) -> SVector<f64, REGRESSORS> {
-        let n = self.samples.max(1) as f64;
-        let prior = SVector::<f64, REGRESSORS>::from(self.nominal.axes[a].to_array());
+        let nominal = self.nominal.axes[a].to_array();
+        let prior = SVector::<f64, REGRESSORS>::from(nominal);
+        let noise_var = self.nominal.residual_std_rad_s2[a].powi(2);
+        let std = self.config.prior_std.of(&nominal);
         let (mut lhs, mut rhs) = if self.config.instrumental && a < 2 {
             (c.zx[a], c.zy[a])
         } else {
             (c.xtx[a], c.xty[a])
         };
         for j in 0..REGRESSORS {
-            let d = (c.xtx[a][(j, j)] / n).max(1e-12) * self.config.prior_samples;
+            let d = noise_var / std[j].max(1e-12).powi(2);
             lhs[(j, j)] += d;
             rhs[j] += d * prior[j];
         }
