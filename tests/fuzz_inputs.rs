@@ -1208,6 +1208,7 @@ fn target_daemon_loop(cases: u32, random: bool) -> Outcome {
             link_timeout: Duration::from_millis(500),
             flavour: Some(Flavour::Px4),
             pwm_range_us: (1000.0, 2000.0),
+            model_file: None,
         };
         let report = rt().block_on(async {
             tokio::time::timeout(
@@ -1384,7 +1385,7 @@ fn fuzz_core_telemetry() {
 // ================================================================ target: the TOML config loader
 
 /// Every key of the config file, by section ("" is the top level).
-const CONFIG_KEYS: [(&str, &[&str]); 5] = [
+const CONFIG_KEYS: [(&str, &[&str]); 6] = [
     ("", &["airframe"]),
     (
         "link",
@@ -1399,6 +1400,9 @@ const CONFIG_KEYS: [(&str, &[&str]); 5] = [
             "link_timeout_ms",
             "reclaim_after_ms",
             "stream_hz",
+            "autopilot",
+            "pwm_min_us",
+            "pwm_max_us",
             "max_inbound_per_s",
             "require_signing",
         ],
@@ -1421,6 +1425,7 @@ const CONFIG_KEYS: [(&str, &[&str]); 5] = [
             "predict_ms",
         ],
     ),
+    ("identify", &["enabled", "file", "solve_every_s", "until_s"]),
     ("log", &["format", "record"]),
 ];
 
@@ -1595,7 +1600,10 @@ fn apply(text: &str, edits: &[Edit]) -> String {
 fn example_config() -> String {
     let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/propguard.toml"))
         .expect("systemd/propguard.toml");
-    let text = text.replace("\"/opt/propguard/onnx\"", "\"onnx\"");
+    let text = text.replace("\"/opt/propguard/onnx\"", "\"onnx\"").replace(
+        "\"/var/lib/propguard/identified-model.json\"",
+        "\"identified-model.json\"",
+    );
     assert!(text.contains("\nsigning_key = ") && text.contains("\nrequire_signing = true"));
     text.replace("\nsigning_key = ", "\n# signing_key = ")
         .replace("\nrequire_signing = true", "\nrequire_signing = false")
