@@ -529,6 +529,12 @@ impl Aligner {
         }))
     }
 
+    /// The command delay the model assumes from now on (reported only: the
+    /// delay is an argument of [`Aligner::next`]).
+    pub fn set_command_delay(&mut self, command_delay_s: f64) {
+        self.report.command_delay_s = command_delay_s;
+    }
+
     /// Forget the gyro samples (keep commands): after the ground or a gap.
     pub fn restart_gyro(&mut self) {
         self.last_gyro = None;

@@ -201,6 +201,19 @@ impl ResidualDetector {
         &self.model
     }
 
+    /// Use `model` from now on (an in-flight identification's result). The
+    /// streams and the motor thrust state are kept — thrust is a physical
+    /// quantity, whatever lag the model assumes — so there is no warm-up;
+    /// the window (scored with the old model) and the debounce run start
+    /// again. A confirmed verdict stays latched.
+    pub fn set_model(&mut self, model: ResidualModel) -> Result<(), ResidualError> {
+        model.validate()?;
+        self.aligner.set_command_delay(model.command_delay_s);
+        self.model = model;
+        self.clear_window();
+        Ok(())
+    }
+
     /// The settings in use.
     pub fn config(&self) -> &ResidualConfig {
         &self.config
