@@ -24,6 +24,9 @@
 #   AIRFRAME         daemon airframe (preset or TOML; default
 #                    airframes/ardupilot_quadx.toml; empty: the CONFIG file's).
 #   AUTOPILOT        daemon --autopilot (default ardupilot; empty: none given).
+#   IDENTIFY_FILE    the daemon's identified residual model, kept across runs
+#                    like on one vehicle (default $OUT/identified-model.json;
+#                    empty: none).
 #   RETRIES          reruns of a run whose ArduPilot died before the failure
 #                    was injected (default 1; SITL rarely dies at boot).
 #   POST_S           seconds watched after a failure (default 12).
@@ -62,6 +65,7 @@ PYTHON=${PYTHON:-$REPO/target/pyenv/bin/python}
 [[ -x "$PYTHON" ]] || PYTHON=$(scripts/python-env.sh --tests-only)
 "$PYTHON" -c 'import pymavlink' || { echo "$PYTHON has no pymavlink" >&2; exit 2; }
 OUT=${OUT:-$REPO/out/ardupilot-sitl}
+IDENTIFY_FILE=${IDENTIFY_FILE-$OUT/identified-model.json}
 DAEMON_ARGS=${DAEMON_ARGS-"--engage never"}
 CONFIG=${CONFIG:-}
 AIRFRAME=${AIRFRAME-$REPO/airframes/ardupilot_quadx.toml}
@@ -161,6 +165,7 @@ EOF
     [[ -n $CONFIG ]] && dargs+=(--config "$CONFIG")
     [[ -n $AIRFRAME ]] && dargs+=(--airframe "$AIRFRAME")
     [[ -n $AUTOPILOT ]] && dargs+=(--autopilot "$AUTOPILOT")
+    [[ -n $IDENTIFY_FILE ]] && dargs+=(--identify-file "$IDENTIFY_FILE")
     # shellcheck disable=SC2086
     "$PROPGUARD" "${dargs[@]}" $DAEMON_ARGS >"$OUT/$tag.daemon.log" 2>&1 &
     dmn=$!; PIDS+=("$dmn")

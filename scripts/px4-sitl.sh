@@ -19,6 +19,9 @@
 # (ORT_DYLIB_PATH, default scripts/ort-path.sh).
 # Prints one JSON line per run and a summary JSON line last; OUT (default
 # out/px4-sitl) keeps every run's PX4 console, daemon log and JSON.
+# IDENTIFY_FILE (default $OUT/identified-model.json; empty: none) is the
+# daemon's identified residual model, kept across the runs like on one
+# vehicle: delete it to start from the airframe's nominal model.
 #
 # Wiring (all loopback):
 #   PX4 onboard link  udp 14580 (listens) -> 14540  <-> tap (this script's
@@ -44,6 +47,9 @@ OUT=${OUT:-$REPO/out/px4-sitl}
 AIRFRAME=${AIRFRAME:-$REPO/airframes/px4_sih_quadx.toml}
 DAEMON_ARGS=${DAEMON_ARGS:-}
 mkdir -p "$OUT"
+IDENTIFY_FILE=${IDENTIFY_FILE-$OUT/identified-model.json}
+IDENTIFY_ARGS=()
+[[ -n $IDENTIFY_FILE ]] && IDENTIFY_ARGS=(--identify-file "$IDENTIFY_FILE")
 RUNS=("$@")
 [[ ${#RUNS[@]} -gt 0 ]] || RUNS=(healthy:60 fail:1:20 fail:2:20 fail:3:20 fail:4:20)
 
@@ -290,7 +296,7 @@ for run in "${RUNS[@]}"; do
   px4=$!; PIDS+=("$px4")
   sleep 3
   "$PROPGUARD" run --connect udp:127.0.0.1:14541 --engage never --airframe "$AIRFRAME" \
-      --log-format json $DAEMON_ARGS >"$OUT/$tag.daemon.log" 2>&1 &
+      --log-format json "${IDENTIFY_ARGS[@]}" $DAEMON_ARGS >"$OUT/$tag.daemon.log" 2>&1 &
   dmn=$!; PIDS+=("$dmn")
   set +e
   "$PYTHON" "$TMP/mission.py" "$kind" "$motor" "$hover" 14540 14541 \

@@ -2,7 +2,9 @@
 //! detector, supervisor, policy inference through ONNX Runtime, control
 //! map) on synthetic hover telemetry, in `always` mode so that every tick
 //! runs the 4-motor policy; `--detector lstm|fused` adds an LSTM window per
-//! tick. Prints `{"tick_us": {"p50","p99","max"}, "ticks", "rss_mb", "detector"}`.
+//! tick; the in-flight identification runs as in the daemon (`--no-identify`
+//! leaves it out). Prints `{"tick_us": {"p50","p99","max"}, "ticks",
+//! "rss_mb", "detector", "identify"}`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -31,6 +33,9 @@ pub struct BenchArgs {
     /// The fault detector to time (lstm and fused run an LSTM window every tick).
     #[arg(long, value_enum, default_value = "residual")]
     pub detector: DetectorKind,
+    /// Without the in-flight identification of the residual model (on by default, as in the daemon).
+    #[arg(long)]
+    pub no_identify: bool,
 }
 
 /// Resident set size of this process (MB), from /proc.
@@ -48,6 +53,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
     file.models.ort_lib = args.ort_lib.clone();
     file.supervisor.engage = EngageMode::Always;
     file.supervisor.detector = args.detector;
+    file.identify.enabled = !args.no_identify;
     let config = file.validate()?;
     let mut core = crate::build_core(&config)?;
     core.push(&Telemetry::Status {
@@ -96,6 +102,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
         "tick_us": {"p50": q(0.5), "p99": q(0.99), "max": times[times.len() - 1]},
         "ticks": times.len(),
         "detector": format!("{:?}", args.detector).to_lowercase(),
+        "identify": !args.no_identify,
         "rss_mb": rss_mb(),
     }))
 }

@@ -67,6 +67,12 @@ pub struct RunArgs {
     /// Decision record, JSON lines (overrides log.record).
     #[arg(long, value_name = "FILE")]
     pub record: Option<PathBuf>,
+    /// Where this vehicle's identified residual model is kept (overrides identify.file).
+    #[arg(long, value_name = "FILE")]
+    pub identify_file: Option<PathBuf>,
+    /// No in-flight identification of the residual model (identify.enabled = false).
+    #[arg(long)]
+    pub no_identify: bool,
 }
 
 impl RunArgs {
@@ -108,6 +114,12 @@ impl RunArgs {
         }
         if let Some(r) = &self.record {
             f.log.record = Some(r.clone());
+        }
+        if let Some(p) = &self.identify_file {
+            f.identify.file = Some(p.clone());
+        }
+        if self.no_identify {
+            f.identify.enabled = false;
         }
         f.validate()
     }

@@ -272,6 +272,31 @@ impl Default for SupervisorConfig {
     }
 }
 
+/// `[identify]`: the residual model learnt in flight (`core::identification`).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IdentifyConfig {
+    /// Identify the vehicle's residual model from its healthy flight.
+    pub enabled: bool,
+    /// Where the identified model is saved, and read at start (none: not kept).
+    pub file: Option<PathBuf>,
+    /// Solve after this much new airborne data (s).
+    pub solve_every_s: f64,
+    /// Stop after this much data in one run (s).
+    pub until_s: f64,
+}
+
+impl Default for IdentifyConfig {
+    fn default() -> Self {
+        IdentifyConfig {
+            enabled: true,
+            file: None,
+            solve_every_s: 20.0,
+            until_s: 300.0,
+        }
+    }
+}
+
 /// `[log]`.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -303,6 +328,8 @@ pub struct FileConfig {
     pub models: ModelsConfig,
     /// `[supervisor]`.
     pub supervisor: SupervisorConfig,
+    /// `[identify]`.
+    pub identify: IdentifyConfig,
     /// `[log]`.
     pub log: LogConfig,
 }
@@ -322,6 +349,8 @@ pub struct Config {
     pub models: ModelsConfig,
     /// `[supervisor]`.
     pub supervisor: SupervisorConfig,
+    /// `[identify]`.
+    pub identify: IdentifyConfig,
     /// `[log]`.
     pub log: LogConfig,
 }
@@ -444,6 +473,13 @@ impl FileConfig {
             ),
             ("supervisor.fused_lstm_agree", s.fused_lstm_agree, -20.0, 100.0),
             ("supervisor.gyro_noise_rad_s", s.gyro_noise_rad_s, 1e-4, 1.0),
+            (
+                "identify.solve_every_s",
+                self.identify.solve_every_s,
+                10.0,
+                3600.0,
+            ),
+            ("identify.until_s", self.identify.until_s, 10.0, 86_400.0),
         ] {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
                 return Err(ConfigError::new(field, format!("{v} is outside {lo}..={hi}")));
@@ -474,6 +510,18 @@ impl FileConfig {
                 ),
             ));
         }
+        if let Some(f) = &self.identify.file {
+            let parent = f
+                .parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .unwrap_or(Path::new("."));
+            if !parent.is_dir() || f.is_dir() {
+                return Err(ConfigError::new(
+                    "identify.file",
+                    format!("{}: not a file in an existing folder", f.display()),
+                ));
+            }
+        }
         Ok(Config {
             airframe,
             connect,
@@ -481,6 +529,7 @@ impl FileConfig {
             link: self.link,
             models: self.models,
             supervisor: self.supervisor,
+            identify: self.identify,
             log: self.log,
         })
     }

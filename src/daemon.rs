@@ -38,7 +38,7 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::MessageData;
-use propguard_core::detect::VehicleTime;
+use propguard_core::detect::{Identified, VehicleTime};
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
@@ -46,6 +46,7 @@ use crate::actuator::{ActuatorBackend, ArduPilotBridge};
 use crate::autopilot::{self, Flavour, MotorCurve, OutputDecoder, OutputUnits};
 use crate::core::supervisor::{Core, Event, Mode};
 use crate::link::{self, LinkCounts, MavLink, Transport};
+use crate::model_file::ModelFile;
 use crate::notify::Notifier;
 
 /// What a run did (for tests and the exit summary).
@@ -67,6 +68,8 @@ pub struct RunReport {
     pub stream_hz: [f64; 3],
     /// Last vehicle time seen.
     pub last_t: VehicleTime,
+    /// The last residual model identified in flight and put in use.
+    pub identified: Option<Identified>,
 }
 
 /// Where the decision record goes.
@@ -79,7 +82,7 @@ const FAST_STREAMS: [u32; 2] = [
 ];
 
 /// Settings of the loop (from the config's `[link]`).
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct LoopConfig {
     /// Requested fast-stream rate (Hz).
     pub stream_hz: f64,
@@ -91,6 +94,8 @@ pub struct LoopConfig {
     pub flavour: Option<Flavour>,
     /// PX4's PWM range of its reported motor outputs (µs).
     pub pwm_range_us: (f64, f64),
+    /// Where an identified residual model is saved (none: not kept).
+    pub model_file: Option<ModelFile>,
 }
 
 /// Run the loop until `shutdown`.
@@ -207,7 +212,16 @@ pub async fn run_loop<T: Transport>(
         let Some(message) = message else {
             // Receive timeout: tick what is waiting.
             if let Some(t) = untick.take() {
-                tick(&mut core, t, &mut link, &mut *actuator, &mut report, &mut record).await;
+                tick(
+                    &mut core,
+                    t,
+                    &mut link,
+                    &mut *actuator,
+                    &mut report,
+                    &mut record,
+                    config.model_file.as_ref(),
+                )
+                .await;
             }
             continue;
         };
@@ -281,6 +295,7 @@ pub async fn run_loop<T: Transport>(
                         &mut *actuator,
                         &mut report,
                         &mut record,
+                        config.model_file.as_ref(),
                     )
                     .await;
                 }
@@ -315,7 +330,16 @@ pub async fn run_loop<T: Transport>(
         if let crate::core::state::Telemetry::MotorOutputs { t, .. } = sample {
             if untick == Some(t) {
                 untick = None;
-                tick(&mut core, t, &mut link, &mut *actuator, &mut report, &mut record).await;
+                tick(
+                    &mut core,
+                    t,
+                    &mut link,
+                    &mut *actuator,
+                    &mut report,
+                    &mut record,
+                    config.model_file.as_ref(),
+                )
+                .await;
             }
         }
     }
@@ -339,8 +363,24 @@ async fn tick<T: Transport>(
     actuator: &mut dyn ActuatorBackend,
     report: &mut RunReport,
     record: &mut Record,
+    model_file: Option<&ModelFile>,
 ) {
     let mut out = core.tick(now);
+    if let Some(identified) = out.identified.take() {
+        let nominal_rms = identified.nominal_rms_rad_s2;
+        tracing::info!(event = "identified", t_s = now.as_secs_f64(), samples = identified.samples,
+            lag_s = identified.lag_s, delay_s = identified.delay_s,
+            inertia_kg_m2 = ?identified.inertia_kg_m2, fit_rms_rad_s2 = ?identified.fit_rms_rad_s2,
+            nominal_rms_rad_s2 = ?nominal_rms, clamped = ?identified.clamped,
+            at_grid_edge = identified.at_grid_edge, "residual model identified in flight, now in use");
+        if let Some(f) = model_file {
+            match f.save(&identified) {
+                Ok(()) => tracing::info!(path = %f.path.display(), "identified model saved"),
+                Err(e) => tracing::warn!(path = %f.path.display(), error = %e, "identified model not saved"),
+            }
+        }
+        report.identified = Some(identified);
+    }
     if let Some(c) = out.command {
         match actuator.message(&c, link.autopilot(), now.as_us()) {
             Some(m) => {

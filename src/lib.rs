@@ -16,6 +16,7 @@ pub mod core;
 pub mod daemon;
 pub mod detector_model;
 pub mod link;
+pub mod model_file;
 pub mod notify;
 pub mod policy;
 
@@ -62,13 +63,34 @@ pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
     };
     let s = &config.supervisor;
     let residual = || {
-        core::detector::Residual::new(
+        let r = core::detector::Residual::new(
             &config.airframe,
             s.gyro_noise_rad_s,
             s.residual_threshold,
             s.residual_ticks,
         )
-        .map_err(|e| RunError::Detector(e.to_string()))
+        .map_err(|e| RunError::Detector(e.to_string()))?;
+        if !config.identify.enabled {
+            return Ok(r);
+        }
+        let saved = match model_file(config).map(|f| f.load()) {
+            Some(Ok(Some(identified))) => {
+                tracing::info!(samples = identified.samples, lag_s = identified.lag_s,
+                    delay_s = identified.delay_s, inertia_kg_m2 = ?identified.inertia_kg_m2,
+                    "residual model: the saved identification of this vehicle");
+                Some(identified)
+            }
+            Some(Err(e)) => {
+                tracing::error!(error = %e, "saved residual model not used: starting from the nominal model");
+                None
+            }
+            _ => None,
+        };
+        let schedule = core::identification::IdentifySchedule {
+            solve_every_s: config.identify.solve_every_s,
+            until_s: config.identify.until_s,
+        };
+        r.with_identification(schedule, saved).map_err(RunError::Detector)
     };
     let detector: Box<dyn core::detector::FaultDetector> = match s.detector {
         config::DetectorKind::Residual => Box::new(residual()?),
@@ -89,6 +111,16 @@ pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
         detector,
         policies,
     ))
+}
+
+/// Where this vehicle's identified residual model is kept, if anywhere.
+pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
+    let path = config.identify.file.clone().filter(|_| config.identify.enabled)?;
+    Some(model_file::ModelFile {
+        path,
+        airframe: config.airframe.name.clone(),
+        nominal: core::detector::nominal_model(&config.airframe, config.supervisor.gyro_noise_rad_s),
+    })
 }
 
 /// The 4→3 LSTM detector of `models.dir`.
@@ -184,6 +216,7 @@ async fn serve<T: link::Transport>(
         link_timeout: Duration::from_millis(l.link_timeout_ms),
         flavour: l.autopilot.flavour(),
         pwm_range_us: (l.pwm_min_us, l.pwm_max_us),
+        model_file: model_file(config),
     };
     let report = daemon::run_loop(
         mav,

@@ -269,6 +269,7 @@ fn loop_config() -> LoopConfig {
         link_timeout: Duration::from_millis(500),
         flavour: Some(Flavour::Px4),
         pwm_range_us: (1000.0, 2000.0),
+        model_file: None,
     }
 }
 

@@ -4,9 +4,11 @@
 
 use propguard_core::detect::residual::ResidualError;
 use propguard_core::detect::{
-    Detector, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel, Stage, VehicleTime, Verdict,
-    WindowClassifier, WindowDetector, WindowInput,
+    Detector, Identified, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel, Stage, VehicleTime,
+    Verdict, WindowClassifier, WindowDetector, WindowInput,
 };
+
+use super::identification::{IdentifySchedule, InFlightIdentification};
 use propguard_core::motors::{Motor, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
 use propguard_core::Airframe;
@@ -30,11 +32,26 @@ pub trait FaultDetector: Send + std::fmt::Debug {
     fn update(&mut self, input: &DetectorInput, now: VehicleTime) -> Verdict;
     /// `first_failed` is lost: watch for its opposite from now on.
     fn enter_three_to_two(&mut self, first_failed: Motor);
+    /// A residual model identified in flight and now in use, once (for the
+    /// daemon to log and save); `None` for detectors that identify nothing.
+    fn take_identified(&mut self) -> Option<Identified> {
+        None
+    }
 }
 
-/// The physics-residual detector of `propguard_core::detect`.
+/// The nominal residual model of `airframe` for 100 Hz telemetry.
+pub fn nominal_model(airframe: &Airframe, gyro_noise_rad_s: f64) -> ResidualModel {
+    ResidualModel::from_airframe(airframe, gyro_noise_rad_s, 0.01)
+}
+
+/// The physics-residual detector of `propguard_core::detect`, optionally
+/// with its model identified in flight ([`InFlightIdentification`]).
 #[derive(Debug)]
-pub struct Residual(ResidualDetector);
+pub struct Residual {
+    detector: ResidualDetector,
+    identification: Option<InFlightIdentification>,
+    fresh: Option<Identified>,
+}
 
 impl Residual {
     /// The nominal model of `airframe` with a threshold and debounce.
@@ -44,15 +61,39 @@ impl Residual {
         threshold: f64,
         ticks: u32,
     ) -> Result<Residual, ResidualError> {
-        let model = ResidualModel::from_airframe(airframe, gyro_noise_rad_s, 0.01);
+        let model = nominal_model(airframe, gyro_noise_rad_s);
         let mut config = ResidualConfig::default();
         config.debounce.threshold = threshold;
         config.debounce.ticks = ticks;
-        Ok(Residual(ResidualDetector::new(
-            model,
-            config,
-            Stage::FourToThree,
-        )?))
+        Ok(Residual {
+            detector: ResidualDetector::new(model, config, Stage::FourToThree)?,
+            identification: None,
+            fresh: None,
+        })
+    }
+
+    /// Identify the model in flight on `schedule`. With `saved` (an earlier
+    /// flight's identification of this vehicle) the detector uses its model
+    /// from the start, and only a model from more data replaces it.
+    pub fn with_identification(
+        mut self,
+        schedule: IdentifySchedule,
+        saved: Option<Identified>,
+    ) -> Result<Residual, String> {
+        let nominal = self.detector.model().clone();
+        if let Some(s) = &saved {
+            self.detector
+                .set_model(s.model.clone())
+                .map_err(|e| e.to_string())?;
+        }
+        let id = InFlightIdentification::new(nominal, schedule, saved.as_ref()).map_err(|e| e.to_string())?;
+        self.identification = Some(id);
+        Ok(self)
+    }
+
+    /// The model in use.
+    pub fn model(&self) -> &ResidualModel {
+        self.detector.model()
     }
 }
 
@@ -62,15 +103,32 @@ impl FaultDetector for Residual {
     }
 
     fn stage(&self) -> Stage {
-        self.0.stage()
+        self.detector.stage()
     }
 
     fn update(&mut self, input: &DetectorInput, now: VehicleTime) -> Verdict {
-        self.0.update(&input.residual, now)
+        let verdict = self.detector.update(&input.residual, now);
+        if let Some(id) = &mut self.identification {
+            if verdict.fault.is_fault() || self.detector.stage() != Stage::FourToThree {
+                id.stop();
+            } else if let Some(identified) = id.push(&input.residual, now) {
+                if self.detector.set_model(identified.model.clone()).is_ok() {
+                    self.fresh = Some(identified);
+                }
+            }
+        }
+        verdict
     }
 
     fn enter_three_to_two(&mut self, first_failed: Motor) {
-        self.0.enter_three_to_two(first_failed);
+        if let Some(id) = &mut self.identification {
+            id.stop();
+        }
+        self.detector.enter_three_to_two(first_failed);
+    }
+
+    fn take_identified(&mut self) -> Option<Identified> {
+        self.fresh.take()
     }
 }
 
@@ -216,7 +274,7 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
         }
         let residual_lead = r
             .evaluated
-            .then(|| self.residual.0.last_evidence())
+            .then(|| self.residual.detector.last_evidence())
             .flatten()
             .and_then(|e| e.candidate.map(|m| (m, e.score)));
         let lstm_lead = l
@@ -243,6 +301,10 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
         self.lstm.enter_three_to_two(first_failed);
         self.agreement.reset();
         self.latched = None;
+    }
+
+    fn take_identified(&mut self) -> Option<Identified> {
+        self.residual.take_identified()
     }
 }
 

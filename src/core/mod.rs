@@ -1,9 +1,10 @@
 //! The pure decision core: synchronous, deterministic, vehicle time injected.
 //! [`state`] assembles telemetry into a state, [`detector`] is the detector
-//! interface, [`supervisor`] is the state machine that turns verdicts and
+//! interface, [`identification`] learns the residual model in flight, [`supervisor`] is the state machine that turns verdicts and
 //! policies into motor commands.
 
 pub mod detector;
+pub mod identification;
 pub mod state;
 pub mod supervisor;
 

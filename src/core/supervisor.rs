@@ -22,7 +22,7 @@
 
 use nalgebra::Vector3;
 use propguard_core::actuation::ActionMap;
-use propguard_core::detect::{CommandSample, GyroSample, ResidualInput, VehicleTime, Verdict};
+use propguard_core::detect::{CommandSample, GyroSample, Identified, ResidualInput, VehicleTime, Verdict};
 use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
 use propguard_core::Airframe;
@@ -171,6 +171,8 @@ pub struct TickOutput {
     pub events: Vec<Event>,
     /// The detector's verdict, if it ran.
     pub verdict: Option<Verdict>,
+    /// A residual model identified in flight and now in use (to log and save).
+    pub identified: Option<Identified>,
 }
 
 /// The decision core.
@@ -299,6 +301,7 @@ impl Core {
         };
         let verdict = self.detector.update(&input, now);
         out.verdict = Some(verdict);
+        out.identified = self.detector.take_identified();
         self.on_verdict(&verdict, &state, &mut out.events);
         if let Some((motor, since)) = self.reported_stop(airborne) {
             let latency_s = now.secs_since(since);

@@ -40,7 +40,19 @@ pub fn sitl(
     duration_s: f64,
     failures: Vec<Failure>,
 ) -> ServerThread {
-    let mut sim = SimConfig::new(Airframe::paper());
+    sitl_of(Airframe::paper(), seed, speed, lockstep, duration_s, failures)
+}
+
+/// [`sitl`] flying `airframe` (the SITL's own flight controller is tuned for it).
+pub fn sitl_of(
+    airframe: Airframe,
+    seed: u64,
+    speed: f64,
+    lockstep: Option<Duration>,
+    duration_s: f64,
+    failures: Vec<Failure>,
+) -> ServerThread {
+    let mut sim = SimConfig::new(airframe);
     sim.seed = seed;
     sim.noise = Some(SensorNoise::default());
     sim.wind = Some(WindConfig::default());
@@ -60,6 +72,15 @@ pub fn daemon(
     addr: std::net::SocketAddr,
     detector: DetectorKind,
 ) -> (CancellationToken, std::thread::JoinHandle<RunReport>) {
+    daemon_with(addr, detector, |_| {})
+}
+
+/// [`daemon`] with `tweak` applied to its configuration.
+pub fn daemon_with(
+    addr: std::net::SocketAddr,
+    detector: DetectorKind,
+    tweak: impl FnOnce(&mut propguard::config::FileConfig),
+) -> (CancellationToken, std::thread::JoinHandle<RunReport>) {
     let mut file = propguard::config::FileConfig::default();
     file.supervisor.engage = EngageMode::OnFault;
     file.supervisor.detector = detector;
@@ -68,6 +89,7 @@ pub fn daemon(
     // The SITL runs up to 100x real time: 100x the datagrams.
     file.link.max_inbound_per_s = 0;
     file.models.dir = models_dir();
+    tweak(&mut file);
     let config = file.validate().expect("config");
     let token = CancellationToken::new();
     let stop = token.clone();
