@@ -604,7 +604,9 @@ fn the_loop_says_ready_once_it_hears_the_autopilot_and_pings_the_watchdog() {
 
 /// propguard-sitl as the peer: with the same key the loop hears it at the
 /// full rate it asked for (so the SITL took the signed requests); against an
-/// unsigned or wrongly keyed SITL it hears nothing and commands nothing.
+/// unsigned or wrongly keyed SITL it hears nothing and commands nothing (an
+/// unsigned SITL's packets are dropped as unsigned; a wrongly keyed SITL
+/// never answers it).
 #[test]
 fn signing_against_propguard_sitl() {
     use propguard_sitl::server::{LinkAddress, ServerConfig, ServerThread, Speed};
@@ -650,17 +652,18 @@ fn signing_against_propguard_sitl() {
         let (report, summary) = fly(key);
         eprintln!("{name} SITL: link {:?}, ticks {}", report.link, report.ticks);
         assert_eq!(report.link.accepted, 0, "{name}: {:?}", report.link);
-        assert!(
-            report.link.unsigned + report.link.bad_signature > 50,
-            "{name}: {:?}",
-            report.link
-        );
         assert_eq!((report.ticks, report.commands_sent), (0, 0), "{name}");
         if key.is_some() {
             assert_eq!(
                 summary.vehicle.counts.gcs_heartbeats, 0,
                 "{name}: the SITL took a foreign signature"
             );
+            // A signed SITL answers validly signed packets only: the daemon
+            // with the wrong key never becomes its peer and hears nothing.
+            assert_eq!(report.link.bad_signature, 0, "{name}: {:?}", report.link);
+        } else {
+            // An unsigned SITL answers anyone, unsigned: the daemon drops it all.
+            assert!(report.link.unsigned > 50, "{name}: {:?}", report.link);
         }
     }
 }

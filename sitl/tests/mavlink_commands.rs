@@ -261,6 +261,48 @@ async fn signed_link_ignores_unsigned_packets() {
     assert_eq!(summary.vehicle.counts.commands, 1);
 }
 
+/// An unsigned stranger's datagrams do not turn a signed link's telemetry
+/// towards the stranger: the reply address follows validly signed packets only.
+#[tokio::test]
+async fn an_unsigned_stranger_does_not_take_a_signed_links_telemetry() {
+    let key = [0x5a; 32];
+    let mut cfg = config(Speed::Factor(5.0));
+    cfg.signing_key = Some(key);
+    let server = propguard_sitl::server::ServerThread::spawn(cfg).unwrap();
+    let mut signed = GroundStation::connect_signed(server.local_addr(), Some(key))
+        .await
+        .unwrap();
+    signed.heartbeat().await.unwrap();
+    let first = signed
+        .wait_for(T, |m| {
+            matches!(m, MavMessage::ATTITUDE_QUATERNION(_)).then_some(())
+        })
+        .await;
+    assert!(first.is_some(), "the signed station got no telemetry");
+    let mut stranger = GroundStation::connect(server.local_addr()).await.unwrap();
+    for _ in 0..20 {
+        stranger.heartbeat().await.unwrap();
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    // The signed station says nothing more, and still hears the vehicle.
+    signed.drain();
+    let mut heard = 0;
+    let until = tokio::time::Instant::now() + Duration::from_millis(300);
+    while tokio::time::Instant::now() < until {
+        if let Some(MavMessage::ATTITUDE_QUATERNION(_)) = signed.next(Duration::from_millis(50)).await {
+            heard += 1;
+        }
+    }
+    assert!(
+        heard >= 20,
+        "the signed station heard {heard} attitudes in 300 ms"
+    );
+    let stolen =
+        stranger.drain().len() + usize::from(stranger.next(Duration::from_millis(50)).await.is_some());
+    assert_eq!(stolen, 0, "the stranger got telemetry");
+    server.stop().unwrap();
+}
+
 #[tokio::test]
 async fn a_ground_station_and_a_companion_on_separate_ports_both_get_the_vehicle() {
     let mut config = config(Speed::Factor(4.0));

@@ -3,14 +3,20 @@
 //!
 //! This is the only part of the server that touches a socket. It promises:
 //! - `--listen udp:HOST:PORT` binds HOST:PORT (port 0 picks a free one; see
-//!   [`Link::local_addr`]) and answers whichever peer spoke last — a `udpin`
-//!   endpoint cannot send before it has heard from a peer, exactly like PX4's
-//!   UDP server mode;
+//!   [`Link::local_addr`]) and answers whichever peer last sent it a packet it
+//!   accepted — a `udpin` endpoint cannot send before it has heard from a
+//!   peer, like PX4's UDP server mode. With a signing key only a validly
+//!   signed packet moves the reply address: an unsigned stranger's datagram
+//!   is dropped and does not turn the telemetry towards it (the mavlink
+//!   crate's own `udpin` connection does, before it checks the signature; a
+//!   stranger's five unsigned DISARMs then cost the signed daemon its
+//!   telemetry while it flew the vehicle, and 1 of 2 loaded CI runs
+//!   crashed). That is why the socket and the framing are written here;
 //! - `--connect udp:HOST:PORT` sends to a ground station listening there
 //!   (MAVProxy's `--master udp:HOST:PORT`, QGroundControl's 14550);
 //! - MAVLink 2 only, every outgoing packet from system 1, component 1;
 //! - with a signing key, outgoing packets are signed and unsigned (or wrongly
-//!   signed) incoming packets are dropped by the mavlink crate;
+//!   signed, or replayed) incoming packets are dropped;
 //! - a malformed datagram is skipped, never a panic; the receive task hands
 //!   messages over through a bounded queue and counts what it had to drop.
 
@@ -21,8 +27,11 @@ use std::str::FromStr;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 
+use std::sync::Mutex;
+
 use mavlink::dialects::ardupilotmega::MavMessage;
-use mavlink::{AsyncConnectable, AsyncMavConnection, MavHeader, MavlinkVersion, UdpConfig, UdpMode};
+use mavlink::{MAVLinkMessageRaw, MavHeader, MavlinkReader, MavlinkVersion, Message, SigningData};
+use tokio::net::UdpSocket;
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
 
@@ -175,9 +184,20 @@ pub struct LinkCounters {
     pub inbox_dropped: AtomicU64,
 }
 
+/// The socket end shared by the sender and the receive task.
+struct Socket {
+    socket: UdpSocket,
+    /// `Listen`: the last accepted sender; `Connect`: the ground station.
+    peer: Mutex<Option<SocketAddr>>,
+    signing: Option<SigningData>,
+    /// `Connect`: the socket is connected to the peer.
+    connected: bool,
+}
+
 /// The open link.
 pub struct Link {
-    conn: Arc<Connection>,
+    socket: Arc<Socket>,
+    sequence: u8,
     local_addr: SocketAddr,
     address: LinkAddress,
     inbox: mpsc::Receiver<Incoming>,
@@ -191,33 +211,36 @@ impl Link {
     /// Open the socket, set up signing, start the receive task (needs a tokio runtime).
     pub async fn open(address: LinkAddress, signing_key: Option<[u8; 32]>) -> Result<Link, LinkError> {
         let socket_err = |source| LinkError::Socket { address, source };
-        let (socket, mode) = match address {
-            LinkAddress::Listen(a) => (std::net::UdpSocket::bind(a).map_err(socket_err)?, UdpMode::Udpin),
+        let (socket, peer) = match address {
+            LinkAddress::Listen(a) => (UdpSocket::bind(a).await.map_err(socket_err)?, None),
             LinkAddress::Connect(a) => {
                 let any: SocketAddr = if a.is_ipv4() {
                     ([0, 0, 0, 0], 0).into()
                 } else {
                     ([0u16; 8], 0).into()
                 };
-                let s = std::net::UdpSocket::bind(any).map_err(socket_err)?;
-                s.connect(a).map_err(socket_err)?;
-                (s, UdpMode::Udpout)
+                let s = UdpSocket::bind(any).await.map_err(socket_err)?;
+                // Connected: only the ground station's datagrams come in.
+                s.connect(a).await.map_err(socket_err)?;
+                (s, Some(a))
             }
         };
         let local_addr = socket.local_addr().map_err(socket_err)?;
-        let config = UdpConfig::from_socket(socket, mode).map_err(socket_err)?;
-        let mut conn = config.connect_async::<MavMessage>().await.map_err(socket_err)?;
-        conn.set_protocol_version(MavlinkVersion::V2);
-        conn.set_allow_recv_any_version(false);
-        if let Some(key) = signing_key {
-            conn.setup_signing(Some(mavlink::SigningConfig::new(key, 0, true, false)));
-        }
-        let conn = Arc::new(conn);
+        let signing =
+            signing_key.map(|key| SigningData::from_config(mavlink::SigningConfig::new(key, 0, true, false)));
+        let socket = Arc::new(Socket {
+            socket,
+            connected: peer.is_some(),
+            peer: Mutex::new(peer),
+            signing,
+        });
         let (tx, inbox) = mpsc::channel(INBOX_CAPACITY);
         let counters = Arc::new(LinkCounters::default());
-        let receiver = tokio::spawn(receive_loop(conn.clone(), tx, counters.clone()));
+        let listen = matches!(address, LinkAddress::Listen(_));
+        let receiver = tokio::spawn(receive_loop(socket.clone(), listen, tx, counters.clone()));
         Ok(Link {
-            conn,
+            socket,
+            sequence: 0,
             local_addr,
             address,
             inbox,
@@ -260,10 +283,29 @@ impl Link {
     }
 
     /// Send a message under another sender's header (forwarding), counted like [`Link::send`].
+    /// The sequence number is the link's own, as the mavlink crate's connections do.
     pub async fn send_as(&mut self, header: &MavHeader, message: &MavMessage) {
-        match self.conn.send(header, message).await {
-            Ok(n) if n > 0 => self.sent += 1,
-            Ok(_) => {} // no peer yet (udpin before the first packet)
+        let peer = *self.socket.peer.lock().unwrap_or_else(|e| e.into_inner());
+        let Some(peer) = peer else {
+            return; // no peer yet (udpin before the first packet)
+        };
+        let header = MavHeader {
+            sequence: self.sequence,
+            ..*header
+        };
+        self.sequence = self.sequence.wrapping_add(1);
+        let mut bytes = Vec::with_capacity(280);
+        if mavlink::write_v2_msg_signed(&mut bytes, header, message, self.socket.signing.as_ref()).is_err() {
+            self.send_errors += 1;
+            return;
+        }
+        let sent = if self.socket.connected {
+            self.socket.socket.send(&bytes).await
+        } else {
+            self.socket.socket.send_to(&bytes, peer).await
+        };
+        match sent {
+            Ok(_) => self.sent += 1,
             Err(_) => self.send_errors += 1,
         }
     }
@@ -295,24 +337,58 @@ impl Drop for Link {
     }
 }
 
-async fn receive_loop(conn: Arc<Connection>, tx: mpsc::Sender<Incoming>, counters: Arc<LinkCounters>) {
+async fn receive_loop(
+    socket: Arc<Socket>,
+    listen: bool,
+    tx: mpsc::Sender<Incoming>,
+    counters: Arc<LinkCounters>,
+) {
+    let mut buf = vec![0u8; 65_536];
     loop {
-        // The UDP transport retries (skips) malformed packets itself; an error
-        // here is a transport failure, after which we keep trying.
-        match conn.recv().await {
-            Ok((header, message)) => {
-                counters.received.fetch_add(1, Ordering::Relaxed);
-                match tx.try_send(Incoming { header, message }) {
-                    Ok(()) => {}
-                    Err(mpsc::error::TrySendError::Full(_)) => {
-                        counters.inbox_dropped.fetch_add(1, Ordering::Relaxed);
-                    }
-                    Err(mpsc::error::TrySendError::Closed(_)) => return,
-                }
+        let (n, from) = match socket.socket.recv_from(&mut buf).await {
+            Ok(r) => r,
+            // A transport error (e.g. ICMP port unreachable reported on
+            // Linux): keep listening.
+            Err(_) => {
+                tokio::time::sleep(std::time::Duration::from_millis(1)).await;
+                continue;
             }
-            Err(_) => tokio::time::sleep(std::time::Duration::from_millis(1)).await,
+        };
+        let mut reader = MavlinkReader::new(&buf[..n]);
+        while let Ok(raw) = reader.read_raw_message::<MavMessage>(MavlinkVersion::V2) {
+            let Some(incoming) = accept(&raw, socket.signing.as_ref()) else {
+                continue;
+            };
+            if listen {
+                *socket.peer.lock().unwrap_or_else(|e| e.into_inner()) = Some(from);
+            }
+            counters.received.fetch_add(1, Ordering::Relaxed);
+            match tx.try_send(incoming) {
+                Ok(()) => {}
+                Err(mpsc::error::TrySendError::Full(_)) => {
+                    counters.inbox_dropped.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(mpsc::error::TrySendError::Closed(_)) => return,
+            }
         }
     }
+}
+
+/// One CRC-valid MAVLink 2 frame: its signature (with a key), then its message.
+fn accept(raw: &MAVLinkMessageRaw, signing: Option<&SigningData>) -> Option<Incoming> {
+    let MAVLinkMessageRaw::V2(v2) = raw else {
+        return None;
+    };
+    if signing.is_some_and(|s| !s.verify_signature(v2)) {
+        return None;
+    }
+    let message = MavMessage::parse(MavlinkVersion::V2, v2.message_id(), v2.payload()).ok()?;
+    let header = MavHeader {
+        system_id: v2.system_id(),
+        component_id: v2.component_id(),
+        sequence: v2.sequence(),
+    };
+    Some(Incoming { header, message })
 }
 
 impl FromStr for LinkAddress {
