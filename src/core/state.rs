@@ -2,10 +2,13 @@
 //! on vehicle time, and says when that state is stale.
 //!
 //! Promises: a [`VehicleState`] is produced only when attitude, body rates and
-//! position/velocity are all at most `stale_after` old at the tick's vehicle
-//! time; a position sample older than the attitude is carried forward with
-//! its velocity (resampling a slower or jittery stream onto the 100 Hz
-//! attitude tick); non-finite samples, and samples stamped later than
+//! position/velocity are all within `stale_after` of the tick's vehicle
+//! time; a position sample older (or newer) than the attitude is carried
+//! forward (or back) with its velocity, resampling a slower or jittery
+//! stream onto the 100 Hz attitude tick. Newer happens: the daemon ticks an
+//! attitude when the next one arrives, and PX4 streams position between
+//! the two; refusing those samples made 5–98 % of the ticks stale on PX4
+//! SIH, and one failure was named 676 ms late; non-finite samples, and samples stamped later than
 //! [`MAX_TIME_US`], are dropped at the door.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
@@ -230,12 +233,13 @@ impl StateAssembler {
 
     /// The state at vehicle time `now`, or why there is none.
     pub fn state(&self, now: VehicleTime) -> Result<VehicleState, Staleness> {
-        let fresh = |t: VehicleTime| now.as_us().saturating_sub(t.as_us()) <= self.stale_after_us && t <= now;
+        let fresh = |t: VehicleTime| now.as_us().abs_diff(t.as_us()) <= self.stale_after_us;
         let (ta, q, w) = self.attitude.filter(|a| fresh(a.0)).ok_or(Staleness::Attitude)?;
         let (tp, p, v) = self.position.filter(|p| fresh(p.0)).ok_or(Staleness::Position)?;
         let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
         let v = Vector3::from(v);
-        let dt = now.secs_since(tp).max(0.0);
+        // Signed: a position stamped after the tick is carried back.
+        let dt = now.secs_since(tp);
         Ok(VehicleState {
             t: ta.max(now),
             r_body_to_world: *q.to_rotation_matrix().matrix(),
@@ -285,6 +289,22 @@ mod tests {
         assert_eq!(a.state(VehicleTime::from_ms(1100)), Err(Staleness::Attitude));
         a.push(&att(1100));
         assert_eq!(a.state(VehicleTime::from_ms(1100)), Err(Staleness::Position));
+    }
+
+    #[test]
+    fn a_position_stamped_after_the_tick_is_carried_back_not_stale() {
+        let mut a = StateAssembler::new(50);
+        a.push(&att(1000));
+        a.push(&pos(1004, -5.0, -1.0));
+        let s = a.state(VehicleTime::from_ms(1000)).unwrap();
+        // Carried back 4 ms at −1 m/s.
+        assert!(
+            (s.position_ned_m.z + 4.996).abs() < 1e-9,
+            "{}",
+            s.position_ned_m.z
+        );
+        a.push(&pos(1060, -5.0, -1.0));
+        assert_eq!(a.state(VehicleTime::from_ms(1000)), Err(Staleness::Position));
     }
 
     #[test]
