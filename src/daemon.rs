@@ -373,6 +373,14 @@ async fn tick<T: Transport>(
             inertia_kg_m2 = ?identified.inertia_kg_m2, fit_rms_rad_s2 = ?identified.fit_rms_rad_s2,
             nominal_rms_rad_s2 = ?nominal_rms, clamped = ?identified.clamped,
             at_grid_edge = identified.at_grid_edge, "residual model identified in flight, now in use");
+        if identified.at_grid_edge || identified.clamped.iter().any(|c| c.ends_with("inv_inertia")) {
+            // Still used: its measured residual spread is real, but the
+            // coefficients may be the bounds, not the vehicle (PX4 SIH: lag at
+            // the 10 ms edge, pitch inertia at x0.5, roll residual 10 rad/s²).
+            tracing::warn!(event = "identified_at_bounds", lag_s = identified.lag_s,
+                clamped = ?identified.clamped, at_grid_edge = identified.at_grid_edge,
+                "identified residual model sits on its bounds: the model's structure may not fit this vehicle");
+        }
         if let Some(f) = model_file {
             match f.save(&identified) {
                 Ok(()) => tracing::info!(path = %f.path.display(), "identified model saved"),
