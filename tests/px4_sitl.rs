@@ -4,11 +4,10 @@
 //! built (see ../shared/REAL-AUTOPILOTS.md); skipped, with a message, when it
 //! does not, so that CI on a bare machine stays green.
 //!
-//! It checks what the script can promise on any machine: both flights ran,
-//! PX4 streamed the three messages the daemon asks for, and the summary
-//! line parses. Detection numbers are reported, not asserted: see
-//! docs/px4.md for why the daemon's residual detector cannot yet judge PX4's
-//! reported outputs.
+//! It checks that both flights ran, PX4 streamed the three messages the
+//! daemon asks for, the injected failure was named (the right motor, within
+//! 0.5 s of PX4's first stopped report) and the healthy hover raised no
+//! alarm. Measured numbers: docs/px4.md.
 
 use std::path::Path;
 use std::process::Command;
@@ -54,5 +53,17 @@ fn px4_sih_detect_only() {
             assert!(hz > 10.0, "{name} at {hz} Hz on the onboard link: {run}");
         }
     }
-    eprintln!("summary: {}", lines[2]);
+    let summary = &lines[2];
+    eprintln!("summary: {summary}");
+    assert_eq!(summary["false_alarms"], 0, "{summary}");
+    assert_eq!(
+        (summary["detected"].as_u64(), summary["correct_motor"].as_u64()),
+        (Some(1), Some(1)),
+        "{summary}"
+    );
+    let latency_ms = summary["latencies_ms"][0].as_f64().unwrap_or(f64::INFINITY);
+    assert!(
+        latency_ms < 500.0,
+        "named {latency_ms} ms after the stop: {summary}"
+    );
 }
