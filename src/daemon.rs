@@ -100,16 +100,22 @@ pub struct LoopConfig {
 
 /// Run the loop until `shutdown`.
 pub async fn run_loop<T: Transport>(
-    mut link: MavLink<T>,
+    link: MavLink<T>,
     mut core: Core,
-    mut actuator: Box<dyn ActuatorBackend>,
+    actuator: Box<dyn ActuatorBackend>,
     config: LoopConfig,
-    mut record: Record,
+    record: Record,
     notifier: Option<Notifier>,
     shutdown: CancellationToken,
 ) -> std::io::Result<RunReport> {
     let target = link.autopilot();
-    let mut report = RunReport::default();
+    let mut io = Io {
+        link,
+        actuator,
+        report: RunReport::default(),
+        record,
+        model_file: config.model_file.clone(),
+    };
     let mut ready = false;
     let watchdog = notifier.as_ref().and_then(Notifier::watchdog_interval);
     let mut last_watchdog: Option<Instant> = None;
@@ -130,7 +136,7 @@ pub async fn run_loop<T: Transport>(
     let mut requested = false;
     let mut last_attitude: Option<Instant> = None;
     let mut flavour = config.flavour;
-    report.flavour = flavour;
+    io.report.flavour = flavour;
     let mut outputs = OutputDecoder::new(config.pwm_range_us);
     let mut params: std::collections::BTreeMap<String, f64> = Default::default();
     let mut curve_error_said = false;
@@ -161,7 +167,7 @@ pub async fn run_loop<T: Transport>(
         }
         if Instant::now() - last_heartbeat >= Duration::from_secs(1) {
             let engaged = matches!(core.mode(), Mode::Engaged { .. });
-            let _ = link.send(&link::heartbeat(engaged)).await;
+            let _ = io.link.send(&link::heartbeat(engaged)).await;
             last_heartbeat = Instant::now();
             // Ask once the flavour is known, and again each second while no
             // attitude arrives (a request sent before a relay or the
@@ -170,20 +176,20 @@ pub async fn run_loop<T: Transport>(
                 last_attitude.is_none_or(|t: Instant| Instant::now() - t > Duration::from_secs(2));
             if let (true, Some(f)) = (!requested || no_attitude, flavour) {
                 for m in request(f) {
-                    let _ = link.send(&m).await;
+                    let _ = io.link.send(&m).await;
                 }
                 requested = true;
             }
             let curve_known = matches!(outputs.units, Some(OutputUnits::ArduPilot(_)));
             if flavour == Some(Flavour::ArduPilot) && !curve_known {
                 for name in MotorCurve::PARAMS.iter().filter(|n| !params.contains_key(**n)) {
-                    let _ = link.send(&autopilot::param_request(target, name)).await;
+                    let _ = io.link.send(&autopilot::param_request(target, name)).await;
                 }
             }
         }
         let since = Instant::now() - last_telemetry;
         if since >= config.reclaim_after && Instant::now() - last_reclaim >= config.reclaim_after {
-            let _ = link.send(&link::heartbeat(false)).await;
+            let _ = io.link.send(&link::heartbeat(false)).await;
             last_reclaim = Instant::now();
         }
         // Only a receive that found nothing waiting can show the link is gone:
@@ -191,7 +197,7 @@ pub async fn run_loop<T: Transport>(
         // holds the telemetry of that time, and the link is fine.
         if since >= config.link_timeout && !link_lost && drained {
             link_lost = true;
-            let t = report.last_t;
+            let t = io.report.last_t;
             let mut events: Vec<Event> = core.release(t, "link lost").into_iter().collect();
             if events.is_empty() {
                 tracing::warn!(t_s = t.as_secs_f64(), "link lost: no telemetry");
@@ -201,27 +207,18 @@ pub async fn run_loop<T: Transport>(
             } else {
                 say(&|n| n.status("waiting for the autopilot's telemetry"));
             }
-            emit(&mut link, &mut events, &mut report, &mut record).await;
+            io.emit(&mut events).await;
         }
         let message = tokio::select! {
             biased;
             () = shutdown.cancelled() => break,
-            m = link.recv() => m?,
+            m = io.link.recv() => m?,
         };
         drained = message.is_none();
         let Some(message) = message else {
             // Receive timeout: tick what is waiting.
             if let Some(t) = untick.take() {
-                tick(
-                    &mut core,
-                    t,
-                    &mut link,
-                    &mut *actuator,
-                    &mut report,
-                    &mut record,
-                    config.model_file.as_ref(),
-                )
-                .await;
+                tick(&mut core, &mut io, t).await;
             }
             continue;
         };
@@ -236,7 +233,7 @@ pub async fn run_loop<T: Transport>(
                 flavour = Flavour::from_heartbeat(d);
                 if let Some(f) = flavour {
                     tracing::info!(autopilot = f.name(), "autopilot flavour from its HEARTBEAT");
-                    report.flavour = flavour;
+                    io.report.flavour = flavour;
                     // Ask for the streams now rather than at the next heartbeat.
                     last_heartbeat = Instant::now() - Duration::from_secs(10);
                 }
@@ -249,7 +246,7 @@ pub async fn run_loop<T: Transport>(
                             Ok(curve) => {
                                 tracing::info!(?curve, "ArduPilot motor curve read from its parameters");
                                 outputs.units = Some(OutputUnits::ArduPilot(curve));
-                                actuator = Box::new(ArduPilotBridge::new(curve));
+                                io.actuator = Box::new(ArduPilotBridge::new(curve));
                             }
                             Err(e) if params.len() == MotorCurve::PARAMS.len() && !curve_error_said => {
                                 tracing::error!(
@@ -288,33 +285,24 @@ pub async fn run_loop<T: Transport>(
         if let crate::core::state::Telemetry::Attitude { t, .. } = sample {
             if let Some(prev) = untick.take() {
                 if prev < t {
-                    tick(
-                        &mut core,
-                        prev,
-                        &mut link,
-                        &mut *actuator,
-                        &mut report,
-                        &mut record,
-                        config.model_file.as_ref(),
-                    )
-                    .await;
+                    tick(&mut core, &mut io, prev).await;
                 }
             }
             let start = *window_start.get_or_insert(t);
             if t.secs_since(start) >= 1.0 {
                 let secs = t.secs_since(start);
-                report.stream_hz = counts.map(|c| c as f64 / secs);
-                let low = report.stream_hz.iter().any(|&hz| hz < 0.8 * config.stream_hz);
+                io.report.stream_hz = counts.map(|c| c as f64 / secs);
+                let low = io.report.stream_hz.iter().any(|&hz| hz < 0.8 * config.stream_hz);
                 if low {
                     tracing::warn!(
-                        attitude_hz = report.stream_hz[0],
-                        position_hz = report.stream_hz[1],
-                        outputs_hz = report.stream_hz[2],
+                        attitude_hz = io.report.stream_hz[0],
+                        position_hz = io.report.stream_hz[1],
+                        outputs_hz = io.report.stream_hz[2],
                         "telemetry below the requested rate: asking again"
                     );
                     if let Some(f) = flavour {
                         for m in request(f) {
-                            let _ = link.send(&m).await;
+                            let _ = io.link.send(&m).await;
                         }
                     }
                 }
@@ -324,47 +312,55 @@ pub async fn run_loop<T: Transport>(
         }
         if let Some(t) = core.push(&sample) {
             untick = Some(t);
-            report.last_t = t;
+            io.report.last_t = t;
         }
         // Motor outputs come last in a step: tick at once when they match the attitude.
         if let crate::core::state::Telemetry::MotorOutputs { t, .. } = sample {
             if untick == Some(t) {
                 untick = None;
-                tick(
-                    &mut core,
-                    t,
-                    &mut link,
-                    &mut *actuator,
-                    &mut report,
-                    &mut record,
-                    config.model_file.as_ref(),
-                )
-                .await;
+                tick(&mut core, &mut io, t).await;
             }
         }
     }
-    let t = report.last_t;
+    let t = io.report.last_t;
     let mut events: Vec<Event> = core.release(t, "daemon shutting down").into_iter().collect();
-    emit(&mut link, &mut events, &mut report, &mut record).await;
-    report.ticks = core.ticks;
-    report.stale_ticks = core.stale_ticks;
-    report.link = link.counts;
+    io.emit(&mut events).await;
+    io.report.ticks = core.ticks;
+    io.report.stale_ticks = core.stale_ticks;
+    io.report.link = io.link.counts;
     say(&|n| n.stopping("shutting down"));
-    if let Some(r) = record.as_mut() {
+    if let Some(r) = io.record.as_mut() {
         let _ = r.flush();
     }
-    Ok(report)
+    Ok(io.report)
 }
 
-async fn tick<T: Transport>(
-    core: &mut Core,
-    now: VehicleTime,
-    link: &mut MavLink<T>,
-    actuator: &mut dyn ActuatorBackend,
-    report: &mut RunReport,
-    record: &mut Record,
-    model_file: Option<&ModelFile>,
-) {
+/// The loop's edges: the link, the motors' backend and what is written down.
+struct Io<T: Transport> {
+    link: MavLink<T>,
+    actuator: Box<dyn ActuatorBackend>,
+    report: RunReport,
+    record: Record,
+    model_file: Option<ModelFile>,
+}
+
+impl<T: Transport> Io<T> {
+    /// Log, record, announce (STATUSTEXT) and keep each event.
+    async fn emit(&mut self, events: &mut Vec<Event>) {
+        for e in events.drain(..) {
+            log_event(&e);
+            if let Some(r) = self.record.as_mut() {
+                let _ = writeln!(r, "{}", serde_json::json!({"event": format!("{e:?}")}));
+            }
+            let (severity, text) = e.statustext();
+            let _ = self.link.send(&link::statustext(severity, &text)).await;
+            self.report.events.push(e);
+        }
+    }
+}
+
+/// One tick of the core at `now`, and what it decided sent out.
+async fn tick<T: Transport>(core: &mut Core, io: &mut Io<T>, now: VehicleTime) {
     let mut out = core.tick(now);
     if let Some(identified) = out.identified.take() {
         let nominal_rms = identified.nominal_rms_rad_s2;
@@ -373,27 +369,25 @@ async fn tick<T: Transport>(
             inertia_kg_m2 = ?identified.inertia_kg_m2, fit_rms_rad_s2 = ?identified.fit_rms_rad_s2,
             nominal_rms_rad_s2 = ?nominal_rms, clamped = ?identified.clamped,
             at_grid_edge = identified.at_grid_edge, "residual model identified in flight, now in use");
-        if identified.at_grid_edge || identified.clamped.iter().any(|c| c.ends_with("inv_inertia")) {
-            // Still used: its measured residual spread is real, but the
-            // coefficients may be the bounds, not the vehicle (PX4 SIH: lag at
-            // the 10 ms edge, pitch inertia at x0.5, roll residual 10 rad/s²).
+        if identified.at_bounds() {
+            // Still used: its measured residual spread is real (PX4 SIH: roll residual 10 rad/s²).
             tracing::warn!(event = "identified_at_bounds", lag_s = identified.lag_s,
                 clamped = ?identified.clamped, at_grid_edge = identified.at_grid_edge,
                 "identified residual model sits on its bounds: the model's structure may not fit this vehicle");
         }
-        if let Some(f) = model_file {
+        if let Some(f) = io.model_file.as_ref() {
             match f.save(&identified) {
                 Ok(()) => tracing::info!(path = %f.path.display(), "identified model saved"),
                 Err(e) => tracing::warn!(path = %f.path.display(), error = %e, "identified model not saved"),
             }
         }
-        report.identified = Some(identified);
+        io.report.identified = Some(identified);
     }
     if let Some(c) = out.command {
-        match actuator.message(&c, link.autopilot(), now.as_us()) {
+        match io.actuator.message(&c, io.link.autopilot(), now.as_us()) {
             Some(m) => {
-                if link.send(&m).await.is_ok() {
-                    report.commands_sent += 1;
+                if io.link.send(&m).await.is_ok() {
+                    io.report.commands_sent += 1;
                 }
             }
             None => out
@@ -401,7 +395,7 @@ async fn tick<T: Transport>(
                 .extend(core.release(now, "actuator refused the command")),
         }
     }
-    if let Some(r) = record.as_mut() {
+    if let Some(r) = io.record.as_mut() {
         let v = out.verdict;
         let line = serde_json::json!({
             "t_s": now.as_secs_f64(),
@@ -413,24 +407,7 @@ async fn tick<T: Transport>(
         });
         let _ = writeln!(r, "{line}");
     }
-    emit(link, &mut out.events, report, record).await;
-}
-
-async fn emit<T: Transport>(
-    link: &mut MavLink<T>,
-    events: &mut Vec<Event>,
-    report: &mut RunReport,
-    record: &mut Record,
-) {
-    for e in events.drain(..) {
-        log_event(&e);
-        if let Some(r) = record.as_mut() {
-            let _ = writeln!(r, "{}", serde_json::json!({"event": format!("{e:?}")}));
-        }
-        let (severity, text) = e.statustext();
-        let _ = link.send(&link::statustext(severity, &text)).await;
-        report.events.push(e);
-    }
+    io.emit(&mut out.events).await;
 }
 
 /// One structured `tracing` event per fault or transition.

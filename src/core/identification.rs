@@ -21,8 +21,9 @@
 //! (`propguard bench`: 122 µs p50 against 6 µs), so the daemon's grid has
 //! 5 ms × 2.5 ms steps (247 pairs).
 //!
-//! Yaw keeps its nominal coefficients: the motor lag, command delay, roll
-//! and pitch are identified, the yaw axis is not. In closed loop the yaw
+//! Yaw keeps its nominal coefficients (`IdentifyConfig::identify_yaw` off):
+//! the motor lag, command delay, roll and pitch are identified, the yaw
+//! axis is not. In closed loop the yaw
 //! fit is biased (plain least squares: the autopilot's yaw commands answer
 //! the same gyro noise that the fit sees, and the instrumental variables
 //! that serve roll and pitch are too weak for the rotor spin-up term), and
@@ -78,6 +79,8 @@ impl InFlightIdentification {
         let config = IdentifyConfig {
             lag_step_s: 0.005,
             delay_step_s: 0.0025,
+            // Roll and pitch only: see the module doc on yaw.
+            identify_yaw: false,
             ..IdentifyConfig::default()
         };
         let identifier = Identifier::new(nominal.clone(), config)?;
@@ -138,9 +141,6 @@ impl InFlightIdentification {
         for a in 0..3 {
             std[a] = std[a].max(floor[a]);
         }
-        // Roll and pitch only: see the module doc on yaw.
-        identified.model.axes[2] = self.nominal.axes[2];
-        identified.inertia_kg_m2[2] = self.nominal.inertia_kg_m2()[2];
         identified.model.validate().ok()?;
         self.in_use_samples = identified.samples;
         Some(identified)

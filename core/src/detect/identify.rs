@@ -66,8 +66,23 @@ pub struct IdentifyConfig {
     /// dominant regressor (rotor spin-up, a derivative) decorrelates within two
     /// intervals and would be a weak instrument.
     pub instrumental: bool,
+    /// Identify the yaw axis too (`false`: its coefficients stay nominal and
+    /// its residual spread is that of the nominal coefficients on the data;
+    /// the yaw data still take part in choosing the lag and delay). In closed
+    /// loop the yaw fit is biased — plain least squares, since the
+    /// instruments that serve roll and pitch are too weak for the rotor
+    /// spin-up term — and a hover excites yaw little: in the gusty soak flight
+    /// of `tests/soak.rs` it came out 18 % low, and that model named a false
+    /// second failure as the three-motor vehicle spun up in yaw. The daemon
+    /// leaves it off.
+    #[serde(default = "identify_yaw_default")]
+    pub identify_yaw: bool,
     /// Stream alignment limits.
     pub align: AlignConfig,
+}
+
+fn identify_yaw_default() -> bool {
+    true
 }
 
 impl Default for IdentifyConfig {
@@ -86,6 +101,7 @@ impl Default for IdentifyConfig {
             min_samples: 1000,
             warmup_s: 0.15,
             instrumental: true,
+            identify_yaw: true,
             align: AlignConfig::default(),
         }
     }
@@ -173,6 +189,17 @@ pub struct Identified {
     pub clamped: Vec<String>,
     /// Whether the best lag or delay lies on the edge of the grid (widen it).
     pub at_grid_edge: bool,
+}
+
+impl Identified {
+    /// Whether the fit sits on its bounds (lag or delay on the grid's edge,
+    /// an inertia clamped): still usable — its residual spread is measured —
+    /// but the coefficients may be the bounds rather than the vehicle, and
+    /// the model's structure may not fit it (PX4 SIH: lag at the 10 ms edge,
+    /// pitch inertia at ×0.5).
+    pub fn at_bounds(&self) -> bool {
+        self.at_grid_edge || self.clamped.iter().any(|c| c.ends_with("inv_inertia"))
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -395,6 +422,10 @@ impl Identifier {
         let mut fitted = [SVector::<f64, REGRESSORS>::zeros(); 3];
         for a in 0..3 {
             let nom = nominal.axes[a].to_array();
+            if a == 2 && !self.config.identify_yaw {
+                fitted[a] = SVector::from(nom);
+                continue;
+            }
             let bounds = [
                 (nom[0] / hi, nom[0] / lo, "inv_inertia"),
                 (-1.0, 1.0, "coupling"),
@@ -539,6 +570,67 @@ mod tests {
             let nominal = r.nominal_rms_rad_s2.unwrap();
             assert!(r.fit_rms_rad_s2[0] < nominal[0], "{r:?}");
         }
+    }
+
+    #[test]
+    fn yaw_left_out_stays_nominal_while_roll_pitch_and_lag_are_identified() {
+        let nominal = ResidualModel::from_airframe(&Airframe::paper(), 0.02, 0.01);
+        let mut truth = Airframe::paper();
+        truth.inertia_kg_m2 = truth.inertia_kg_m2.map(|i| i * 1.15);
+        truth.motor_time_constant_s = 0.045;
+        let config = IdentifyConfig {
+            lag_step_s: 0.005,
+            identify_yaw: false,
+            ..IdentifyConfig::default()
+        };
+        let mut id = Identifier::new(nominal.clone(), config).unwrap();
+        let mut plant = Plant::new(truth.clone(), 42);
+        for _ in 0..4000 {
+            let (input, now) = plant.tick();
+            id.push(&input, now);
+        }
+        let r = id.solve().unwrap();
+        assert_eq!(r.model.axes[2], nominal.axes[2]);
+        assert_eq!(r.inertia_kg_m2[2], nominal.inertia_kg_m2()[2]);
+        assert!(!r.clamped.iter().any(|c| c.starts_with("z.")), "{:?}", r.clamped);
+        for a in 0..2 {
+            let err = r.inertia_kg_m2[a] / truth.inertia_kg_m2[a] - 1.0;
+            assert!(err.abs() < 0.03, "axis {a}: {:?}", r.inertia_kg_m2);
+        }
+        assert!((r.lag_s / 0.045 - 1.0).abs() <= 0.15, "lag {}", r.lag_s);
+        // The yaw spread is the nominal coefficients' on this flight: no
+        // smaller than the identified fit's would be.
+        let with_yaw = {
+            let mut id = Identifier::new(
+                nominal,
+                IdentifyConfig {
+                    identify_yaw: true,
+                    ..config
+                },
+            )
+            .unwrap();
+            let mut plant = Plant::new(truth, 42);
+            for _ in 0..4000 {
+                let (input, now) = plant.tick();
+                id.push(&input, now);
+            }
+            id.solve().unwrap()
+        };
+        assert!(
+            r.fit_rms_rad_s2[2] >= with_yaw.fit_rms_rad_s2[2],
+            "{r:?} {with_yaw:?}"
+        );
+        assert!(!r.at_bounds(), "{r:?}");
+        let edge = Identified {
+            at_grid_edge: true,
+            ..r.clone()
+        };
+        assert!(edge.at_bounds());
+        let clamped = Identified {
+            clamped: vec!["y.inv_inertia".into()],
+            ..r
+        };
+        assert!(clamped.at_bounds());
     }
 
     #[test]
