@@ -48,14 +48,18 @@ pub(crate) fn progress(n: usize, what: &str, quiet: bool) -> indicatif::Progress
     bar
 }
 
-/// Identify the model from healthy FC flights (pooled).
+/// Identify the model from healthy FC flights (pooled); yaw too if `identify_yaw`.
 pub fn identify(
     scenario: &Scenario,
     nominal: &ResidualModel,
     specs: &[FlightSpec],
+    identify_yaw: bool,
     quiet: bool,
 ) -> anyhow::Result<Identified> {
-    let config = IdentifyConfig::default();
+    let config = IdentifyConfig {
+        identify_yaw,
+        ..IdentifyConfig::default()
+    };
     let bar = progress(specs.len(), "identification flights", quiet);
     let parts: Vec<anyhow::Result<Identifier>> = specs
         .par_iter()
@@ -201,6 +205,10 @@ pub struct Choice {
     pub calibration_median_s: Vec<f64>,
     /// Calibration misses + wrong motors per tick count.
     pub calibration_errors: Vec<usize>,
+    /// Per tick count: healthy flights of each half (even / odd index) whose
+    /// score reached the threshold the other half gave — how far the
+    /// calibration set's largest healthy score is from the tail.
+    pub calibration_held_out_false_alarms: Vec<usize>,
     /// Healthy calibration time (h).
     pub calibration_healthy_hours: f64,
     /// Calibration failure flights.
@@ -209,17 +217,50 @@ pub struct Choice {
 
 /// Choose tick count and threshold from calibration traces; `threshold` maps
 /// the largest healthy held score of a tick count to its threshold.
+///
+/// A tick count is judged first out of sample: the traces are split in two
+/// halves (even and odd index), each half's threshold is replayed on the
+/// other half's healthy flight, and a tick count whose threshold let a
+/// held-out healthy flight through is taken only if every tick count did.
+/// Then the fewest misses and wrong motors, then the lowest median + p95
+/// latency. The in-sample threshold alone cannot tell a thin tail from a
+/// heavy one: with one tick, the largest healthy score of a few hours is
+/// routinely beaten by the next hours (the gradual-loss campaign chose 3
+/// ticks at 20.1 in sample and met a false alarm in 10.4 held-out hours).
 pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
-    let mut healthy_max = [f64::NEG_INFINITY; MAX_TICKS];
-    for t in traces {
-        for k in 0..MAX_TICKS {
-            healthy_max[k] = healthy_max[k].max(t.healthy_max[k]);
+    let max_of = |half: Option<usize>| {
+        let mut m = [f64::NEG_INFINITY; MAX_TICKS];
+        for (_, t) in traces
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| half.is_none_or(|h| i % 2 == h))
+        {
+            for k in 0..MAX_TICKS {
+                m[k] = m[k].max(t.healthy_max[k]);
+            }
         }
-    }
+        m
+    };
+    let healthy_max = max_of(None);
+    let halves = [max_of(Some(0)), max_of(Some(1))];
+    let held_out: Vec<usize> = (0..MAX_TICKS)
+        .map(|k| {
+            (0..2)
+                .map(|h| {
+                    let other = threshold(halves[1 - h][k]);
+                    traces
+                        .iter()
+                        .enumerate()
+                        .filter(|(i, t)| i % 2 == h && t.healthy_max[k] >= other)
+                        .count()
+                })
+                .sum()
+        })
+        .collect();
     let thresholds: Vec<f64> = healthy_max.iter().map(|&m| threshold(m)).collect();
     let mut medians = Vec::new();
     let mut errors = Vec::new();
-    let mut best: Option<(usize, usize, f64)> = None;
+    let mut best: Option<(usize, (usize, usize), f64)> = None;
     for k in 0..MAX_TICKS {
         let mut lat = Vec::new();
         let mut err = 0;
@@ -234,12 +275,13 @@ pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
         medians.push(s.median);
         errors.push(err);
         let key = s.median + s.p95;
+        let rank = (held_out[k], err);
         let better = match best {
             None => true,
-            Some((_, e, v)) => err < e || (err == e && key < v),
+            Some((_, r, v)) => rank < r || (rank == r && key < v),
         };
         if better && key.is_finite() {
-            best = Some((k, err, key));
+            best = Some((k, rank, key));
         }
     }
     let k = best.map_or(2, |b| b.0);
@@ -249,6 +291,7 @@ pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
         healthy_max_score: healthy_max.to_vec(),
         calibration_median_s: medians,
         calibration_errors: errors,
+        calibration_held_out_false_alarms: held_out,
         calibration_healthy_hours: traces.iter().map(|t| t.healthy_s).sum::<f64>() / 3600.0,
         calibration_failures: traces.iter().filter(|t| t.post.is_some()).count(),
     }
@@ -366,4 +409,75 @@ pub fn score(
         .collect::<anyhow::Result<Vec<Scored>>>();
     bar.finish_and_clear();
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A healthy trace whose held scores fall by `drop` a tick, and a failure
+    /// trace detected `lag` ticks after the fault at `score` (held alike).
+    fn healthy(max1: f64, drop: f64) -> Trace {
+        Trace {
+            healthy_max: std::array::from_fn(|k| max1 - drop * k as f64),
+            healthy_s: 60.0,
+            post: None,
+        }
+    }
+
+    fn failure(score: f64) -> Trace {
+        Trace {
+            healthy_max: [0.0; MAX_TICKS],
+            healthy_s: 10.0,
+            post: Some(PostFault {
+                motor: Motor::M1,
+                fault_t_s: 10.0,
+                ticks: (1..=10)
+                    .map(|i| HeldTick {
+                        t_s: 10.0 + 0.01 * i as f64,
+                        candidate: Some(Motor::M1),
+                        held: std::array::from_fn(|k| if i > k { score } else { 0.0 }),
+                    })
+                    .collect(),
+            }),
+        }
+    }
+
+    #[test]
+    fn a_tick_count_whose_threshold_fails_out_of_sample_loses_to_a_slower_one() {
+        // One tick: a heavy tail, one healthy flight far above the rest; held
+        // two ticks the scores fall fast and the halves agree.
+        let mut traces = vec![
+            healthy(10.0, 6.0),
+            healthy(30.0, 27.0),
+            healthy(11.0, 7.0),
+            healthy(9.0, 5.0),
+        ];
+        traces.extend((0..4).map(|_| failure(100.0)));
+        let c = choose(&traces, |m| m * 1.25);
+        assert!(
+            c.calibration_held_out_false_alarms[0] > 0,
+            "{:?}",
+            c.calibration_held_out_false_alarms
+        );
+        assert_eq!(
+            c.calibration_held_out_false_alarms[1], 0,
+            "{:?}",
+            c.calibration_held_out_false_alarms
+        );
+        assert_eq!(c.ticks, 2, "{c:?}");
+        assert_eq!(c.calibration_errors[0], 0);
+        // With a thin tail one tick wins: it is faster.
+        let mut thin = vec![
+            healthy(10.0, 1.0),
+            healthy(10.5, 1.0),
+            healthy(9.5, 1.0),
+            healthy(10.2, 1.0),
+        ];
+        thin.extend((0..4).map(|_| failure(100.0)));
+        let c = choose(&thin, |m| m * 1.25);
+        assert_eq!(c.calibration_held_out_false_alarms[0], 0);
+        assert_eq!(c.ticks, 1, "{c:?}");
+        assert!((c.threshold - 10.5 * 1.25).abs() < 1e-12);
+    }
 }

@@ -150,6 +150,10 @@ pub struct DetectionArgs {
     /// Leave the rotor-momentum terms out of the model.
     #[arg(long)]
     pub no_rotor_terms: bool,
+    /// Identify the yaw axis too (the daemon does not: its closed-loop yaw
+    /// fit is biased, see `IdentifyConfig::identify_yaw`).
+    #[arg(long)]
+    pub identify_yaw: bool,
     /// Failure kind.
     #[arg(long, value_enum, default_value = "total")]
     pub loss: LossArg,
@@ -364,7 +368,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         ModelArg::Nominal => (nominal.clone(), serde_json::json!({"model": "nominal"})),
         ModelArg::Identified => {
             let specs = scenario.identification_specs(calibration_seed, args.identification_flights.max(1));
-            let id = campaign::identify(&scenario, &nominal, &specs, quiet)?;
+            let id = campaign::identify(&scenario, &nominal, &specs, args.identify_yaw, quiet)?;
             let true_delay_s = -0.01 * f64::from(args.misalign_ticks);
             let json = serde_json::json!({
                 "model": "identified",
@@ -380,6 +384,8 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
                 "nominal_rms_rad_s2": id.nominal_rms_rad_s2,
                 "clamped": id.clamped,
                 "at_grid_edge": id.at_grid_edge,
+                "at_bounds": id.at_bounds(),
+                "identify_yaw": args.identify_yaw,
             });
             (id.model, json)
         }
@@ -697,6 +703,7 @@ fn run_lstm_eval(
         healthy_max_score: Vec::new(),
         calibration_median_s: Vec::new(),
         calibration_errors: Vec::new(),
+        calibration_held_out_false_alarms: Vec::new(),
         calibration_healthy_hours: f64::NAN,
         calibration_failures: 0,
     };
