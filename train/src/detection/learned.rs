@@ -11,9 +11,10 @@
 //!   training, the debounce is chosen on the validation flights for zero
 //!   false alarms: every validation tick is evaluated (a full window each
 //!   tick, as in flight), the largest healthy log-odds held `k` ticks plus
-//!   `--margin` is the threshold for `k`, and `k` is the one with the fewest
-//!   misses and wrong motors, then the lowest median + p95 latency
-//!   ([`super::campaign::choose`]). Threshold and ticks go into the model's
+//!   `--margin` is the threshold for `k`, and `k` is the one whose threshold
+//!   holds out of sample (each half of the flights' threshold replayed on
+//!   the other half), then with the fewest misses and wrong motors, then the
+//!   lowest median + p95 latency ([`super::campaign::choose`]). Threshold and ticks go into the model's
 //!   metadata; the daemon and `eval detection --detector lstm` use them.
 //! - Scoring replays the same [`Debouncer`] over the per-tick evidence, so it
 //!   equals the online [`propguard_core::detect::WindowDetector`] (a test

@@ -8,7 +8,10 @@
 //!    residual model (`--model identified`, the default; `nominal` uses the
 //!    airframe's values); then healthy and failure flights are flown with the
 //!    detector's raw evidence recorded, and the debounce (ticks, threshold)
-//!    is chosen for zero false alarms there ([`campaign::choose`]).
+//!    is chosen for zero false alarms there, each tick count's threshold
+//!    checked out of sample on the other half of the flights
+//!    ([`campaign::choose`]). The identification leaves yaw nominal as the
+//!    daemon does (`--identify-yaw` fits it too).
 //! 2. Evaluation set (`--seed`): `--flights` failure flights (a random motor,
 //!    at a random time in flight) and `--healthy-hours` of healthy flights
 //!    (60 s each), flown with the online detector. Latency = confirmed
