@@ -516,10 +516,15 @@ mod tests {
     use crate::detect::testplant::Plant;
 
     fn identify(truth: Airframe, seconds: f64, offset_us: i64) -> Identified {
+        identify_with(IdentifyConfig::default(), truth, seconds, offset_us)
+    }
+
+    /// `config` on a 5 ms lag grid, around the paper airframe, over `seconds` of the test plant flying `truth`.
+    fn identify_with(config: IdentifyConfig, truth: Airframe, seconds: f64, offset_us: i64) -> Identified {
         let nominal = ResidualModel::from_airframe(&Airframe::paper(), 0.02, 0.01);
         let config = IdentifyConfig {
             lag_step_s: 0.005,
-            ..IdentifyConfig::default()
+            ..config
         };
         let mut id = Identifier::new(nominal, config).unwrap();
         let mut plant = Plant::new(truth, 42);
@@ -578,18 +583,11 @@ mod tests {
         let mut truth = Airframe::paper();
         truth.inertia_kg_m2 = truth.inertia_kg_m2.map(|i| i * 1.15);
         truth.motor_time_constant_s = 0.045;
-        let config = IdentifyConfig {
-            lag_step_s: 0.005,
+        let without_yaw = IdentifyConfig {
             identify_yaw: false,
             ..IdentifyConfig::default()
         };
-        let mut id = Identifier::new(nominal.clone(), config).unwrap();
-        let mut plant = Plant::new(truth.clone(), 42);
-        for _ in 0..4000 {
-            let (input, now) = plant.tick();
-            id.push(&input, now);
-        }
-        let r = id.solve().unwrap();
+        let r = identify_with(without_yaw, truth.clone(), 40.0, 0);
         assert_eq!(r.model.axes[2], nominal.axes[2]);
         assert_eq!(r.inertia_kg_m2[2], nominal.inertia_kg_m2()[2]);
         assert!(!r.clamped.iter().any(|c| c.starts_with("z.")), "{:?}", r.clamped);
@@ -600,22 +598,7 @@ mod tests {
         assert!((r.lag_s / 0.045 - 1.0).abs() <= 0.15, "lag {}", r.lag_s);
         // The yaw spread is the nominal coefficients' on this flight: no
         // smaller than the identified fit's would be.
-        let with_yaw = {
-            let mut id = Identifier::new(
-                nominal,
-                IdentifyConfig {
-                    identify_yaw: true,
-                    ..config
-                },
-            )
-            .unwrap();
-            let mut plant = Plant::new(truth, 42);
-            for _ in 0..4000 {
-                let (input, now) = plant.tick();
-                id.push(&input, now);
-            }
-            id.solve().unwrap()
-        };
+        let with_yaw = identify(truth, 40.0, 0);
         assert!(
             r.fit_rms_rad_s2[2] >= with_yaw.fit_rms_rad_s2[2],
             "{r:?} {with_yaw:?}"

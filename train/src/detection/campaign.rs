@@ -228,21 +228,13 @@ pub struct Choice {
 /// routinely beaten by the next hours (the gradual-loss campaign chose 3
 /// ticks at 20.1 in sample and met a false alarm in 10.4 held-out hours).
 pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
-    let max_of = |half: Option<usize>| {
-        let mut m = [f64::NEG_INFINITY; MAX_TICKS];
-        for (_, t) in traces
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| half.is_none_or(|h| i % 2 == h))
-        {
-            for k in 0..MAX_TICKS {
-                m[k] = m[k].max(t.healthy_max[k]);
-            }
+    let mut halves = [[f64::NEG_INFINITY; MAX_TICKS]; 2];
+    for (i, t) in traces.iter().enumerate() {
+        for k in 0..MAX_TICKS {
+            halves[i % 2][k] = halves[i % 2][k].max(t.healthy_max[k]);
         }
-        m
-    };
-    let healthy_max = max_of(None);
-    let halves = [max_of(Some(0)), max_of(Some(1))];
+    }
+    let healthy_max: [f64; MAX_TICKS] = std::array::from_fn(|k| halves[0][k].max(halves[1][k]));
     let held_out: Vec<usize> = (0..MAX_TICKS)
         .map(|k| {
             (0..2)
@@ -443,17 +435,22 @@ mod tests {
         }
     }
 
+    /// `healthy` followed by four failure flights detected at a score of 100.
+    fn with_failures(mut healthy: Vec<Trace>) -> Vec<Trace> {
+        healthy.extend((0..4).map(|_| failure(100.0)));
+        healthy
+    }
+
     #[test]
     fn a_tick_count_whose_threshold_fails_out_of_sample_loses_to_a_slower_one() {
         // One tick: a heavy tail, one healthy flight far above the rest; held
         // two ticks the scores fall fast and the halves agree.
-        let mut traces = vec![
+        let traces = with_failures(vec![
             healthy(10.0, 6.0),
             healthy(30.0, 27.0),
             healthy(11.0, 7.0),
             healthy(9.0, 5.0),
-        ];
-        traces.extend((0..4).map(|_| failure(100.0)));
+        ]);
         let c = choose(&traces, |m| m * 1.25);
         assert!(
             c.calibration_held_out_false_alarms[0] > 0,
@@ -468,13 +465,12 @@ mod tests {
         assert_eq!(c.ticks, 2, "{c:?}");
         assert_eq!(c.calibration_errors[0], 0);
         // With a thin tail one tick wins: it is faster.
-        let mut thin = vec![
+        let thin = with_failures(vec![
             healthy(10.0, 1.0),
             healthy(10.5, 1.0),
             healthy(9.5, 1.0),
             healthy(10.2, 1.0),
-        ];
-        thin.extend((0..4).map(|_| failure(100.0)));
+        ]);
         let c = choose(&thin, |m| m * 1.25);
         assert_eq!(c.calibration_held_out_false_alarms[0], 0);
         assert_eq!(c.ticks, 1, "{c:?}");
