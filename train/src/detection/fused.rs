@@ -26,11 +26,17 @@
 //! ticks in 0.7 h), so it is checked out of sample before it is trusted: the
 //! calibration flights are split in two, each half's `lstm_agree` is replayed
 //! on the other half, and only grid points with no false alarm, miss or wrong
-//! motor there are admissible. Among those that are faster than the residual
-//! alone (median + p95 on the calibration flights), the full calibration
-//! set's thresholds with the lowest median + p95 win, ties to the stricter
-//! point; with none, agreement never confirms (the fusion is the residual
-//! alone: a risk for no gain is not taken). One-tick
+//! motor there are admissible. Among those that beat the residual alone by at
+//! least one control period ([`MIN_GAIN_S`]) in median + p95 on the
+//! calibration flights, the full calibration set's thresholds with the lowest
+//! median + p95 win, ties to the stricter point; with none, agreement never
+//! confirms (the fusion is the residual alone: a risk for no gain is not
+//! taken). The gain floor is there because every chosen rule so far sat on
+//! [`LSTM_AGREE_FLOOR`] — no healthy agreeing run was seen in calibration, so
+//! its real false-alarm rate was unmeasured — and bought 0.1–7.6 ms of
+//! median plus p95 (4→3 nominal, mismatched, partial, gradual, misaligned;
+//! 3→2 seeds 2001 and 2002), a few flights confirming one tick earlier; on
+//! 3→2 seed 2002 it then cost one false alarm in 2.99 evaluation hours. One-tick
 //! agreement, the earlier rule, let one healthy coincidence through per
 //! evaluation flight-hour (seed 2001, nominal and mismatched): a single tick
 //! at which both detectors spiked on the same motor.
@@ -257,7 +263,13 @@ const AGREE_FRACTIONS: [f64; 6] = [0.1, 0.2, 0.3, 0.5, 0.7, 1.0];
 const AGREE_TICKS: [u32; 4] = [1, 2, 3, 4];
 
 /// The lowest `lstm_agree` there is: agreement needs the LSTM to lean to the motor.
-const LSTM_AGREE_FLOOR: f64 = 0.5;
+pub const LSTM_AGREE_FLOOR: f64 = 0.5;
+
+/// The least gain in calibration median + p95 latency (s) for which agreement's
+/// risk is taken: one control period at 100 Hz. Per flight, agreement confirms
+/// a whole number of ticks earlier; less than one period in aggregate means
+/// only a few flights gained (see the module docs).
+pub const MIN_GAIN_S: f64 = 0.01;
 
 /// One point of the calibration grid.
 #[derive(Debug, Clone, Serialize)]
@@ -281,6 +293,11 @@ pub struct FusedChoice {
     pub rule: AgreementRule,
     /// Every grid point.
     pub grid: Vec<GridPoint>,
+    /// The residual alone on the calibration flights: latency median and p95 (s),
+    /// what a grid point must beat by [`MIN_GAIN_S`].
+    pub residual_alone_median_s: f64,
+    /// p95 (s).
+    pub residual_alone_p95_s: f64,
 }
 
 /// The largest LSTM log-odds held throughout a run of `ticks` consecutive
@@ -400,7 +417,7 @@ pub fn choose(
             });
             let key = st.median + st.p95;
             // Ties go to the later, stricter grid point (longer run, higher residual threshold).
-            let faster = key.is_finite() && (alone_key.is_nan() || key < alone_key - 1e-9);
+            let faster = key.is_finite() && (alone_key.is_nan() || key <= alone_key - MIN_GAIN_S + 1e-9);
             if errors == 0 && held_out_errors == 0 && faster && best.is_none_or(|b| key <= b.0) {
                 best = Some((key, rule));
             }
@@ -409,6 +426,8 @@ pub fn choose(
     FusedChoice {
         rule: best.map_or(AgreementRule::NEVER, |b| b.1),
         grid,
+        residual_alone_median_s: alone.median,
+        residual_alone_p95_s: alone.p95,
     }
 }
 
@@ -639,5 +658,52 @@ mod tests {
             (quick, fault),
         ];
         assert_eq!(choose(&flights, 40.0, STRICT, 1.0).rule, AgreementRule::NEVER);
+    }
+
+    /// The 3→2 false alarm of seed 2002 came from a rule that gained 7.6 ms of
+    /// calibration median + p95: agreement is not worth an unmeasured tail for
+    /// less than a control period.
+    #[test]
+    fn agreement_that_gains_less_than_a_control_period_is_not_taken() {
+        let quiet =
+            || -> Vec<FusedTick> { (0..60).map(|k| tick(k, None, Some((Motor::M1, -6.0)))).collect() };
+        // `agree_from`: first tick both lean to M4; `confirm_at`: the residual's own confirmation.
+        let failure = |agree_from: usize, confirm_at: usize| -> Vec<FusedTick> {
+            let mut t = quiet();
+            for (k, x) in t.iter_mut().enumerate().skip(20) {
+                let lstm = if k >= agree_from { 6.0 } else { -6.0 };
+                *x = tick(k, Some((Motor::M4, 30.0)), Some((Motor::M4, lstm)));
+                x.residual_confirmed = (k >= confirm_at).then_some(Motor::M4);
+            }
+            t
+        };
+        // Agreement is a tick earlier on the residual's slowest flight, and on the others if `everywhere`.
+        let flights = |everywhere: bool| -> Vec<FlownFlight> {
+            let mut v = vec![(quiet(), None), (quiet(), None)];
+            v.push((failure(21, 22), Some((0.2, Motor::M4))));
+            for _ in 0..3 {
+                v.push((
+                    failure(if everywhere { 20 } else { 99 }, 21),
+                    Some((0.195, Motor::M4)),
+                ));
+            }
+            v
+        };
+        // Alone: latencies 15, 15, 15, 20 ms; agreement on the slowest: 10, 15, 15, 15.
+        let c = choose(&flights(false), 40.0, STRICT, 1.0);
+        assert!((c.residual_alone_median_s + c.residual_alone_p95_s - 0.035).abs() < 1e-9);
+        let gained = c
+            .grid
+            .iter()
+            .find(|g| g.rule.ticks == 1 && g.errors == 0 && g.held_out_errors == 0)
+            .unwrap();
+        assert!(
+            (gained.median_s + gained.p95_s - 0.030).abs() < 1e-9,
+            "{gained:?}"
+        );
+        assert_eq!(c.rule, AgreementRule::NEVER);
+        // A tick earlier everywhere: 5, 5, 5, 10 ms, 20 ms off median + p95 — taken.
+        let c = choose(&flights(true), 40.0, STRICT, 1.0);
+        assert_ne!(c.rule, AgreementRule::NEVER);
     }
 }
