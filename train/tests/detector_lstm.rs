@@ -99,6 +99,16 @@ fn smoke_training_writes_a_model_that_reads_back_and_a_learning_curve() {
     assert_eq!(file.meta("observation_layout"), Some("v1+motor_commands"));
     let t: f64 = file.meta("debounce_threshold").unwrap().parse().unwrap();
     assert!(t.is_finite() && t >= 0.5);
+    // The calibration report lists each validation flight's healthy maxima for refitting the tail.
+    let cal: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("calibration.json")).unwrap()).unwrap();
+    let flights = cal["flights"].as_array().unwrap();
+    assert!(!flights.is_empty(), "{cal}");
+    assert_eq!(flights[0]["healthy_max"].as_array().unwrap().len(), 6);
+    assert_eq!(cal["tail_rate_per_h"], 0.01);
+    let out = train(&["--epochs", "2", "--tail-rate-per-h=-1"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--tail-rate-per-h"));
 
     // A bad dataset is a clear error, not a panic.
     std::fs::write(dir.join("bad.pgds"), b"garbage").unwrap();

@@ -19,6 +19,7 @@ use propguard_core::motors::{Motor, MotorHealth};
 use rayon::prelude::*;
 
 use super::flights::{FlightSpec, Pilot, Scenario, StageKind, DETECT_WITHIN_S};
+use super::tail::Tail;
 
 /// Largest debounce tick count calibrated.
 pub const MAX_TICKS: usize = 6;
@@ -209,6 +210,13 @@ pub struct Choice {
     /// score reached the threshold the other half gave — how far the
     /// calibration set's largest healthy score is from the tail.
     pub calibration_held_out_false_alarms: Vec<usize>,
+    /// The false-alarm rate the thresholds were raised to by the tail fit
+    /// (per flight-hour; `None`: the in-sample maximum only).
+    pub tail_rate_per_h: Option<f64>,
+    /// Per tick count: the tail's level at that rate (NaN: no fit, or none asked).
+    pub tail_level: Vec<f64>,
+    /// Per tick count: the fitted tail.
+    pub tails: Vec<Option<Tail>>,
     /// Healthy calibration time (h).
     pub calibration_healthy_hours: f64,
     /// Calibration failure flights.
@@ -227,7 +235,11 @@ pub struct Choice {
 /// heavy one: with one tick, the largest healthy score of a few hours is
 /// routinely beaten by the next hours (the gradual-loss campaign chose 3
 /// ticks at 20.1 in sample and met a false alarm in 10.4 held-out hours).
-pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
+///
+/// With `tail_rate_per_h`, each threshold is raised to the level a fitted
+/// tail ([`Tail`], from the same set's per-flight maxima) puts at that
+/// false-alarm rate, where it lies above the in-sample one.
+pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64, tail_rate_per_h: Option<f64>) -> Choice {
     let mut halves = [[f64::NEG_INFINITY; MAX_TICKS]; 2];
     for (i, t) in traces.iter().enumerate() {
         for k in 0..MAX_TICKS {
@@ -235,11 +247,26 @@ pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
         }
     }
     let healthy_max: [f64; MAX_TICKS] = std::array::from_fn(|k| halves[0][k].max(halves[1][k]));
+    // The tail of tick count k fitted on the traces `keep` selects by index.
+    let tail = |k: usize, keep: &dyn Fn(usize) -> bool| -> Option<Tail> {
+        tail_rate_per_h?;
+        let maxima: Vec<(f64, f64)> = traces
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| keep(*i))
+            .map(|(_, t)| (t.healthy_max[k], t.healthy_s / 3600.0))
+            .collect();
+        Tail::fit(&maxima)
+    };
+    let raised = |thr: f64, tail: Option<Tail>| match (tail, tail_rate_per_h) {
+        (Some(t), Some(r)) => thr.max(t.level(r)),
+        _ => thr,
+    };
     let held_out: Vec<usize> = (0..MAX_TICKS)
         .map(|k| {
             (0..2)
                 .map(|h| {
-                    let other = threshold(halves[1 - h][k]);
+                    let other = raised(threshold(halves[1 - h][k]), tail(k, &|i| i % 2 == 1 - h));
                     traces
                         .iter()
                         .enumerate()
@@ -249,7 +276,10 @@ pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
                 .sum()
         })
         .collect();
-    let thresholds: Vec<f64> = healthy_max.iter().map(|&m| threshold(m)).collect();
+    let tails: Vec<Option<Tail>> = (0..MAX_TICKS).map(|k| tail(k, &|_| true)).collect();
+    let thresholds: Vec<f64> = (0..MAX_TICKS)
+        .map(|k| raised(threshold(healthy_max[k]), tails[k]))
+        .collect();
     let mut medians = Vec::new();
     let mut errors = Vec::new();
     let mut best: Option<(usize, (usize, usize), f64)> = None;
@@ -284,6 +314,12 @@ pub fn choose(traces: &[Trace], threshold: impl Fn(f64) -> f64) -> Choice {
         calibration_median_s: medians,
         calibration_errors: errors,
         calibration_held_out_false_alarms: held_out,
+        tail_rate_per_h,
+        tail_level: tails
+            .iter()
+            .map(|t| t.zip(tail_rate_per_h).map_or(f64::NAN, |(t, r)| t.level(r)))
+            .collect(),
+        tails,
         calibration_healthy_hours: traces.iter().map(|t| t.healthy_s).sum::<f64>() / 3600.0,
         calibration_failures: traces.iter().filter(|t| t.post.is_some()).count(),
     }
@@ -451,7 +487,7 @@ mod tests {
             healthy(11.0, 7.0),
             healthy(9.0, 5.0),
         ]);
-        let c = choose(&traces, |m| m * 1.25);
+        let c = choose(&traces, |m| m * 1.25, None);
         assert!(
             c.calibration_held_out_false_alarms[0] > 0,
             "{:?}",
@@ -471,9 +507,37 @@ mod tests {
             healthy(9.5, 1.0),
             healthy(10.2, 1.0),
         ]);
-        let c = choose(&thin, |m| m * 1.25);
+        let c = choose(&thin, |m| m * 1.25, None);
         assert_eq!(c.calibration_held_out_false_alarms[0], 0);
         assert_eq!(c.ticks, 1, "{c:?}");
         assert!((c.threshold - 10.5 * 1.25).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_fitted_tail_raises_the_threshold_to_a_rate_the_calibration_hours_cannot_show() {
+        // 200 one-minute healthy flights (3.3 h) whose maxima spread like an
+        // exponential tail: 1 + 0.5·ln(flight index + 1), so the largest is 3.65.
+        let traces = with_failures(
+            (0..200)
+                .map(|i| healthy(1.0 + 0.5 * ((i * 37 % 200) as f64 + 1.0).ln(), 0.5))
+                .collect(),
+        );
+        let plain = choose(&traces, |m| m + 0.1, None);
+        let pk = plain.ticks as usize - 1;
+        assert!((plain.threshold - (plain.healthy_max_score[pk] + 0.1)).abs() < 1e-9);
+        assert!((plain.healthy_max_score[0] - (1.0 + 0.5 * 200f64.ln())).abs() < 1e-9);
+        assert!(plain.tail_level.iter().all(|l| l.is_nan()));
+        let tailed = choose(&traces, |m| m + 0.1, Some(0.01));
+        let k = tailed.ticks as usize - 1;
+        let t = tailed.tails[k].expect("a fit");
+        // One per 100 h is 30× rarer than once in these 3.3 h: above the largest seen.
+        assert!(
+            tailed.tail_level[k] > tailed.healthy_max_score[k] + 0.1,
+            "{tailed:?}"
+        );
+        assert!((tailed.threshold - t.level(0.01)).abs() < 1e-9);
+        assert_eq!(tailed.tail_rate_per_h, Some(0.01));
+        // The failures, at 100, are still found.
+        assert_eq!(tailed.calibration_errors[k], 0);
     }
 }

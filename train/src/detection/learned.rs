@@ -14,8 +14,15 @@
 //!   `--margin` is the threshold for `k`, and `k` is the one whose threshold
 //!   holds out of sample (each half of the flights' threshold replayed on
 //!   the other half), then with the fewest misses and wrong motors, then the
-//!   lowest median + p95 latency ([`super::campaign::choose`]). Threshold and ticks go into the model's
-//!   metadata; the daemon and `eval detection --detector lstm` use them.
+//!   lowest median + p95 latency ([`super::campaign::choose`]). Because the
+//!   healthy log-odds have a heavy tail, each threshold is first raised to
+//!   the level that a tail fitted to the flights' maxima
+//!   ([`super::tail::Tail`]) puts at one exceedance per 100 flight-hours
+//!   (`--tail-rate-per-h`, 0 for the in-sample maximum alone). Threshold and
+//!   ticks go into the model's metadata; the daemon and `eval detection
+//!   --detector lstm` use them. The calibration report (`--report`, and
+//!   `calibration.json` of a training run) lists every flight's healthy
+//!   maxima and time, so the tail can be refitted without scoring again.
 //! - Scoring replays the same [`Debouncer`] over the per-tick evidence, so it
 //!   equals the online [`propguard_core::detect::WindowDetector`] (a test
 //!   checks both on one flight). A false alarm is counted once per episode:
@@ -44,6 +51,10 @@ use crate::nn::{clip_grad_norm, Adam};
 
 /// Ticks after a fault scored for window accuracy.
 const ACCURACY_AFTER_TICKS: usize = 50;
+
+/// The false-alarm rate calibration sets the LSTM's threshold for: one per
+/// 100 flight-hours, the issue's goal ([`super::tail`]).
+pub const DEFAULT_TAIL_RATE_PER_H: f64 = 0.01;
 
 /// Arguments of `propguard-train detector train`.
 #[derive(Debug, Clone, clap::Args)]
@@ -93,6 +104,10 @@ pub struct TrainArgs {
     /// Threshold = largest healthy validation log-odds + this.
     #[arg(long, default_value_t = 1.0)]
     pub margin: f64,
+    /// Raise each threshold to the level a tail fitted to the healthy
+    /// flights' maxima exceeds this often per flight-hour (0: off).
+    #[arg(long, default_value_t = DEFAULT_TAIL_RATE_PER_H)]
+    pub tail_rate_per_h: f64,
     /// The ONNX model to write.
     #[arg(long)]
     pub out: PathBuf,
@@ -359,18 +374,22 @@ pub fn score(
     Ok(s)
 }
 
-/// Calibrate the debounce of `net` on `flights` of `ds`.
+/// Calibrate the debounce of `net` on `flights` of `ds` (flights scored in
+/// parallel); `tail_rate_per_h` > 0 raises the thresholds to that rate of a
+/// fitted tail. Returns the choice and each flight's trace.
 pub fn calibrate(
     net: &LstmClassifier,
     ds: &Dataset,
     flights: &[usize],
     steps: usize,
     margin: f64,
+    tail_rate_per_h: f64,
     quiet: bool,
-) -> anyhow::Result<Choice> {
+) -> anyhow::Result<(Choice, Vec<Trace>)> {
+    check_tail_rate(tail_rate_per_h)?;
     let bar = campaign::progress(flights.len(), "calibration flights", quiet);
     let traces: Vec<Trace> = flights
-        .iter()
+        .par_iter()
         .map(|&f| {
             let ev = flight_evidence(net, ds, f, steps)?;
             bar.inc(1);
@@ -378,12 +397,36 @@ pub fn calibrate(
         })
         .collect::<anyhow::Result<_>>()?;
     bar.finish_and_clear();
-    Ok(campaign::choose(&traces, |m| (m + margin).max(0.5)))
+    let rate = (tail_rate_per_h > 0.0).then_some(tail_rate_per_h);
+    Ok((campaign::choose(&traces, |m| (m + margin).max(0.5), rate), traces))
+}
+
+fn check_tail_rate(tail_rate_per_h: f64) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        tail_rate_per_h.is_finite() && tail_rate_per_h >= 0.0,
+        "--tail-rate-per-h must be a rate ≥ 0 per flight-hour (0: off), got {tail_rate_per_h}"
+    );
+    Ok(())
+}
+
+/// Each calibration flight's healthy maxima and time, for refitting offline.
+fn traces_json(traces: &[Trace]) -> serde_json::Value {
+    traces
+        .iter()
+        .map(|t| {
+            serde_json::json!({
+                "healthy_s": t.healthy_s,
+                "healthy_max": t.healthy_max.iter().map(|m| m.is_finite().then_some(*m)).collect::<Vec<_>>(),
+                "failure": t.post.is_some(),
+            })
+        })
+        .collect()
 }
 
 /// Run `detector train`.
 pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::Result<()> {
     let started = Instant::now();
+    check_tail_rate(args.tail_rate_per_h)?;
     let ds = Dataset::load_all(&args.datasets)?;
     let layout = FeatureLayout::from_id(&args.layout)
         .with_context(|| format!("--layout {:?}: expected v1 or v1+motor_commands", args.layout))?;
@@ -556,10 +599,20 @@ pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::
     let choice = if args.no_calibration {
         None
     } else {
-        let c = calibrate(&net, &ds, &validation, steps, args.margin, args.quiet)?;
+        let (c, traces) = calibrate(
+            &net,
+            &ds,
+            &validation,
+            steps,
+            args.margin,
+            args.tail_rate_per_h,
+            args.quiet,
+        )?;
+        let mut report = serde_json::to_value(&c)?;
+        report["flights"] = traces_json(&traces);
         std::fs::write(
             args.run_dir.join("calibration.json"),
-            serde_json::to_vec_pretty(&c)?,
+            serde_json::to_vec_pretty(&report)?,
         )?;
         Some(c)
     };
@@ -823,6 +876,10 @@ pub struct CalibrateArgs {
     /// Threshold = largest healthy log-odds held k ticks + this.
     #[arg(long, default_value_t = 1.0)]
     pub margin: f64,
+    /// Raise each threshold to the level a tail fitted to the healthy
+    /// flights' maxima exceeds this often per flight-hour (0: off).
+    #[arg(long, default_value_t = DEFAULT_TAIL_RATE_PER_H)]
+    pub tail_rate_per_h: f64,
     /// Write here instead of over --model.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -838,6 +895,7 @@ pub struct CalibrateArgs {
 /// every flight of the given datasets and write it into the model's metadata.
 pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result<()> {
     let started = Instant::now();
+    check_tail_rate(args.tail_rate_per_h)?;
     let file = crate::onnx::DetectorFile::read(&args.model)?;
     let ds = Dataset::load_all(&args.datasets)?;
     anyhow::ensure!(
@@ -848,7 +906,15 @@ pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result
         ds.header.stage
     );
     let flights: Vec<usize> = (0..ds.header.flights.len()).collect();
-    let choice = calibrate(&file.net, &ds, &flights, file.steps, args.margin, args.quiet)?;
+    let (choice, traces) = calibrate(
+        &file.net,
+        &ds,
+        &flights,
+        file.steps,
+        args.margin,
+        args.tail_rate_per_h,
+        args.quiet,
+    )?;
     let mut meta = file.metadata.clone();
     let set = |meta: &mut Vec<(String, String)>, k: &str, v: String| match meta
         .iter_mut()
@@ -865,7 +931,9 @@ pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result
     let model = crate::onnx::detector_model(&file.net, file.steps, &meta);
     std::fs::write(&out, crate::onnx::to_bytes(&model)?).with_context(|| format!("{}", out.display()))?;
     if let Some(r) = &args.report {
-        std::fs::write(r, serde_json::to_vec_pretty(&choice)?)?;
+        let mut report = serde_json::to_value(&choice)?;
+        report["flights"] = traces_json(&traces);
+        std::fs::write(r, serde_json::to_vec_pretty(&report)?)?;
     }
     println!(
         "calibrated {} on {} flights ({:.2} healthy h, {} failures): threshold {:.2} held {} ticks, \

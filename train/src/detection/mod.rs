@@ -41,6 +41,7 @@ pub mod dataset;
 pub mod flights;
 pub mod fused;
 pub mod learned;
+pub mod tail;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -409,7 +410,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     };
     let traces = campaign::trace(&scenario, &model, &base, &cal_specs, quiet)?;
     let margin = args.threshold_margin;
-    let choice = campaign::choose(&traces, |m| (m * margin).max(10.0));
+    let choice = campaign::choose(&traces, |m| (m * margin).max(10.0), None);
     drop(traces);
 
     // 3. Evaluation.
@@ -707,6 +708,9 @@ fn run_lstm_eval(
         calibration_median_s: Vec::new(),
         calibration_errors: Vec::new(),
         calibration_held_out_false_alarms: Vec::new(),
+        tail_rate_per_h: None,
+        tail_level: Vec::new(),
+        tails: Vec::new(),
         calibration_healthy_hours: f64::NAN,
         calibration_failures: 0,
     };
@@ -835,18 +839,20 @@ fn run_fused_eval(
             .map(|(ticks, fault)| fused::score(ticks, *fault, lstm_debounce, rule, r, l))
             .collect()
     };
-    // Every false alarm of the fusion, with the flight (index into the evaluation specs and its seed).
-    let fused_false_alarms: Vec<serde_json::Value> = flights
-        .iter()
-        .zip(ctx.specs)
-        .enumerate()
-        .flat_map(|(i, ((ticks, fault), spec))| {
-            fused::score_events(ticks, *fault, lstm_debounce, Some(&fchoice.rule), true, false)
-                .1
-                .into_iter()
-                .map(move |e| serde_json::json!({"flight": i, "seed": spec.seed, "event": e}))
-        })
-        .collect();
+    // Every false alarm, with the flight (index into the evaluation specs and its seed).
+    let false_alarms = |rule: Option<&fused::AgreementRule>, r: bool, l: bool| -> serde_json::Value {
+        flights
+            .iter()
+            .zip(ctx.specs)
+            .enumerate()
+            .flat_map(|(i, ((ticks, fault), spec))| {
+                fused::score_events(ticks, *fault, lstm_debounce, rule, r, l)
+                    .1
+                    .into_iter()
+                    .map(move |e| serde_json::json!({"flight": i, "seed": spec.seed, "event": e}))
+            })
+            .collect()
+    };
     // The fused rule: residual alone or agreement (never the LSTM alone; see fused.rs).
     let fused_scored = run(Some(&fchoice.rule), true, false);
     let residual_scored = run(None, true, false);
@@ -881,9 +887,11 @@ fn run_fused_eval(
     }
     let mut json = serde_json::to_value(&results[0])?;
     json["residual_alone"] = serde_json::to_value(&results[1])?;
+    json["residual_alone"]["false_alarm_events"] = false_alarms(None, true, false);
     json["lstm_alone"] = serde_json::to_value(&results[2])?;
+    json["lstm_alone"]["false_alarm_events"] = false_alarms(None, false, true);
     json["fusion_rule"] = serde_json::to_value(fchoice.rule)?;
-    json["false_alarm_events"] = serde_json::Value::Array(fused_false_alarms);
+    json["false_alarm_events"] = false_alarms(Some(&fchoice.rule), true, false);
     let text = serde_json::to_string(&json)?;
     if let Some(out) = &args.out {
         if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
