@@ -66,6 +66,10 @@ fn unavailable_detectors_and_regimes_are_clear_errors() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("differ"), "{err}");
+    let err = run_detection_eval(&parse("--tail-rate-per-h=-0.5 --flights 1"))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("--tail-rate-per-h"), "{err}");
 }
 
 /// The full campaign; arguments from `DETECTION_ARGS`.

@@ -148,6 +148,10 @@ pub struct DetectionArgs {
     /// Threshold = largest healthy calibration score × this.
     #[arg(long, default_value_t = 1.25)]
     pub threshold_margin: f64,
+    /// Residual threshold at least the level a tail fitted to the calibration
+    /// flights' healthy maxima exceeds this often per flight-hour (0: off).
+    #[arg(long, default_value_t = learned::DEFAULT_TAIL_RATE_PER_H)]
+    pub tail_rate_per_h: f64,
     /// Least-squares window (ticks).
     #[arg(long, default_value_t = 6)]
     pub window: usize,
@@ -313,6 +317,10 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     );
     anyhow::ensure!(args.threshold_margin >= 1.0, "--threshold-margin must be ≥ 1");
     anyhow::ensure!(
+        args.tail_rate_per_h.is_finite() && args.tail_rate_per_h >= 0.0,
+        "--tail-rate-per-h must be a rate ≥ 0 per flight-hour (0: off)"
+    );
+    anyhow::ensure!(
         args.bridge_ms.is_finite() && (0.0..=100.0).contains(&args.bridge_ms),
         "--bridge-ms must be in [0, 100]"
     );
@@ -410,7 +418,8 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     };
     let traces = campaign::trace(&scenario, &model, &base, &cal_specs, quiet)?;
     let margin = args.threshold_margin;
-    let choice = campaign::choose(&traces, |m| (m * margin).max(10.0), None);
+    let tail_rate = (args.tail_rate_per_h > 0.0).then_some(args.tail_rate_per_h);
+    let choice = campaign::choose(&traces, |m| (m * margin).max(10.0), tail_rate);
     drop(traces);
 
     // 3. Evaluation.
