@@ -7,8 +7,11 @@
 //! for every tick count `k ∈ 1..=MAX_TICKS` the largest score that held `k`
 //! ticks in healthy flight is kept. The threshold for `k` is that maximum
 //! times a margin (> 1: zero false alarms on the calibration flights with
-//! room to spare); `k` is then chosen for the fewest misses and wrong motors,
-//! then the smallest median + p95 latency, on the calibration failures.
+//! room to spare), raised where needed to the level that a tail fitted to
+//! the flights' maxima ([`super::tail`]) puts at one exceedance per 100
+//! flight-hours; `k` is then chosen out of sample (see [`choose`]), for the
+//! fewest misses and wrong motors, then the smallest median + p95 latency,
+//! on the calibration failures.
 //! Scoring flies other flights (another seed) with the online detector.
 
 use propguard_core::detect::{
