@@ -842,30 +842,25 @@ fn run_fused_eval(
         fused::write_ticks(&mut w, "eval", &flights)?;
         std::io::Write::flush(&mut w)?;
     }
-    let run = |rule: Option<&fused::AgreementRule>, r: bool, l: bool| -> Vec<Scored> {
-        flights
-            .iter()
-            .map(|(ticks, fault)| fused::score(ticks, *fault, lstm_debounce, rule, r, l))
-            .collect()
-    };
-    // Every false alarm, with the flight (index into the evaluation specs and its seed).
-    let false_alarms = |rule: Option<&fused::AgreementRule>, r: bool, l: bool| -> serde_json::Value {
-        flights
-            .iter()
-            .zip(ctx.specs)
-            .enumerate()
-            .flat_map(|(i, ((ticks, fault), spec))| {
-                fused::score_events(ticks, *fault, lstm_debounce, rule, r, l)
-                    .1
-                    .into_iter()
-                    .map(move |e| serde_json::json!({"flight": i, "seed": spec.seed, "event": e}))
-            })
-            .collect()
+    // Each flight scored once per detector: its outcome, and every false alarm
+    // with the flight (index into the evaluation specs and its seed).
+    let run = |rule: Option<&fused::AgreementRule>, r: bool, l: bool| -> (Vec<Scored>, serde_json::Value) {
+        let mut scored = Vec::with_capacity(flights.len());
+        let mut events = Vec::new();
+        for (i, ((ticks, fault), spec)) in flights.iter().zip(ctx.specs).enumerate() {
+            let (s, e) = fused::score_events(ticks, *fault, lstm_debounce, rule, r, l);
+            scored.push(s);
+            events.extend(
+                e.into_iter()
+                    .map(|e| serde_json::json!({"flight": i, "seed": spec.seed, "event": e})),
+            );
+        }
+        (scored, serde_json::Value::Array(events))
     };
     // The fused rule: residual alone or agreement (never the LSTM alone; see fused.rs).
-    let fused_scored = run(Some(&fchoice.rule), true, false);
-    let residual_scored = run(None, true, false);
-    let lstm_scored = run(None, false, true);
+    let (fused_scored, fused_events) = run(Some(&fchoice.rule), true, false);
+    let (residual_scored, residual_events) = run(None, true, false);
+    let (lstm_scored, lstm_events) = run(None, false, true);
     let mut results = Vec::new();
     for (name, scored) in [
         ("fused", &fused_scored),
@@ -896,11 +891,11 @@ fn run_fused_eval(
     }
     let mut json = serde_json::to_value(&results[0])?;
     json["residual_alone"] = serde_json::to_value(&results[1])?;
-    json["residual_alone"]["false_alarm_events"] = false_alarms(None, true, false);
+    json["residual_alone"]["false_alarm_events"] = residual_events;
     json["lstm_alone"] = serde_json::to_value(&results[2])?;
-    json["lstm_alone"]["false_alarm_events"] = false_alarms(None, false, true);
+    json["lstm_alone"]["false_alarm_events"] = lstm_events;
     json["fusion_rule"] = serde_json::to_value(fchoice.rule)?;
-    json["false_alarm_events"] = false_alarms(Some(&fchoice.rule), true, false);
+    json["false_alarm_events"] = fused_events;
     let text = serde_json::to_string(&json)?;
     if let Some(out) = &args.out {
         if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
