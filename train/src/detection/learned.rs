@@ -46,15 +46,12 @@ use serde::{Deserialize, Serialize};
 use super::campaign::{self, Choice, HeldTick, PostFault, Scored, Trace, MAX_TICKS};
 use super::dataset::{self, Dataset, Sampling, WindowRef};
 use super::flights::DETECT_WITHIN_S;
+use super::tail;
 use crate::lstm::{minibatch_gradient, LstmClassifier, LstmShape, Workspace};
 use crate::nn::{clip_grad_norm, Adam};
 
 /// Ticks after a fault scored for window accuracy.
 const ACCURACY_AFTER_TICKS: usize = 50;
-
-/// The false-alarm rate calibration sets the LSTM's threshold for: one per
-/// 100 flight-hours, the issue's goal ([`super::tail`]).
-pub const DEFAULT_TAIL_RATE_PER_H: f64 = 0.01;
 
 /// Arguments of `propguard-train detector train`.
 #[derive(Debug, Clone, clap::Args)]
@@ -106,7 +103,7 @@ pub struct TrainArgs {
     pub margin: f64,
     /// Raise each threshold to the level a tail fitted to the healthy
     /// flights' maxima exceeds this often per flight-hour (0: off).
-    #[arg(long, default_value_t = DEFAULT_TAIL_RATE_PER_H)]
+    #[arg(long, default_value_t = tail::DEFAULT_RATE_PER_H)]
     pub tail_rate_per_h: f64,
     /// The ONNX model to write.
     #[arg(long)]
@@ -375,18 +372,17 @@ pub fn score(
 }
 
 /// Calibrate the debounce of `net` on `flights` of `ds` (flights scored in
-/// parallel); `tail_rate_per_h` > 0 raises the thresholds to that rate of a
-/// fitted tail. Returns the choice and each flight's trace.
+/// parallel); `tail_rate_per_h` raises the thresholds to that rate of a
+/// fitted tail ([`tail::rate_arg`]). Returns the choice and each flight's trace.
 pub fn calibrate(
     net: &LstmClassifier,
     ds: &Dataset,
     flights: &[usize],
     steps: usize,
     margin: f64,
-    tail_rate_per_h: f64,
+    tail_rate_per_h: Option<f64>,
     quiet: bool,
 ) -> anyhow::Result<(Choice, Vec<Trace>)> {
-    check_tail_rate(tail_rate_per_h)?;
     let bar = campaign::progress(flights.len(), "calibration flights", quiet);
     let traces: Vec<Trace> = flights
         .par_iter()
@@ -397,21 +393,17 @@ pub fn calibrate(
         })
         .collect::<anyhow::Result<_>>()?;
     bar.finish_and_clear();
-    let rate = (tail_rate_per_h > 0.0).then_some(tail_rate_per_h);
-    Ok((campaign::choose(&traces, |m| (m + margin).max(0.5), rate), traces))
+    Ok((
+        campaign::choose(&traces, |m| (m + margin).max(0.5), tail_rate_per_h),
+        traces,
+    ))
 }
 
-fn check_tail_rate(tail_rate_per_h: f64) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        tail_rate_per_h.is_finite() && tail_rate_per_h >= 0.0,
-        "--tail-rate-per-h must be a rate ≥ 0 per flight-hour (0: off), got {tail_rate_per_h}"
-    );
-    Ok(())
-}
-
-/// Each calibration flight's healthy maxima and time, for refitting offline.
-fn traces_json(traces: &[Trace]) -> serde_json::Value {
-    traces
+/// Write the calibration report: the choice, and each flight's healthy maxima
+/// and time (for refitting the tail offline).
+fn write_report(path: &Path, choice: &Choice, traces: &[Trace]) -> anyhow::Result<()> {
+    let mut report = serde_json::to_value(choice)?;
+    report["flights"] = traces
         .iter()
         .map(|t| {
             serde_json::json!({
@@ -420,13 +412,14 @@ fn traces_json(traces: &[Trace]) -> serde_json::Value {
                 "failure": t.post.is_some(),
             })
         })
-        .collect()
+        .collect();
+    std::fs::write(path, serde_json::to_vec_pretty(&report)?).with_context(|| format!("{}", path.display()))
 }
 
 /// Run `detector train`.
 pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::Result<()> {
     let started = Instant::now();
-    check_tail_rate(args.tail_rate_per_h)?;
+    let tail_rate = tail::rate_arg(args.tail_rate_per_h)?;
     let ds = Dataset::load_all(&args.datasets)?;
     let layout = FeatureLayout::from_id(&args.layout)
         .with_context(|| format!("--layout {:?}: expected v1 or v1+motor_commands", args.layout))?;
@@ -599,21 +592,8 @@ pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::
     let choice = if args.no_calibration {
         None
     } else {
-        let (c, traces) = calibrate(
-            &net,
-            &ds,
-            &validation,
-            steps,
-            args.margin,
-            args.tail_rate_per_h,
-            args.quiet,
-        )?;
-        let mut report = serde_json::to_value(&c)?;
-        report["flights"] = traces_json(&traces);
-        std::fs::write(
-            args.run_dir.join("calibration.json"),
-            serde_json::to_vec_pretty(&report)?,
-        )?;
+        let (c, traces) = calibrate(&net, &ds, &validation, steps, args.margin, tail_rate, args.quiet)?;
+        write_report(&args.run_dir.join("calibration.json"), &c, &traces)?;
         Some(c)
     };
     let debounce = choice.as_ref().map_or(
@@ -878,7 +858,7 @@ pub struct CalibrateArgs {
     pub margin: f64,
     /// Raise each threshold to the level a tail fitted to the healthy
     /// flights' maxima exceeds this often per flight-hour (0: off).
-    #[arg(long, default_value_t = DEFAULT_TAIL_RATE_PER_H)]
+    #[arg(long, default_value_t = tail::DEFAULT_RATE_PER_H)]
     pub tail_rate_per_h: f64,
     /// Write here instead of over --model.
     #[arg(long)]
@@ -895,7 +875,7 @@ pub struct CalibrateArgs {
 /// every flight of the given datasets and write it into the model's metadata.
 pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result<()> {
     let started = Instant::now();
-    check_tail_rate(args.tail_rate_per_h)?;
+    let tail_rate = tail::rate_arg(args.tail_rate_per_h)?;
     let file = crate::onnx::DetectorFile::read(&args.model)?;
     let ds = Dataset::load_all(&args.datasets)?;
     anyhow::ensure!(
@@ -912,7 +892,7 @@ pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result
         &flights,
         file.steps,
         args.margin,
-        args.tail_rate_per_h,
+        tail_rate,
         args.quiet,
     )?;
     let mut meta = file.metadata.clone();
@@ -931,9 +911,7 @@ pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result
     let model = crate::onnx::detector_model(&file.net, file.steps, &meta);
     std::fs::write(&out, crate::onnx::to_bytes(&model)?).with_context(|| format!("{}", out.display()))?;
     if let Some(r) = &args.report {
-        let mut report = serde_json::to_value(&choice)?;
-        report["flights"] = traces_json(&traces);
-        std::fs::write(r, serde_json::to_vec_pretty(&report)?)?;
+        write_report(r, &choice, &traces)?;
     }
     println!(
         "calibrated {} on {} flights ({:.2} healthy h, {} failures): threshold {:.2} held {} ticks, \

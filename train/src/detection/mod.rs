@@ -150,7 +150,7 @@ pub struct DetectionArgs {
     pub threshold_margin: f64,
     /// Residual threshold at least the level a tail fitted to the calibration
     /// flights' healthy maxima exceeds this often per flight-hour (0: off).
-    #[arg(long, default_value_t = learned::DEFAULT_TAIL_RATE_PER_H)]
+    #[arg(long, default_value_t = tail::DEFAULT_RATE_PER_H)]
     pub tail_rate_per_h: f64,
     /// Least-squares window (ticks).
     #[arg(long, default_value_t = 6)]
@@ -316,10 +316,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         "--healthy-hours must be ≥ 0"
     );
     anyhow::ensure!(args.threshold_margin >= 1.0, "--threshold-margin must be ≥ 1");
-    anyhow::ensure!(
-        args.tail_rate_per_h.is_finite() && args.tail_rate_per_h >= 0.0,
-        "--tail-rate-per-h must be a rate ≥ 0 per flight-hour (0: off)"
-    );
+    let tail_rate = tail::rate_arg(args.tail_rate_per_h)?;
     anyhow::ensure!(
         args.bridge_ms.is_finite() && (0.0..=100.0).contains(&args.bridge_ms),
         "--bridge-ms must be in [0, 100]"
@@ -418,7 +415,6 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     };
     let traces = campaign::trace(&scenario, &model, &base, &cal_specs, quiet)?;
     let margin = args.threshold_margin;
-    let tail_rate = (args.tail_rate_per_h > 0.0).then_some(args.tail_rate_per_h);
     let choice = campaign::choose(&traces, |m| (m * margin).max(10.0), tail_rate);
     drop(traces);
 

@@ -26,6 +26,20 @@ use serde::Serialize;
 /// Fewest flights above the censoring level for a fit.
 const MIN_EXCEEDANCES: usize = 10;
 
+/// The false-alarm rate calibration sets thresholds for by default: one per
+/// 100 flight-hours, the detection issues' goal.
+pub const DEFAULT_RATE_PER_H: f64 = 0.01;
+
+/// The `--tail-rate-per-h` argument as the rate `choose` takes: `None` for 0
+/// (off), an error for a negative or non-finite rate.
+pub fn rate_arg(per_h: f64) -> anyhow::Result<Option<f64>> {
+    anyhow::ensure!(
+        per_h.is_finite() && per_h >= 0.0,
+        "--tail-rate-per-h must be a rate ≥ 0 per flight-hour (0: off), got {per_h}"
+    );
+    Ok((per_h > 0.0).then_some(per_h))
+}
+
 /// A fitted exceedance-rate tail.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Tail {
@@ -170,6 +184,16 @@ mod tests {
             "{} vs {mixed}",
             t.level(0.01)
         );
+    }
+
+    #[test]
+    fn the_rate_argument_is_off_at_zero_and_refused_below() {
+        assert_eq!(rate_arg(0.01).unwrap(), Some(0.01));
+        assert_eq!(rate_arg(0.0).unwrap(), None);
+        for bad in [-0.5, f64::NAN, f64::INFINITY] {
+            let err = rate_arg(bad).unwrap_err().to_string();
+            assert!(err.contains("--tail-rate-per-h"), "{err}");
+        }
     }
 
     #[test]
