@@ -250,6 +250,11 @@ pub struct SupervisorConfig {
     /// `t` reaches the motors one control period later, so the policy is shown
     /// the state predicted this far ahead. 0 disables it.
     pub predict_ms: u64,
+    /// Integral gain of the vertical target trim of a policy flight (1/s; 0
+    /// turns it off): the policy is shown a target shifted by the integral
+    /// of its height error, which takes out a policy's steady sag
+    /// (`propguard_core::target_trim`).
+    pub trim_gain_per_s: f64,
 }
 
 impl Default for SupervisorConfig {
@@ -268,6 +273,7 @@ impl Default for SupervisorConfig {
             residual_ticks: 3,
             gyro_noise_rad_s: 0.02,
             predict_ms: 10,
+            trim_gain_per_s: propguard_core::target_trim::TargetTrim::DEFAULT_GAIN_PER_S,
         }
     }
 }
@@ -473,6 +479,7 @@ impl FileConfig {
             ),
             ("supervisor.fused_lstm_agree", s.fused_lstm_agree, -20.0, 100.0),
             ("supervisor.gyro_noise_rad_s", s.gyro_noise_rad_s, 1e-4, 1.0),
+            ("supervisor.trim_gain_per_s", s.trim_gain_per_s, 0.0, 2.0),
             (
                 "identify.solve_every_s",
                 self.identify.solve_every_s,

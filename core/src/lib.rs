@@ -12,6 +12,7 @@ pub mod frame;
 pub mod motors;
 pub mod observation;
 pub mod symmetry;
+pub mod target_trim;
 
 pub use airframe::{Airframe, AirframeError};
 pub use motors::{Motor, MotorHealth, Spin};

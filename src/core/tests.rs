@@ -486,3 +486,91 @@ fn a_second_fault_no_policy_serves_keeps_the_three_motor_policy_flying() {
     assert!(matches!(c.mode(), Mode::Engaged { health, .. } if health.working_count() == 3));
     assert_eq!(commands_after, 100, "the 3-motor policy flies on");
 }
+
+/// Zero action; keeps the height error (layout v1, m) of every input it sees.
+#[derive(Debug)]
+struct Recording {
+    info: PolicyInfo,
+    z_errors_m: std::sync::Arc<std::sync::Mutex<Vec<f32>>>,
+}
+
+impl PolicyModel for Recording {
+    fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
+        let z = obs[propguard_core::observation::V1_POSITION_ERROR + 2];
+        if let Ok(mut v) = self.z_errors_m.lock() {
+            v.push(z);
+        }
+        out.fill(0.0);
+        Ok(())
+    }
+}
+
+/// The height errors the 3-motor policy is shown over 3 s of a hover 0.5 m
+/// below the engaging target, with the trim gain `gain_per_s`.
+fn shown_height_errors(gain_per_s: f64) -> Vec<f32> {
+    let config = SupervisorConfig {
+        trim_gain_per_s: gain_per_s,
+        ..SupervisorConfig::default()
+    };
+    let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
+    let z_errors_m = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let info = PolicyInfo {
+        path: "test".into(),
+        motors: 3,
+        canonical: m1(),
+        action_scale_n: 2.25,
+        action_delay_steps: 0,
+        airframe: "paper".into(),
+        commit: None,
+    };
+    let detector = Scripted {
+        script,
+        stage: Stage::FourToThree,
+        seen: Default::default(),
+    };
+    let policies = Policies {
+        four: None,
+        three: Some(Box::new(Recording {
+            info,
+            z_errors_m: z_errors_m.clone(),
+        })),
+        two: None,
+    };
+    let mut c = Core::new(Airframe::paper(), config, Box::new(detector), policies);
+    c.push(&Telemetry::Status {
+        armed: Some(true),
+        in_air: Some(true),
+    });
+    c.push(&Telemetry::PositionTarget {
+        position_ned_m: [0.0, 0.0, -5.5],
+    });
+    for ms in (10..=3100).step_by(10) {
+        let t = feed(&mut c, ms, true).unwrap();
+        c.tick(t);
+    }
+    let v = z_errors_m.lock().map(|v| v.clone()).unwrap_or_default();
+    v
+}
+
+#[test]
+fn the_target_trim_shows_the_policy_its_integrated_height_error_and_is_off_at_zero_gain() {
+    let off = shown_height_errors(0.0);
+    assert_eq!(off.len(), 301, "commands from the confirming tick on");
+    assert!(off.iter().all(|&z| (z - 0.5).abs() < 1e-6), "{:?}", &off[..3]);
+    let on = shown_height_errors(0.3);
+    assert!(
+        (on[0] - 0.5).abs() < 1e-6,
+        "nothing integrated on engaging: {}",
+        on[0]
+    );
+    // 3 s of 0.5 m error at 0.3 /s: the target shown rises by 0.45 m.
+    let last = *on.last().unwrap_or(&0.0);
+    assert!((last - 0.95).abs() < 0.01, "{last}");
+    assert!(
+        on.windows(2).all(|w| w[1] >= w[0]),
+        "the shift grows monotonically"
+    );
+}

@@ -6,6 +6,7 @@
 
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
+use propguard_core::target_trim::TargetTrim;
 use propguard_core::Airframe;
 use propguard_sitl::fc::{Autopilot, PositionSetpoint};
 use propguard_sitl::{BatchSim, BodyState, Contact, Failure, SimConfig};
@@ -79,16 +80,17 @@ pub fn fly_batch(
     Ok((0..starts.len()).map(|i| (batch.body(i), touched[i])).collect())
 }
 
-/// Observations `[n][18]` of a batch against the default target, as `map`'s policy sees them.
-pub fn batch_observations(batch: &BatchSim, map: &ActionMap) -> Vec<f32> {
+/// Observations `[n][18]` of a batch against the default target shifted by
+/// each vehicle's trim, as `map`'s policy sees them.
+pub fn batch_observations(batch: &BatchSim, map: &ActionMap, trims: &[TargetTrim]) -> Vec<f32> {
     let target = default_target();
     let mut out = Vec::with_capacity(batch.len() * 18);
-    for i in 0..batch.len() {
+    for (i, trim) in trims.iter().enumerate().take(batch.len()) {
         let b = batch.body(i);
         let o = ObservationV1::new(
             &b.rotation(),
             &b.position_ned_m,
-            &target,
+            &trim.target(&target),
             &b.velocity_ned_m_s,
             &b.rate_body_rad_s,
         );
@@ -97,12 +99,14 @@ pub fn batch_observations(batch: &BatchSim, map: &ActionMap) -> Vec<f32> {
     out
 }
 
-/// Failure rate of a policy (`act`: raw observations → actions) and of the FC baseline.
+/// Failure rate of a policy (`act`: raw observations → actions), its
+/// target shifted by `trim` (one per vehicle), and of the FC baseline.
 #[allow(clippy::too_many_arguments)]
 pub fn failure_rate(
     airframe: &Airframe,
     health: MotorHealth,
     map: &ActionMap,
+    trim: &TargetTrim,
     runs: usize,
     seed: u64,
     flight_s: f64,
@@ -112,8 +116,13 @@ pub fn failure_rate(
     let steps = (flight_s * 100.0).round() as usize;
     let k = health.working_count();
     let mut pending: Option<Vec<[f64; MOTOR_COUNT]>> = None;
+    let mut trims = vec![trim.clone(); runs];
+    let target = default_target();
     let policy = fly_batch(airframe, health, &starts, steps, |batch| {
-        let actions = act(&batch_observations(batch, map));
+        for (i, t) in trims.iter_mut().enumerate() {
+            t.update(&batch.position_ned_m[i], &target, 0.01);
+        }
+        let actions = act(&batch_observations(batch, map, &trims));
         let now: Vec<[f64; MOTOR_COUNT]> = (0..batch.len())
             .map(|i| {
                 let b = batch.body(i);
@@ -136,7 +145,6 @@ pub fn failure_rate(
         }
         pending.replace(now).unwrap_or_default()
     })?;
-    let target = default_target();
     let mut fcs: Vec<Autopilot> = starts
         .iter()
         .map(|_| {
@@ -231,11 +239,13 @@ pub struct Tracking {
 
 /// The paper's step scenario: take off from the ground to 5 m, at t = 10 s
 /// the target steps +1 m in Y; errors are measured from the step to t = 20 s
-/// against the new target. `trace` receives (t, position, target, yaw rate) each tick.
+/// against the new target. The policy is shown the target shifted by
+/// `trim`. `trace` receives (t, position, target, yaw rate) each tick.
 pub fn tracking(
     airframe: &Airframe,
     health: MotorHealth,
     map: &ActionMap,
+    trim: &TargetTrim,
     seed: u64,
     act: impl Fn(&[f32]) -> Vec<f32>,
     mut trace: impl FnMut(f64, &nalgebra::Vector3<f64>, &nalgebra::Vector3<f64>, f64),
@@ -254,15 +264,17 @@ pub fn tracking(
     let mut airborne_once = false;
     let mut held: Option<[f64; MOTOR_COUNT]> = None;
     let mut survived = true;
+    let mut trim = trim.clone();
     while sim.time_s() < end_s {
         if sim.time_s() >= step_s {
             target = default_target() + nalgebra::Vector3::new(0.0, 1.0, 0.0);
         }
         let b = *sim.state();
+        trim.update(&b.position_ned_m, &target, 0.01);
         let o = ObservationV1::new(
             &b.rotation(),
             &b.position_ned_m,
-            &target,
+            &trim.target(&target),
             &b.velocity_ned_m_s,
             &b.rate_body_rad_s,
         );

@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use propguard_core::actuation::ActionMap;
 use propguard_core::motors::{Motor, MotorHealth};
+use propguard_core::target_trim::TargetTrim;
 use propguard_core::Airframe;
 use propguard_train::plot::{line_plots, Panel, Series};
 use propguard_train::ppo::{checkpoint_path, write_curve_csv, Checkpoint, PpoConfig, Trainer};
@@ -86,9 +87,23 @@ struct EvalCase {
     /// Airframe preset or TOML file.
     #[arg(long, default_value = "paper")]
     airframe: String,
+    /// Integral gain of the vertical target trim (1/s; 0 = none; default:
+    /// the daemon's `supervisor.trim_gain_per_s`).
+    #[arg(long, default_value_t = TargetTrim::DEFAULT_GAIN_PER_S)]
+    trim_gain: f64,
 }
 
 impl EvalCase {
+    /// The target trim the policy is flown with.
+    fn trim(&self) -> anyhow::Result<TargetTrim> {
+        anyhow::ensure!(
+            self.trim_gain.is_finite() && self.trim_gain >= 0.0,
+            "--trim-gain must be a finite number ≥ 0, not {}",
+            self.trim_gain
+        );
+        Ok(TargetTrim::vertical(self.trim_gain))
+    }
+
     /// The airframe, the real motor health, the policy and its control map.
     fn resolve(
         &self,
@@ -243,9 +258,22 @@ struct PolicyArgs {
     /// Initial log standard deviation of the actions.
     #[arg(long, default_value_t = -1.0, allow_hyphen_values = true)]
     init_log_std: f32,
+    /// Episode length (s): long enough for a two-motor vehicle to reach its
+    /// steady spin (≈ 26 rad/s after ≈ 10 s) if it is to learn to fly there.
+    #[arg(long, default_value_t = 5.0)]
+    episode_s: f64,
     /// No progress bar (logs one line per update instead).
     #[arg(long)]
     quiet: bool,
+}
+
+/// Control periods (10 ms) of a `--episode-s`.
+fn episode_steps(seconds: f64) -> anyhow::Result<u32> {
+    anyhow::ensure!(
+        seconds.is_finite() && (0.1..=120.0).contains(&seconds),
+        "--episode-s must be 0.1..=120 s, not {seconds}"
+    );
+    Ok((seconds * 100.0).round() as u32)
 }
 
 fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
@@ -276,6 +304,7 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             action_scale_fraction: args.action_scale,
             extra_yaw_rate_rad_s: args.init_yaw_rate,
             action_delay_steps: args.action_delay,
+            episode_steps: episode_steps(args.episode_s)?,
             reward,
             ..PpoConfig::default()
         };
@@ -387,6 +416,7 @@ fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
         &airframe,
         health,
         &map,
+        &args.case.trim()?,
         args.runs,
         args.seed,
         args.flight_s,
@@ -460,6 +490,7 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
         &airframe,
         health,
         &map,
+        &args.case.trim()?,
         args.seed,
         |o| policy.act(o),
         |t, p, g, w| {

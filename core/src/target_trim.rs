@@ -1,0 +1,175 @@
+//! Integral trim of a policy's position target: removes the steady offset a
+//! proportional policy leaves where its equilibrium is not the target.
+//!
+//! The two-motor policy hovers 0.6 m below its target once the vehicle
+//! spins up (onnx/policy_2.tracking.png): the rotors' thrust limits bias
+//! its mean action, and a feed-forward policy has no integral to take that
+//! out. The trim shifts the target the policy is shown by the integral of
+//! the real error, so the policy's own equilibrium (target + its offset)
+//! lands on the real target. Every force still comes from the motors
+//! through the same action map; only the target moves.
+//!
+//! The integral runs only while every axis of the error is inside
+//! [`TargetTrim::integrate_within_m`] (no wind-up through a take-off or a
+//! recovery from a tumble) and the target is still (no faster than
+//! [`TargetTrim::max_target_speed_m_s`]: a policy's lag behind a moving
+//! target is not an offset to trim), and the shift is limited to
+//! [`TargetTrim::max_offset_m`] per axis.
+
+use nalgebra::Vector3;
+
+/// Integral shift of a position target (world NED, m).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TargetTrim {
+    /// Integral gain per axis (1/s): the shift's rate per metre of error.
+    pub gain_per_s: [f64; 3],
+    /// The integral runs only while every axis of the error is within this (m).
+    pub integrate_within_m: f64,
+    /// Largest shift per axis (m).
+    pub max_offset_m: f64,
+    /// The integral runs only while the target moves slower than this (m/s).
+    pub max_target_speed_m_s: f64,
+    offset_ned_m: Vector3<f64>,
+    last_target_ned_m: Option<Vector3<f64>>,
+}
+
+impl TargetTrim {
+    /// The vertical gain the policies are evaluated and flown with (1/s): a
+    /// time constant of about 3 s against the ≈ 1 s of the policies' own
+    /// vertical response. Measured on the step scenario (`eval tracking`,
+    /// two motors): 0.2 → 0.44 m, 0.3 → 0.43 m, 0.4 → 0.47 m, 0.8 → 0.94 m
+    /// of largest Z error (1.06 m without); a horizontal trim made every
+    /// axis worse (0.1 /s: X 0.61 → 0.97 m).
+    pub const DEFAULT_GAIN_PER_S: f64 = 0.3;
+
+    /// A vertical-only trim with `gain_per_s` (0: none).
+    pub fn vertical(gain_per_s: f64) -> TargetTrim {
+        TargetTrim {
+            gain_per_s: [0.0, 0.0, gain_per_s],
+            integrate_within_m: 1.5,
+            max_offset_m: 1.5,
+            max_target_speed_m_s: 0.1,
+            offset_ned_m: Vector3::zeros(),
+            last_target_ned_m: None,
+        }
+    }
+
+    /// No trim: the target is shown as it is.
+    pub fn off() -> TargetTrim {
+        Self::vertical(0.0)
+    }
+
+    /// The target to show the policy for the real `target_ned_m`.
+    pub fn target(&self, target_ned_m: &Vector3<f64>) -> Vector3<f64> {
+        target_ned_m + self.offset_ned_m
+    }
+
+    /// The current shift (m, NED).
+    pub fn offset_ned_m(&self) -> Vector3<f64> {
+        self.offset_ned_m
+    }
+
+    /// Integrate one control period of the real error `position − target`.
+    /// A non-finite input leaves the shift unchanged.
+    pub fn update(&mut self, position_ned_m: &Vector3<f64>, target_ned_m: &Vector3<f64>, dt_s: f64) {
+        let error = position_ned_m - target_ned_m;
+        if !error.iter().all(|e| e.is_finite()) || !dt_s.is_finite() || dt_s <= 0.0 {
+            return;
+        }
+        // Unknown (the first tick) counts as moving.
+        let moved = self
+            .last_target_ned_m
+            .replace(*target_ned_m)
+            .is_none_or(|last| (target_ned_m - last).amax() > self.max_target_speed_m_s * dt_s);
+        if moved || error.iter().any(|e| e.abs() > self.integrate_within_m) {
+            return;
+        }
+        for i in 0..3 {
+            let shifted = self.offset_ned_m[i] - self.gain_per_s[i] * error[i] * dt_s;
+            self.offset_ned_m[i] = shifted.clamp(-self.max_offset_m, self.max_offset_m);
+        }
+    }
+
+    /// Forget the shift (a new target or a new controller).
+    pub fn reset(&mut self) {
+        self.offset_ned_m = Vector3::zeros();
+        self.last_target_ned_m = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A plant that settles at `target + sag` for whatever target it is shown.
+    fn settle(trim: &mut TargetTrim, target: Vector3<f64>, sag: Vector3<f64>, seconds: f64) -> Vector3<f64> {
+        let mut p = target + sag;
+        for _ in 0..(seconds * 100.0) as usize {
+            let shown = trim.target(&target);
+            // First-order response with a 1 s time constant towards the shown target + sag.
+            p += (shown + sag - p) * 0.01;
+            trim.update(&p, &target, 0.01);
+        }
+        p
+    }
+
+    #[test]
+    fn a_steady_sag_is_trimmed_out_on_the_trimmed_axis_only() {
+        let mut trim = TargetTrim::vertical(0.3);
+        let target = Vector3::new(0.0, 0.0, -5.0);
+        let sag = Vector3::new(0.4, 0.0, 0.6);
+        let p = settle(&mut trim, target, sag, 40.0);
+        assert!((p.z - target.z).abs() < 0.02, "z {}", p.z);
+        assert!((p.x - (target.x + sag.x)).abs() < 1e-6, "x untouched: {}", p.x);
+        assert!((trim.offset_ned_m().z + 0.6).abs() < 0.02);
+    }
+
+    #[test]
+    fn no_wind_up_outside_the_window_and_the_shift_is_bounded() {
+        let mut trim = TargetTrim::vertical(0.3);
+        let target = Vector3::new(0.0, 0.0, -5.0);
+        // On the ground, 5 m below the target: nothing integrates.
+        for _ in 0..1000 {
+            trim.update(&Vector3::zeros(), &target, 0.01);
+        }
+        assert_eq!(trim.offset_ned_m(), Vector3::zeros());
+        // A sag the bound cannot cover: the shift stops at the bound.
+        trim.max_offset_m = 1.0;
+        let p = settle(&mut trim, target, Vector3::new(0.0, 0.0, 1.4), 200.0);
+        assert_eq!(trim.offset_ned_m().z, -trim.max_offset_m);
+        assert!(p.z > target.z);
+        trim.update(&Vector3::new(f64::NAN, 0.0, 0.0), &target, 0.01);
+        assert_eq!(trim.offset_ned_m().z, -trim.max_offset_m);
+        trim.reset();
+        assert_eq!(trim.target(&target), target);
+    }
+
+    #[test]
+    fn a_moving_target_is_not_integrated() {
+        let mut trim = TargetTrim::vertical(0.3);
+        // Climbing at 0.5 m/s, 0.3 m behind the target: a lag, not a sag.
+        for k in 0..500 {
+            let target = Vector3::new(0.0, 0.0, -1.0 - 0.005 * k as f64);
+            trim.update(&(target + Vector3::new(0.0, 0.0, 0.3)), &target, 0.01);
+        }
+        assert_eq!(trim.offset_ned_m(), Vector3::zeros());
+        // Still again: it integrates from the second tick on.
+        let target = Vector3::new(0.0, 0.0, -3.5);
+        for _ in 0..100 {
+            trim.update(&(target + Vector3::new(0.0, 0.0, 0.3)), &target, 0.01);
+        }
+        assert!(
+            (trim.offset_ned_m().z + 0.3 * 0.3 * 0.99).abs() < 1e-9,
+            "{}",
+            trim.offset_ned_m().z
+        );
+    }
+
+    #[test]
+    fn off_shows_the_target_as_it_is() {
+        let mut trim = TargetTrim::off();
+        let target = Vector3::new(1.0, 2.0, -5.0);
+        settle(&mut trim, target, Vector3::new(0.3, 0.3, 0.3), 10.0);
+        assert_eq!(trim.target(&target), target);
+    }
+}
