@@ -421,6 +421,7 @@ mod tests {
             efficiency_spread: 0.05,
             healthy_flight_s: 60.0,
             paper_step: false,
+            vehicle_spread: None,
         };
         let (threshold, ticks) = (400.0, 2);
         let rule = AgreementRule {

@@ -32,6 +32,7 @@ fn scenario(loss: LossKind, misalign_ticks: i32) -> Scenario {
         efficiency_spread: 0.05,
         healthy_flight_s: 60.0,
         paper_step: false,
+        vehicle_spread: None,
     }
 }
 
@@ -346,4 +347,45 @@ fn a_lossy_link_costs_little_latency_and_raises_no_alarm() {
     let mut det =
         ResidualDetector::new(nominal_model(), ResidualConfig::default(), Stage::FourToThree).unwrap();
     assert_eq!(detect(&s, &healthy, &mut det), None, "{:?}", det.alignment());
+}
+
+#[test]
+fn a_vehicle_spread_gives_each_flight_its_own_vehicle_within_the_ranges() {
+    use propguard_train::detection::flights::VehicleSpread;
+    let plain = scenario(LossKind::Total, 0);
+    let spread = Scenario {
+        vehicle_spread: Some(VehicleSpread {
+            inertia_scale: (0.85, 1.2),
+            lag_s: (0.025, 0.05),
+        }),
+        ..plain.clone()
+    };
+    let nominal = Airframe::paper();
+    assert_eq!(
+        plain.true_airframe(7).inertia_kg_m2,
+        nominal.inertia_kg_m2,
+        "no spread: the nominal inertia"
+    );
+    let vehicles: Vec<Airframe> = (0..200).map(|seed| spread.true_airframe(seed)).collect();
+    let scales: Vec<f64> = vehicles
+        .iter()
+        .map(|a| a.inertia_kg_m2[0] / nominal.inertia_kg_m2[0])
+        .collect();
+    for (a, s) in vehicles.iter().zip(&scales) {
+        assert!((0.85..=1.2).contains(s), "inertia scale {s}");
+        assert!(
+            (a.inertia_kg_m2[2] / nominal.inertia_kg_m2[2] - s).abs() < 1e-12,
+            "one scale for all axes"
+        );
+        assert!((0.025..=0.05).contains(&a.motor_time_constant_s));
+    }
+    let (lo, hi) = scales
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(l, h), &s| (l.min(s), h.max(s)));
+    assert!(lo < 0.9 && hi > 1.15, "the range is covered: {lo}..{hi}");
+    assert_eq!(
+        spread.true_airframe(3).inertia_kg_m2,
+        vehicles[3].inertia_kg_m2,
+        "a flight's vehicle is its seed's"
+    );
 }

@@ -100,6 +100,19 @@ pub struct Scenario {
     /// The paper's step scenario instead of random manoeuvres (FC only): take
     /// off to 5 m, +1 m step in Y at t = 10 s, the fault at t = 10 s.
     pub paper_step: bool,
+    /// Each flight's own real vehicle, drawn from these ranges on top of
+    /// `inertia_scale` and `true_lag_s` (training data for detectors that
+    /// must not take an unfamiliar vehicle for a fault).
+    pub vehicle_spread: Option<VehicleSpread>,
+}
+
+/// Ranges a flight's real vehicle is drawn from, uniformly.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VehicleSpread {
+    /// Inertia relative to the nominal (low, high).
+    pub inertia_scale: (f64, f64),
+    /// Motor time constant (s) (low, high).
+    pub lag_s: (f64, f64),
 }
 
 /// Loss of one telemetry stream's samples: independent, and in bursts.
@@ -174,13 +187,23 @@ pub struct Tick {
 }
 
 impl Scenario {
-    /// The real vehicle of a flight: nominal with the inertia and lag mismatch
+    /// The real vehicle of the flight with `seed`: nominal with the inertia
+    /// and lag mismatch (and the flight's own draw from the vehicle spread)
     /// and the maximum thrust raised by the efficiency spread.
-    fn true_airframe(&self) -> Airframe {
+    pub fn true_airframe(&self, seed: u64) -> Airframe {
         let mut a = self.nominal.clone();
         a.inertia_kg_m2 = a.inertia_kg_m2.map(|i| i * self.inertia_scale);
         if let Some(l) = self.true_lag_s {
             a.motor_time_constant_s = l;
+        }
+        if let Some(spread) = self.vehicle_spread {
+            // Its own stream: the flight's other draws stay as without a spread.
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x0005_EED0_F7E4_1C1E);
+            let (lo, hi) = spread.inertia_scale;
+            let scale = rng.gen_range(lo..=hi);
+            a.inertia_kg_m2 = a.inertia_kg_m2.map(|i| i * scale);
+            let (lo, hi) = spread.lag_s;
+            a.motor_time_constant_s = rng.gen_range(lo..=hi);
         }
         a.motor_max_thrust_n *= 1.0 + self.efficiency_spread;
         a
@@ -249,7 +272,7 @@ impl Scenario {
         mut observe: impl FnMut(&Tick) -> bool,
     ) -> anyhow::Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0xF11E);
-        let truth = self.true_airframe();
+        let truth = self.true_airframe(spec.seed);
         let spread = self.efficiency_spread;
         let mut failures: Vec<Failure> = Motor::ALL
             .iter()

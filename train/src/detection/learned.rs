@@ -768,12 +768,43 @@ pub struct DatasetArgs {
     /// Airframe preset or TOML file.
     #[arg(long, default_value = "paper")]
     pub airframe: String,
+    /// Each flight's real inertia drawn from LO,HI times the nominal (with
+    /// --lag-range-s: vehicles the detector must not take for a fault).
+    #[arg(long, value_delimiter = ',')]
+    pub inertia_range: Option<Vec<f64>>,
+    /// Each flight's real motor time constant drawn from LO,HI (s).
+    #[arg(long, value_delimiter = ',')]
+    pub lag_range_s: Option<Vec<f64>>,
     /// Dataset file to write.
     #[arg(long)]
     pub out: PathBuf,
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// The vehicle spread of `--inertia-range` and `--lag-range-s` (both or neither).
+fn vehicle_spread(
+    args: &DatasetArgs,
+    nominal_lag_s: f64,
+) -> anyhow::Result<Option<super::flights::VehicleSpread>> {
+    let range = |v: &Option<Vec<f64>>, name: &str, lo: f64, hi: f64| -> anyhow::Result<Option<(f64, f64)>> {
+        let Some(v) = v else { return Ok(None) };
+        anyhow::ensure!(
+            v.len() == 2 && v.iter().all(|x| x.is_finite() && (lo..=hi).contains(x)) && v[0] <= v[1],
+            "{name} wants LO,HI with {lo} ≤ LO ≤ HI ≤ {hi}, not {v:?}"
+        );
+        Ok(Some((v[0], v[1])))
+    };
+    let inertia = range(&args.inertia_range, "--inertia-range", 0.2, 5.0)?;
+    let lag = range(&args.lag_range_s, "--lag-range-s", 0.001, 0.5)?;
+    Ok(match (inertia, lag) {
+        (None, None) => None,
+        (inertia, lag) => Some(super::flights::VehicleSpread {
+            inertia_scale: inertia.unwrap_or((1.0, 1.0)),
+            lag_s: lag.unwrap_or((nominal_lag_s, nominal_lag_s)),
+        }),
+    })
 }
 
 /// The scenario of the detector datasets and of `eval detection` with its defaults.
@@ -794,6 +825,7 @@ pub fn default_scenario(
         efficiency_spread: 0.05,
         healthy_flight_s: 60.0,
         paper_step: false,
+        vehicle_spread: None,
     }
 }
 
@@ -807,7 +839,11 @@ pub fn run_dataset(args: &DatasetArgs, command_line: &str) -> anyhow::Result<()>
     };
     let airframe = propguard_core::Airframe::resolve(&args.airframe)?;
     let pilot = super::pilot(args.regime, stage, args.policy.clone())?;
-    let scenario = default_scenario(airframe, stage, pilot);
+    let spread = vehicle_spread(args, airframe.motor_time_constant_s)?;
+    let scenario = super::flights::Scenario {
+        vehicle_spread: spread,
+        ..default_scenario(airframe, stage, pilot)
+    };
     let hours = args.healthy_flights as f64 * scenario.healthy_flight_s / 3600.0;
     let specs = scenario.specs(args.seed, args.flights, hours);
     let bar = campaign::progress(specs.len(), "dataset flights", args.quiet);

@@ -364,6 +364,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         efficiency_spread: args.efficiency_spread,
         healthy_flight_s: 60.0,
         paper_step: args.paper_step,
+        vehicle_spread: None,
     };
     let quiet = args.quiet;
     if args.detector == DetectorArg::Lstm {
