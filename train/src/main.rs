@@ -258,6 +258,10 @@ struct PolicyArgs {
     /// Initial log standard deviation of the actions.
     #[arg(long, default_value_t = -1.0, allow_hyphen_values = true)]
     init_log_std: f32,
+    /// Start from this exported policy (its network, normalization and action
+    /// scale; a fresh value network; the curriculum at 180°) instead of from scratch.
+    #[arg(long, conflicts_with = "resume")]
+    init_from: Option<PathBuf>,
     /// Episode length (s): long enough for a two-motor vehicle to reach its
     /// steady spin (≈ 26 rad/s after ≈ 10 s) if it is to learn to fly there.
     #[arg(long, default_value_t = 5.0)]
@@ -308,7 +312,15 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             reward,
             ..PpoConfig::default()
         };
-        Trainer::new(&airframe, health, config, args.seed)?
+        match &args.init_from {
+            Some(path) => {
+                let warm = propguard_train::onnx::PolicyFile::read(path)?;
+                let scale = warm.action_map(&airframe, health)?.action_scale_n;
+                Trainer::warm_start(&airframe, health, config, args.seed, &warm, scale)
+                    .with_context(|| format!("--init-from {}", path.display()))?
+            }
+            None => Trainer::new(&airframe, health, config, args.seed)?,
+        }
     };
     if let Some(dir) = args.out.parent() {
         std::fs::create_dir_all(dir)?;

@@ -393,6 +393,40 @@ impl Trainer {
         Self::with_agent(airframe, agent, config, seed, 0, 0, None, Vec::new(), 0.0)
     }
 
+    /// A run that starts from an exported policy (`warm`: its network, its
+    /// normalization, frozen by a large sample count, and its action scale)
+    /// with a fresh value network and `config.init_log_std`, the curriculum
+    /// at its end (the policy already flies every attitude).
+    pub fn warm_start(
+        airframe: &Airframe,
+        health: MotorHealth,
+        mut config: PpoConfig,
+        seed: u64,
+        warm: &crate::onnx::PolicyFile,
+        action_scale_n: f64,
+    ) -> anyhow::Result<Trainer> {
+        let k = health.working_count();
+        anyhow::ensure!(
+            warm.mlp.sizes == [LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k],
+            "the warm-start policy has layers {:?}, not {:?}",
+            warm.mlp.sizes,
+            [LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k]
+        );
+        let fresh = Self::new(airframe, health, config.clone(), seed)?.agent;
+        let agent = Agent {
+            policy: Net::from(&warm.mlp),
+            norm: ObsNorm {
+                mean: warm.obs_mean.iter().map(|&v| f64::from(v)).collect(),
+                var: warm.obs_std.iter().map(|&v| f64::from(v).powi(2)).collect(),
+                count: 1e9,
+            },
+            action_scale_n: Some(action_scale_n),
+            ..fresh
+        };
+        config.curriculum_start_deg = 180.0;
+        Self::with_agent(airframe, agent, config, seed, 0, 0, None, Vec::new(), 0.0)
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn with_agent(
         airframe: &Airframe,

@@ -98,3 +98,41 @@ fn committed_policies_parse_and_leave_references_for_onnx_runtime() {
         write_reference(&dir, &name, &path, &obs, &expected, motors);
     }
 }
+
+#[test]
+fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training() {
+    let airframe = Airframe::paper();
+    let health = MotorHealth::ALL_WORKING.with_failed(Motor::M1);
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/policy_3.onnx");
+    let warm = PolicyFile::read(&path).unwrap();
+    let config = PpoConfig {
+        envs: 32,
+        rollout_steps: 64,
+        minibatch: 1024,
+        epochs: 1,
+        total_steps: 4096,
+        ..PpoConfig::default()
+    };
+    let scale = warm.action_map(&airframe, health).unwrap().action_scale_n;
+    let mut trainer = Trainer::warm_start(&airframe, health, config, 3, &warm, scale).unwrap();
+    let obs = random_observations(32, 4);
+    let want = warm.act(&obs);
+    let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(
+        worst(&trainer.agent.act(&obs), &want) < 1e-4,
+        "starts as the exported policy"
+    );
+    assert_eq!(trainer.agent.action_scale_n, Some(scale));
+    assert_eq!(trainer.max_angle_deg, 180.0, "the curriculum starts at its end");
+    trainer.step(0.0);
+    let moved = worst(&trainer.agent.act(&obs), &want);
+    assert!(
+        moved > 0.0 && moved < 0.5,
+        "one update moves it a little: {moved}"
+    );
+    // A policy for another motor count is refused, not truncated.
+    let two = MotorHealth::ALL_WORKING
+        .with_failed(Motor::M1)
+        .with_failed(Motor::M2);
+    assert!(Trainer::warm_start(&airframe, two, PpoConfig::default(), 3, &warm, scale).is_err());
+}
