@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the committed LSTM detectors (onnx/detector_4to3.onnx,
-# onnx/detector_3to2.onnx): datasets (seeds 101–103, seconds) then training
+# onnx/detector_3to2.onnx): datasets (seeds 101–105, seconds) then training
 # with a debounce calibrated on the validation flights (≈ 15–25 min each on
 # the 2-core machine; checkpoints every epoch in out/det/run_*, continue an
 # interrupted run by adding --resume). The 4→3 detector learns from both
@@ -13,8 +13,14 @@ D=out/det
 mkdir -p "$D"
 $T detector dataset --stage 4to3 --regime fc --flights 1000 --healthy-flights 200 --seed 101 --out $D/ds_4to3_fc.pgds
 $T detector dataset --stage 4to3 --regime policy --flights 500 --healthy-flights 60 --seed 102 --out $D/ds_4to3_policy.pgds
+# Randomized vehicles (each flight its own inertia and motor lag), so that an
+# unfamiliar vehicle is not taken for a fault.
+SPREAD="--inertia-range 0.85,1.2 --lag-range-s 0.025,0.05"
+$T detector dataset --stage 4to3 --regime fc --flights 400 --healthy-flights 300 --seed 104 $SPREAD --out $D/ds_4to3_fc_spread.pgds
+$T detector dataset --stage 4to3 --regime policy --flights 200 --healthy-flights 60 --seed 105 $SPREAD --out $D/ds_4to3_policy_spread.pgds
 $T detector dataset --stage 3to2 --regime policy --flights 800 --healthy-flights 150 --seed 103 --out $D/ds_3to2_policy.pgds
-$T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds --epochs 5 --seed 1 \
+$T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds \
+  --dataset $D/ds_4to3_fc_spread.pgds --dataset $D/ds_4to3_policy_spread.pgds --epochs 4 --seed 1 \
   --out onnx/detector_4to3.onnx --run-dir $D/run_4to3 "$@"
 $T detector train --dataset $D/ds_3to2_policy.pgds --epochs 5 --seed 1 \
   --out onnx/detector_3to2.onnx --run-dir $D/run_3to2 "$@"
