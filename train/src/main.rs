@@ -315,8 +315,7 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
         match &args.init_from {
             Some(path) => {
                 let warm = propguard_train::onnx::PolicyFile::read(path)?;
-                let scale = warm.action_map(&airframe, health)?.action_scale_n;
-                Trainer::warm_start(&airframe, health, config, args.seed, &warm, scale)
+                Trainer::warm_start(&airframe, health, config, args.seed, &warm)
                     .with_context(|| format!("--init-from {}", path.display()))?
             }
             None => Trainer::new(&airframe, health, config, args.seed)?,

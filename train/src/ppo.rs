@@ -368,6 +368,24 @@ struct Rollout {
     returns: Vec<f32>,
 }
 
+/// A new agent: random networks from `seed`, identity normalization.
+fn fresh_agent(airframe: &Airframe, health: MotorHealth, config: &PpoConfig, seed: u64) -> Agent {
+    let k = health.working_count();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let policy = Mlp::new(&[LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k], 0.01, &mut rng);
+    let value = Mlp::new(&[LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], 1], 1.0, &mut rng);
+    Agent {
+        health_mask: health.mask(),
+        airframe: airframe.name.clone(),
+        log_std: vec![config.init_log_std; k],
+        policy: Net::from(&policy),
+        value: Net::from(&value),
+        norm: ObsNorm::new(LAYOUT_V1_LEN),
+        action_scale_n: Some(config.action_scale_fraction * airframe.motor_max_thrust_n),
+        action_delay_steps: config.action_delay_steps,
+    }
+}
+
 impl Trainer {
     /// A fresh run for `airframe` flying on `health`.
     pub fn new(
@@ -376,20 +394,7 @@ impl Trainer {
         config: PpoConfig,
         seed: u64,
     ) -> anyhow::Result<Trainer> {
-        let k = health.working_count();
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let policy = Mlp::new(&[LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k], 0.01, &mut rng);
-        let value = Mlp::new(&[LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], 1], 1.0, &mut rng);
-        let agent = Agent {
-            health_mask: health.mask(),
-            airframe: airframe.name.clone(),
-            log_std: vec![config.init_log_std; k],
-            policy: Net::from(&policy),
-            value: Net::from(&value),
-            norm: ObsNorm::new(LAYOUT_V1_LEN),
-            action_scale_n: Some(config.action_scale_fraction * airframe.motor_max_thrust_n),
-            action_delay_steps: config.action_delay_steps,
-        };
+        let agent = fresh_agent(airframe, health, &config, seed);
         Self::with_agent(airframe, agent, config, seed, 0, 0, None, Vec::new(), 0.0)
     }
 
@@ -403,7 +408,6 @@ impl Trainer {
         mut config: PpoConfig,
         seed: u64,
         warm: &crate::onnx::PolicyFile,
-        action_scale_n: f64,
     ) -> anyhow::Result<Trainer> {
         let k = health.working_count();
         anyhow::ensure!(
@@ -412,7 +416,8 @@ impl Trainer {
             warm.mlp.sizes,
             [LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k]
         );
-        let fresh = Self::new(airframe, health, config.clone(), seed)?.agent;
+        let action_scale_n = warm.action_map(airframe, health)?.action_scale_n;
+        let fresh = fresh_agent(airframe, health, &config, seed);
         let agent = Agent {
             policy: Net::from(&warm.mlp),
             norm: ObsNorm {

@@ -114,7 +114,7 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
         ..PpoConfig::default()
     };
     let scale = warm.action_map(&airframe, health).unwrap().action_scale_n;
-    let mut trainer = Trainer::warm_start(&airframe, health, config, 3, &warm, scale).unwrap();
+    let mut trainer = Trainer::warm_start(&airframe, health, config, 3, &warm).unwrap();
     let obs = random_observations(32, 4);
     let want = warm.act(&obs);
     let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
@@ -134,5 +134,5 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
     let two = MotorHealth::ALL_WORKING
         .with_failed(Motor::M1)
         .with_failed(Motor::M2);
-    assert!(Trainer::warm_start(&airframe, two, PpoConfig::default(), 3, &warm, scale).is_err());
+    assert!(Trainer::warm_start(&airframe, two, PpoConfig::default(), 3, &warm).is_err());
 }
