@@ -54,11 +54,6 @@ impl TargetTrim {
         }
     }
 
-    /// No trim: the target is shown as it is.
-    pub fn off() -> TargetTrim {
-        Self::vertical(0.0)
-    }
-
     /// The target to show the policy for the real `target_ned_m`.
     pub fn target(&self, target_ned_m: &Vector3<f64>) -> Vector3<f64> {
         target_ned_m + self.offset_ned_m
@@ -166,8 +161,8 @@ mod tests {
     }
 
     #[test]
-    fn off_shows_the_target_as_it_is() {
-        let mut trim = TargetTrim::off();
+    fn zero_gain_shows_the_target_as_it_is() {
+        let mut trim = TargetTrim::vertical(0.0);
         let target = Vector3::new(1.0, 2.0, -5.0);
         settle(&mut trim, target, Vector3::new(0.3, 0.3, 0.3), 10.0);
         assert_eq!(trim.target(&target), target);

@@ -64,17 +64,22 @@ impl PolicyModel for Constant {
     }
 }
 
+/// What a test policy for `canonical` says of itself.
+fn info(canonical: MotorHealth) -> PolicyInfo {
+    PolicyInfo {
+        path: "test".into(),
+        motors: canonical.working_count(),
+        canonical,
+        action_scale_n: 2.25,
+        action_delay_steps: 0,
+        airframe: "paper".into(),
+        commit: None,
+    }
+}
+
 fn policy(canonical: MotorHealth, value: f32) -> Box<dyn PolicyModel> {
     Box::new(Constant {
-        info: PolicyInfo {
-            path: "test".into(),
-            motors: canonical.working_count(),
-            canonical,
-            action_scale_n: 2.25,
-            action_delay_steps: 0,
-            airframe: "paper".into(),
-            commit: None,
-        },
+        info: info(canonical),
         value,
     })
 }
@@ -100,16 +105,24 @@ fn core_with(
     script: Vec<(VehicleTime, Fault)>,
     value: f32,
 ) -> (Core, std::sync::Arc<std::sync::atomic::AtomicU64>) {
+    let policies = Policies {
+        four: Some(policy(MotorHealth::ALL_WORKING, value)),
+        three: Some(policy(m1(), value)),
+        two: Some(policy(m1().with_failed(Motor::M2), value)),
+    };
+    core_with_policies(config, script, policies)
+}
+
+fn core_with_policies(
+    config: SupervisorConfig,
+    script: Vec<(VehicleTime, Fault)>,
+    policies: Policies,
+) -> (Core, std::sync::Arc<std::sync::atomic::AtomicU64>) {
     let seen = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let detector = Scripted {
         script,
         stage: Stage::FourToThree,
         seen: seen.clone(),
-    };
-    let policies = Policies {
-        four: Some(policy(MotorHealth::ALL_WORKING, value)),
-        three: Some(policy(m1(), value)),
-        two: Some(policy(m1().with_failed(Motor::M2), value)),
     };
     let mut c = Core::new(Airframe::paper(), config, Box::new(detector), policies);
     c.push(&Telemetry::Status {
@@ -517,33 +530,15 @@ fn shown_height_errors(gain_per_s: f64) -> Vec<f32> {
     };
     let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
     let z_errors_m = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
-    let info = PolicyInfo {
-        path: "test".into(),
-        motors: 3,
-        canonical: m1(),
-        action_scale_n: 2.25,
-        action_delay_steps: 0,
-        airframe: "paper".into(),
-        commit: None,
-    };
-    let detector = Scripted {
-        script,
-        stage: Stage::FourToThree,
-        seen: Default::default(),
-    };
     let policies = Policies {
         four: None,
         three: Some(Box::new(Recording {
-            info,
+            info: info(m1()),
             z_errors_m: z_errors_m.clone(),
         })),
         two: None,
     };
-    let mut c = Core::new(Airframe::paper(), config, Box::new(detector), policies);
-    c.push(&Telemetry::Status {
-        armed: Some(true),
-        in_air: Some(true),
-    });
+    let (mut c, _) = core_with_policies(config, script, policies);
     c.push(&Telemetry::PositionTarget {
         position_ned_m: [0.0, 0.0, -5.5],
     });
