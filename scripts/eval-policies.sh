@@ -17,5 +17,9 @@ for pair in 1,2 3,4; do
   $T eval failure-rate --motors 2 --failed "$pair" --runs "$RUNS" --seed 1001 --out "out/eval/failure_rate_2_m${pair/,/}.json" | tail -n 2 | head -n 1
 done
 $T eval tracking --motors 4 --seed 1002 --out out/eval/tracking_4.json | tail -n 2 | head -n 1
-$T eval tracking --motors 3 --failed 1 --seed 1002 --out out/eval/tracking_3_m1.json | tail -n 2 | head -n 1
-$T eval tracking --motors 2 --failed 1,2 --seed 1002 --out out/eval/tracking_2_m12.json | tail -n 2 | head -n 1
+for m in 1 2 3 4; do
+  $T eval tracking --motors 3 --failed "$m" --seed 1002 --out "out/eval/tracking_3_m$m.json" | tail -n 2 | head -n 1
+done
+for pair in 1,2 3,4; do
+  $T eval tracking --motors 2 --failed "$pair" --seed 1002 --out "out/eval/tracking_2_m${pair/,/}.json" | tail -n 2 | head -n 1
+done

@@ -5,6 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
+use propguard_core::shown_target::TargetShaping;
 use propguard_core::Airframe;
 use serde::Deserialize;
 
@@ -255,6 +256,25 @@ pub struct SupervisorConfig {
     /// of its height error, which takes out a policy's steady sag
     /// (`propguard_core::target_trim`).
     pub trim_gain_per_s: f64,
+    /// Integral gain of the horizontal target trim (1/s; 0 turns it off),
+    /// with three or four working motors only: the two-motor policy's
+    /// horizontal error is an orbit, which an integral makes worse.
+    pub horizontal_trim_gain_per_s: f64,
+    /// Speed limit of the target a policy is shown (m/s; 0 turns it off): a
+    /// jump of the target (`after_fault = follow`) becomes a ramp
+    /// (`propguard_core::target_ramp`).
+    pub target_speed_m_s: f64,
+}
+
+impl SupervisorConfig {
+    /// How a policy's target is shaped.
+    pub fn target_shaping(&self) -> TargetShaping {
+        TargetShaping {
+            vertical_trim_gain_per_s: self.trim_gain_per_s,
+            horizontal_trim_gain_per_s: self.horizontal_trim_gain_per_s,
+            target_speed_m_s: self.target_speed_m_s,
+        }
+    }
 }
 
 impl Default for SupervisorConfig {
@@ -273,7 +293,9 @@ impl Default for SupervisorConfig {
             residual_ticks: 3,
             gyro_noise_rad_s: 0.02,
             predict_ms: 10,
-            trim_gain_per_s: propguard_core::target_trim::TargetTrim::DEFAULT_GAIN_PER_S,
+            trim_gain_per_s: TargetShaping::DEFAULT.vertical_trim_gain_per_s,
+            horizontal_trim_gain_per_s: TargetShaping::DEFAULT.horizontal_trim_gain_per_s,
+            target_speed_m_s: TargetShaping::DEFAULT.target_speed_m_s,
         }
     }
 }
@@ -480,6 +502,13 @@ impl FileConfig {
             ("supervisor.fused_lstm_agree", s.fused_lstm_agree, -20.0, 100.0),
             ("supervisor.gyro_noise_rad_s", s.gyro_noise_rad_s, 1e-4, 1.0),
             ("supervisor.trim_gain_per_s", s.trim_gain_per_s, 0.0, 2.0),
+            (
+                "supervisor.horizontal_trim_gain_per_s",
+                s.horizontal_trim_gain_per_s,
+                0.0,
+                2.0,
+            ),
+            ("supervisor.target_speed_m_s", s.target_speed_m_s, 0.0, 10.0),
             (
                 "identify.solve_every_s",
                 self.identify.solve_every_s,

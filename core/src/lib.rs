@@ -11,7 +11,9 @@ pub mod detect;
 pub mod frame;
 pub mod motors;
 pub mod observation;
+pub mod shown_target;
 pub mod symmetry;
+pub mod target_ramp;
 pub mod target_trim;
 
 pub use airframe::{Airframe, AirframeError};

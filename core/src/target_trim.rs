@@ -9,6 +9,11 @@
 //! lands on the real target. Every force still comes from the motors
 //! through the same action map; only the target moves.
 //!
+//! The three-motor policy also sits ≈ 0.5 m off its target horizontally;
+//! a horizontal gain takes that out too. The two-motor policy's horizontal
+//! error is not an offset but a slow (≈ 5 s) orbit, which a horizontal
+//! integral makes worse: [`crate::shown_target`] leaves it off there.
+//!
 //! The integral runs only while every axis of the error is inside
 //! [`TargetTrim::integrate_within_m`] (no wind-up through a take-off or a
 //! recovery from a tumble) and the target is still (no faster than
@@ -39,13 +44,26 @@ impl TargetTrim {
     /// vertical response. Measured on the step scenario (`eval tracking`,
     /// two motors): 0.2 → 0.44 m, 0.3 → 0.43 m, 0.4 → 0.47 m, 0.8 → 0.94 m
     /// of largest Z error (1.06 m without); a horizontal trim made every
-    /// axis worse (0.1 /s: X 0.61 → 0.97 m).
+    /// axis worse there (0.1 /s: X 0.61 → 0.97 m).
     pub const DEFAULT_GAIN_PER_S: f64 = 0.3;
+
+    /// The horizontal gain of the three- and four-motor policies (1/s).
+    /// Measured on the step scenario with the target ramp: the three-motor
+    /// policy's final error 0.51 → 0.03–0.09 m and its largest Y error
+    /// 1.53 → 1.20 m when the failure puts the offset against the step
+    /// (motors 2 and 3); the failure rate unchanged (2.0 / 1.0 %).
+    pub const DEFAULT_HORIZONTAL_GAIN_PER_S: f64 = 0.2;
 
     /// A vertical-only trim with `gain_per_s` (0: none).
     pub fn vertical(gain_per_s: f64) -> TargetTrim {
+        TargetTrim::new(0.0, gain_per_s)
+    }
+
+    /// A trim with `horizontal_gain_per_s` on north and east and
+    /// `vertical_gain_per_s` on down (0: none).
+    pub fn new(horizontal_gain_per_s: f64, vertical_gain_per_s: f64) -> TargetTrim {
         TargetTrim {
-            gain_per_s: [0.0, 0.0, gain_per_s],
+            gain_per_s: [horizontal_gain_per_s, horizontal_gain_per_s, vertical_gain_per_s],
             integrate_within_m: 1.5,
             max_offset_m: 1.5,
             max_target_speed_m_s: 0.1,

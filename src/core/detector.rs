@@ -404,24 +404,16 @@ mod tests {
     /// nominal model) slows the residual alone, so agreement matters.
     #[test]
     fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does() {
-        use propguard_train::detection::flights::{LossKind, Pilot, Scenario, StageKind};
+        use propguard_train::detection::flights::{Pilot, Scenario, StageKind};
         use propguard_train::detection::fused;
+        use propguard_train::detection::learned::default_scenario;
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx/detector_4to3.onnx");
         let file = propguard_train::onnx::DetectorFile::read(&path).unwrap();
         let airframe = Airframe::resolve("paper").unwrap();
         let scenario = Scenario {
-            nominal: airframe.clone(),
-            stage: StageKind::FourToThree,
-            pilot: Pilot::Fc,
-            loss: LossKind::Total,
-            misalign_ticks: 0,
-            sample_loss: 0.0,
             inertia_scale: 1.15,
             true_lag_s: Some(0.045),
-            efficiency_spread: 0.05,
-            healthy_flight_s: 60.0,
-            paper_step: false,
-            vehicle_spread: None,
+            ..default_scenario(airframe.clone(), StageKind::FourToThree, Pilot::Fc)
         };
         let (threshold, ticks) = (400.0, 2);
         let rule = AgreementRule {

@@ -25,7 +25,7 @@ use propguard_core::actuation::ActionMap;
 use propguard_core::detect::{CommandSample, GyroSample, Identified, ResidualInput, VehicleTime, Verdict};
 use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
-use propguard_core::target_trim::TargetTrim;
+use propguard_core::shown_target::ShownTarget;
 use propguard_core::Airframe;
 
 use super::detector::{DetectorInput, FaultDetector};
@@ -60,9 +60,10 @@ const LAND_CUT_IMPACT_M_S: f64 = 0.9;
 /// it touches down within a few degrees of it. (Flown, a cut at 18° with the
 /// tilt growing met the ground at 30.2°.)
 const LAND_CUT_TILT_RAD: f64 = 0.42;
-/// Longest time step the target trim integrates at once (s): a gap in the
-/// state (stale ticks) is not integrated as if the error had lasted through it.
-const MAX_TRIM_STEP_S: f64 = 0.05;
+/// Longest time step the target shaping takes at once (s): a gap in the
+/// state (stale ticks) is not integrated as if the error had lasted through
+/// it, nor ramped as if the policy had flown it.
+const MAX_SHAPING_STEP_S: f64 = 0.05;
 
 /// Supervisor state.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -193,8 +194,8 @@ pub struct Core {
     health: MotorHealth,
     map: Option<ActionMap>,
     target: Option<(Vector3<f64>, VehicleTime)>,
-    /// The policy's target trim and when it last integrated.
-    trim: (TargetTrim, Option<VehicleTime>),
+    /// The policy's target shaping (ramp and trim) and when it last ran.
+    shown: (ShownTarget, Option<VehicleTime>),
     stale_reported: bool,
     /// `after_fault = land`: the motors were cut on the ground (they stay off).
     landed: bool,
@@ -217,7 +218,7 @@ impl Core {
         Core {
             airframe,
             assembler: StateAssembler::new(config.stale_after_ms),
-            trim: (TargetTrim::vertical(config.trim_gain_per_s), None),
+            shown: (ShownTarget::new(&config.target_shaping(), MOTOR_COUNT), None),
             config,
             detector,
             policies,
@@ -411,8 +412,11 @@ impl Core {
             Some(Ok(map)) => {
                 let target = self.choose_target(state, true);
                 self.target = Some((target, state.t));
-                self.trim.0.reset();
-                self.trim.1 = None;
+                // A new policy: a new sag to trim, and its target as it is.
+                self.shown = (
+                    ShownTarget::new(&self.config.target_shaping(), health.working_count()),
+                    None,
+                );
                 self.map = Some(map);
                 self.mode = Mode::Engaged {
                     health,
@@ -514,15 +518,15 @@ impl Core {
         if self.landed {
             return Ok([0.0; MOTOR_COUNT]); // on the ground: motors off
         }
-        // Holding or following: the target trim takes out the policy's
-        // steady offset. Not while landing (the descent's own lag would wind
-        // it up, and a sag there only slows the descent).
+        // Holding or following: the policy is shown the target ramped at
+        // its speed limit and trimmed of its steady offset. Not while
+        // landing (the descent is its own ramp, its lag would wind the trim
+        // up, and a sag there only slows the descent).
         if !landing {
-            let (trim, last) = &mut self.trim;
-            let dt = last.map_or(0.0, |t| state.t.secs_since(t).clamp(0.0, MAX_TRIM_STEP_S));
-            trim.update(&state.position_ned_m, &target, dt);
+            let (shown, last) = &mut self.shown;
+            let dt = last.map_or(0.0, |t| state.t.secs_since(t).clamp(0.0, MAX_SHAPING_STEP_S));
+            target = shown.update(&state.position_ned_m, &target, dt);
             *last = Some(state.t);
-            target = trim.target(&target);
         }
         // The command computed now acts from the next control step: fly the
         // state predicted `predict_ms` ahead (constant body rate and velocity).

@@ -500,11 +500,11 @@ fn a_second_fault_no_policy_serves_keeps_the_three_motor_policy_flying() {
     assert_eq!(commands_after, 100, "the 3-motor policy flies on");
 }
 
-/// Zero action; keeps the height error (layout v1, m) of every input it sees.
+/// Zero action; keeps the position error (layout v1, m) of every input it sees.
 #[derive(Debug)]
 struct Recording {
     info: PolicyInfo,
-    z_errors_m: std::sync::Arc<std::sync::Mutex<Vec<f32>>>,
+    errors_m: std::sync::Arc<std::sync::Mutex<Vec<[f32; 3]>>>,
 }
 
 impl PolicyModel for Recording {
@@ -512,13 +512,39 @@ impl PolicyModel for Recording {
         &self.info
     }
     fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
-        let z = obs[propguard_core::observation::V1_POSITION_ERROR + 2];
-        if let Ok(mut v) = self.z_errors_m.lock() {
-            v.push(z);
+        let i = propguard_core::observation::V1_POSITION_ERROR;
+        if let Ok(mut v) = self.errors_m.lock() {
+            v.push([obs[i], obs[i + 1], obs[i + 2]]);
         }
         out.fill(0.0);
         Ok(())
     }
+}
+
+/// The position errors the 3-motor policy is shown over 3.1 s of a hover
+/// at 5 m after M1 is lost at 0.1 s, the autopilot's target given by
+/// `target_at(ms)`.
+fn shown_errors(config: SupervisorConfig, target_at: impl Fn(u64) -> [f64; 3]) -> Vec<[f32; 3]> {
+    let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
+    let errors_m = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let policies = Policies {
+        four: None,
+        three: Some(Box::new(Recording {
+            info: info(m1()),
+            errors_m: errors_m.clone(),
+        })),
+        two: None,
+    };
+    let (mut c, _) = core_with_policies(config, script, policies);
+    for ms in (10..=3100).step_by(10) {
+        c.push(&Telemetry::PositionTarget {
+            position_ned_m: target_at(ms),
+        });
+        let t = feed(&mut c, ms, true).unwrap();
+        c.tick(t);
+    }
+    let v = errors_m.lock().map(|v| v.clone()).unwrap_or_default();
+    v
 }
 
 /// The height errors the 3-motor policy is shown over 3 s of a hover 0.5 m
@@ -528,26 +554,55 @@ fn shown_height_errors(gain_per_s: f64) -> Vec<f32> {
         trim_gain_per_s: gain_per_s,
         ..SupervisorConfig::default()
     };
-    let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
-    let z_errors_m = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
-    let policies = Policies {
-        four: None,
-        three: Some(Box::new(Recording {
-            info: info(m1()),
-            z_errors_m: z_errors_m.clone(),
-        })),
-        two: None,
+    shown_errors(config, |_| [0.0, 0.0, -5.5])
+        .iter()
+        .map(|e| e[2])
+        .collect()
+}
+
+#[test]
+fn a_jump_of_the_followed_target_is_shown_to_the_policy_as_a_ramp() {
+    // The autopilot's target jumps 1 m east 1 s after the takeover.
+    let target_at = |ms: u64| [0.0, if ms >= 1100 { 1.0 } else { 0.0 }, -5.0];
+    let follow = SupervisorConfig {
+        after_fault: crate::config::AfterFault::Follow,
+        ..SupervisorConfig::default()
     };
-    let (mut c, _) = core_with_policies(config, script, policies);
-    c.push(&Telemetry::PositionTarget {
-        position_ned_m: [0.0, 0.0, -5.5],
-    });
-    for ms in (10..=3100).step_by(10) {
-        let t = feed(&mut c, ms, true).unwrap();
-        c.tick(t);
-    }
-    let v = z_errors_m.lock().map(|v| v.clone()).unwrap_or_default();
-    v
+    let ramped: Vec<f32> = shown_errors(follow.clone(), target_at)
+        .iter()
+        .map(|e| e[1])
+        .collect();
+    // Commands from the confirming tick (0.1 s) on: the jump is seen at index 100.
+    assert!(
+        ramped[..100].iter().all(|&y| y.abs() < 1e-6),
+        "{:?}",
+        &ramped[..3]
+    );
+    let speed = follow.target_speed_m_s as f32;
+    assert!(
+        ramped
+            .windows(2)
+            .all(|w| (w[1] - w[0]).abs() <= speed * 0.01 + 1e-5),
+        "no jump"
+    );
+    // 2 s into a 4 s ramp: half of the metre (the trim holds while it moves).
+    assert!((ramped[300].abs() - 0.5).abs() < 0.01, "{}", ramped[300]);
+
+    let unramped: Vec<f32> = shown_errors(
+        SupervisorConfig {
+            target_speed_m_s: 0.0,
+            ..follow
+        },
+        target_at,
+    )
+    .iter()
+    .map(|e| e[1])
+    .collect();
+    assert!(
+        (unramped[100].abs() - 1.0).abs() < 1e-6,
+        "at once without the ramp: {}",
+        unramped[100]
+    );
 }
 
 #[test]

@@ -4,9 +4,10 @@
 //! when the vehicle touches the ground within the flight time. The built-in
 //! flight controller flies the same initial states as the baseline.
 
+use nalgebra::Vector3;
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
-use propguard_core::target_trim::TargetTrim;
+use propguard_core::shown_target::{ShownTarget, TargetShaping};
 use propguard_core::Airframe;
 use propguard_sitl::fc::{Autopilot, PositionSetpoint};
 use propguard_sitl::{BatchSim, BodyState, Contact, Failure, SimConfig};
@@ -80,17 +81,16 @@ pub fn fly_batch(
     Ok((0..starts.len()).map(|i| (batch.body(i), touched[i])).collect())
 }
 
-/// Observations `[n][18]` of a batch against the default target shifted by
-/// each vehicle's trim, as `map`'s policy sees them.
-pub fn batch_observations(batch: &BatchSim, map: &ActionMap, trims: &[TargetTrim]) -> Vec<f32> {
-    let target = default_target();
+/// Observations `[n][18]` of a batch against each vehicle's shown target,
+/// as `map`'s policy sees them.
+pub fn batch_observations(batch: &BatchSim, map: &ActionMap, shown: &[Vector3<f64>]) -> Vec<f32> {
     let mut out = Vec::with_capacity(batch.len() * 18);
-    for (i, trim) in trims.iter().enumerate().take(batch.len()) {
+    for (i, target) in shown.iter().enumerate().take(batch.len()) {
         let b = batch.body(i);
         let o = ObservationV1::new(
             &b.rotation(),
             &b.position_ned_m,
-            &trim.target(&target),
+            target,
             &b.velocity_ned_m_s,
             &b.rate_body_rad_s,
         );
@@ -100,13 +100,14 @@ pub fn batch_observations(batch: &BatchSim, map: &ActionMap, trims: &[TargetTrim
 }
 
 /// Failure rate of a policy (`act`: raw observations → actions), its
-/// target shifted by `trim` (one per vehicle), and of the FC baseline.
+/// target shaped by `shaping` (one shaping state per vehicle), and of the
+/// FC baseline.
 #[allow(clippy::too_many_arguments)]
 pub fn failure_rate(
     airframe: &Airframe,
     health: MotorHealth,
     map: &ActionMap,
-    trim: &TargetTrim,
+    shaping: &TargetShaping,
     runs: usize,
     seed: u64,
     flight_s: f64,
@@ -116,13 +117,15 @@ pub fn failure_rate(
     let steps = (flight_s * 100.0).round() as usize;
     let k = health.working_count();
     let mut pending: Option<Vec<[f64; MOTOR_COUNT]>> = None;
-    let mut trims = vec![trim.clone(); runs];
+    let mut shapes = vec![ShownTarget::new(shaping, k); runs];
     let target = default_target();
     let policy = fly_batch(airframe, health, &starts, steps, |batch| {
-        for (i, t) in trims.iter_mut().enumerate() {
-            t.update(&batch.position_ned_m[i], &target, 0.01);
-        }
-        let actions = act(&batch_observations(batch, map, &trims));
+        let shown: Vec<Vector3<f64>> = shapes
+            .iter_mut()
+            .enumerate()
+            .map(|(i, s)| s.update(&batch.position_ned_m[i], &target, 0.01))
+            .collect();
+        let actions = act(&batch_observations(batch, map, &shown));
         let now: Vec<[f64; MOTOR_COUNT]> = (0..batch.len())
             .map(|i| {
                 let b = batch.body(i);
@@ -239,16 +242,16 @@ pub struct Tracking {
 
 /// The paper's step scenario: take off from the ground to 5 m, at t = 10 s
 /// the target steps +1 m in Y; errors are measured from the step to t = 20 s
-/// against the new target. The policy is shown the target shifted by
-/// `trim`. `trace` receives (t, position, target, yaw rate) each tick.
+/// against the new target. The policy is shown the target shaped by
+/// `shaping` (ramped, trimmed). `trace` receives (t, position, target, yaw rate) each tick.
 pub fn tracking(
     airframe: &Airframe,
     health: MotorHealth,
     map: &ActionMap,
-    trim: &TargetTrim,
+    shaping: &TargetShaping,
     seed: u64,
     act: impl Fn(&[f32]) -> Vec<f32>,
-    mut trace: impl FnMut(f64, &nalgebra::Vector3<f64>, &nalgebra::Vector3<f64>, f64),
+    mut trace: impl FnMut(f64, &Vector3<f64>, &Vector3<f64>, f64),
 ) -> anyhow::Result<Tracking> {
     let failures = Failure::lost_from_start(health);
     let config = SimConfig {
@@ -264,17 +267,16 @@ pub fn tracking(
     let mut airborne_once = false;
     let mut held: Option<[f64; MOTOR_COUNT]> = None;
     let mut survived = true;
-    let mut trim = trim.clone();
+    let mut shown = ShownTarget::new(shaping, health.working_count());
     while sim.time_s() < end_s {
         if sim.time_s() >= step_s {
-            target = default_target() + nalgebra::Vector3::new(0.0, 1.0, 0.0);
+            target = default_target() + Vector3::new(0.0, 1.0, 0.0);
         }
         let b = *sim.state();
-        trim.update(&b.position_ned_m, &target, 0.01);
         let o = ObservationV1::new(
             &b.rotation(),
             &b.position_ned_m,
-            &trim.target(&target),
+            &shown.update(&b.position_ned_m, &target, 0.01),
             &b.velocity_ned_m_s,
             &b.rate_body_rad_s,
         );

@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use propguard_core::actuation::ActionMap;
 use propguard_core::motors::{Motor, MotorHealth};
-use propguard_core::target_trim::TargetTrim;
+use propguard_core::shown_target::TargetShaping;
 use propguard_core::Airframe;
 use propguard_train::plot::{line_plots, Panel, Series};
 use propguard_train::ppo::{checkpoint_path, write_curve_csv, Checkpoint, PpoConfig, Trainer};
@@ -89,19 +89,37 @@ struct EvalCase {
     airframe: String,
     /// Integral gain of the vertical target trim (1/s; 0 = none; default:
     /// the daemon's `supervisor.trim_gain_per_s`).
-    #[arg(long, default_value_t = TargetTrim::DEFAULT_GAIN_PER_S)]
+    #[arg(long, default_value_t = TargetShaping::DEFAULT.vertical_trim_gain_per_s)]
     trim_gain: f64,
+    /// Integral gain of the horizontal target trim, three or four motors
+    /// (1/s; 0 = none; default: the daemon's
+    /// `supervisor.horizontal_trim_gain_per_s`).
+    #[arg(long, default_value_t = TargetShaping::DEFAULT.horizontal_trim_gain_per_s)]
+    horizontal_trim_gain: f64,
+    /// Speed limit of the target the policy is shown (m/s; 0 = none;
+    /// default: the daemon's `supervisor.target_speed_m_s`).
+    #[arg(long, default_value_t = TargetShaping::DEFAULT.target_speed_m_s)]
+    target_speed: f64,
 }
 
 impl EvalCase {
-    /// The target trim the policy is flown with.
-    fn trim(&self) -> anyhow::Result<TargetTrim> {
-        anyhow::ensure!(
-            self.trim_gain.is_finite() && self.trim_gain >= 0.0,
-            "--trim-gain must be a finite number ≥ 0, not {}",
-            self.trim_gain
-        );
-        Ok(TargetTrim::vertical(self.trim_gain))
+    /// How the policy's target is shaped.
+    fn shaping(&self) -> anyhow::Result<TargetShaping> {
+        for (flag, v) in [
+            ("--trim-gain", self.trim_gain),
+            ("--horizontal-trim-gain", self.horizontal_trim_gain),
+            ("--target-speed", self.target_speed),
+        ] {
+            anyhow::ensure!(
+                v.is_finite() && v >= 0.0,
+                "{flag} must be a finite number ≥ 0, not {v}"
+            );
+        }
+        Ok(TargetShaping {
+            vertical_trim_gain_per_s: self.trim_gain,
+            horizontal_trim_gain_per_s: self.horizontal_trim_gain,
+            target_speed_m_s: self.target_speed,
+        })
     }
 
     /// The airframe, the real motor health, the policy and its control map.
@@ -427,7 +445,7 @@ fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
         &airframe,
         health,
         &map,
-        &args.case.trim()?,
+        &args.case.shaping()?,
         args.runs,
         args.seed,
         args.flight_s,
@@ -501,7 +519,7 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
         &airframe,
         health,
         &map,
-        &args.case.trim()?,
+        &args.case.shaping()?,
         args.seed,
         |o| policy.act(o),
         |t, p, g, w| {

@@ -14,6 +14,7 @@ use propguard_sitl::disturbance::{SensorNoise, WindConfig};
 use propguard_sitl::fc::{Autopilot, PositionSetpoint};
 use propguard_sitl::{BodyState, Contact, Failure, Sim, SimConfig};
 use propguard_train::detection::flights::{FlightSpec, LossKind, Pilot, Scenario, StageKind};
+use propguard_train::detection::learned::default_scenario;
 
 fn nominal_model() -> ResidualModel {
     ResidualModel::from_airframe(&Airframe::paper(), 0.02, 0.01)
@@ -21,18 +22,9 @@ fn nominal_model() -> ResidualModel {
 
 fn scenario(loss: LossKind, misalign_ticks: i32) -> Scenario {
     Scenario {
-        nominal: Airframe::paper(),
-        stage: StageKind::FourToThree,
-        pilot: Pilot::Fc,
         loss,
         misalign_ticks,
-        sample_loss: 0.0,
-        inertia_scale: 1.0,
-        true_lag_s: None,
-        efficiency_spread: 0.05,
-        healthy_flight_s: 60.0,
-        paper_step: false,
-        vehicle_spread: None,
+        ..default_scenario(Airframe::paper(), StageKind::FourToThree, Pilot::Fc)
     }
 }
 

@@ -34,6 +34,7 @@ use propguard_core::actuation::ActionMap;
 use propguard_core::detect::{CommandSample, GyroSample, ResidualInput, VehicleTime};
 use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
+use propguard_core::shown_target::{ShownTarget, TargetShaping};
 use propguard_core::Airframe;
 use propguard_sitl::disturbance::{SensorNoise, WindConfig};
 use propguard_sitl::fc::{Autopilot, PositionSetpoint};
@@ -104,6 +105,11 @@ pub struct Scenario {
     /// `inertia_scale` and `true_lag_s` (training data for detectors that
     /// must not take an unfamiliar vehicle for a fault).
     pub vehicle_spread: Option<VehicleSpread>,
+    /// How a policy pilot's target is shaped (the daemon's ramp and trim;
+    /// [`TargetShaping::NONE`] as the datasets of the committed 4→3 model
+    /// were flown). The detector sees the observation against the real
+    /// target either way.
+    pub target_shaping: TargetShaping,
 }
 
 /// Ranges a flight's real vehicle is drawn from, uniformly.
@@ -429,6 +435,7 @@ impl Scenario {
                 let hover_n = self.nominal.weight_n() / health.working_count() as f64;
                 sim.set_state(BodyState::hovering(start, hover_n));
                 let mut target = home;
+                let mut shown = ShownTarget::new(&self.target_shaping, health.working_count());
                 let steps = health.working_count() == MOTOR_COUNT;
                 let mut next_s = rng.gen_range(2.0..4.0);
                 for _ in 0..ticks {
@@ -447,7 +454,7 @@ impl Scenario {
                     let obs = ObservationV1::new(
                         &r,
                         &m.position_ned_m,
-                        &target,
+                        &shown.update(&m.position_ned_m, &target, sim.control_dt_s()),
                         &m.velocity_ned_m_s,
                         &m.rate_body_rad_s,
                     );

@@ -775,12 +775,26 @@ pub struct DatasetArgs {
     /// Each flight's real motor time constant drawn from LO,HI (s).
     #[arg(long, value_delimiter = ',')]
     pub lag_range_s: Option<Vec<f64>>,
+    /// A policy pilot shown its target as it is, without the daemon's ramp
+    /// and trim (as the datasets of the committed 4→3 model were flown).
+    #[arg(long)]
+    pub unshaped_targets: bool,
     /// Dataset file to write.
     #[arg(long)]
     pub out: PathBuf,
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// A policy pilot's target shaping: the daemon's, or none with `--unshaped-targets`.
+pub fn shaping(unshaped: bool) -> propguard_core::shown_target::TargetShaping {
+    use propguard_core::shown_target::TargetShaping;
+    if unshaped {
+        TargetShaping::NONE
+    } else {
+        TargetShaping::DEFAULT
+    }
 }
 
 /// The vehicle spread of `--inertia-range` and `--lag-range-s` (both or neither).
@@ -826,6 +840,7 @@ pub fn default_scenario(
         healthy_flight_s: 60.0,
         paper_step: false,
         vehicle_spread: None,
+        target_shaping: propguard_core::shown_target::TargetShaping::DEFAULT,
     }
 }
 
@@ -842,6 +857,7 @@ pub fn run_dataset(args: &DatasetArgs, command_line: &str) -> anyhow::Result<()>
     let spread = vehicle_spread(args, airframe.motor_time_constant_s)?;
     let scenario = super::flights::Scenario {
         vehicle_spread: spread,
+        target_shaping: shaping(args.unshaped_targets),
         ..default_scenario(airframe, stage, pilot)
     };
     let hours = args.healthy_flights as f64 * scenario.healthy_flight_s / 3600.0;

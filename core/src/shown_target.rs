@@ -1,0 +1,123 @@
+//! The position target a recovery policy is shown: the real target, ramped
+//! at a speed limit ([`TargetRamp`]), then shifted by the integral trim
+//! ([`TargetTrim`]) of the error against that ramped target. The daemon
+//! and every evaluation fly a policy through this one type, so what was
+//! measured is what flies.
+
+use nalgebra::Vector3;
+
+use crate::target_ramp::TargetRamp;
+use crate::target_trim::TargetTrim;
+
+/// How a policy's target is shaped (the daemon's `supervisor` settings).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TargetShaping {
+    /// Integral gain of the height trim (1/s; 0: none).
+    pub vertical_trim_gain_per_s: f64,
+    /// Integral gain of the horizontal trim (1/s; 0: none), applied with
+    /// three or four working motors only (see [`crate::target_trim`]).
+    pub horizontal_trim_gain_per_s: f64,
+    /// Speed limit of the shown target (m/s; 0: none).
+    pub target_speed_m_s: f64,
+}
+
+impl TargetShaping {
+    /// What the policies are evaluated and flown with by default.
+    pub const DEFAULT: TargetShaping = TargetShaping {
+        vertical_trim_gain_per_s: TargetTrim::DEFAULT_GAIN_PER_S,
+        horizontal_trim_gain_per_s: TargetTrim::DEFAULT_HORIZONTAL_GAIN_PER_S,
+        target_speed_m_s: TargetRamp::DEFAULT_SPEED_M_S,
+    };
+
+    /// The target as it is: no trim, no ramp.
+    pub const NONE: TargetShaping = TargetShaping {
+        vertical_trim_gain_per_s: 0.0,
+        horizontal_trim_gain_per_s: 0.0,
+        target_speed_m_s: 0.0,
+    };
+}
+
+/// The shaping state of one policy flight.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShownTarget {
+    ramp: TargetRamp,
+    trim: TargetTrim,
+}
+
+impl ShownTarget {
+    /// The shaping for a policy flying `working_motors` motors.
+    pub fn new(shaping: &TargetShaping, working_motors: usize) -> ShownTarget {
+        let horizontal = if working_motors >= 3 {
+            shaping.horizontal_trim_gain_per_s
+        } else {
+            0.0
+        };
+        ShownTarget {
+            ramp: TargetRamp::new(shaping.target_speed_m_s),
+            trim: TargetTrim::new(horizontal, shaping.vertical_trim_gain_per_s),
+        }
+    }
+
+    /// One control period `dt_s` at `position_ned_m` towards `target_ned_m`:
+    /// the target to show the policy now.
+    pub fn update(
+        &mut self,
+        position_ned_m: &Vector3<f64>,
+        target_ned_m: &Vector3<f64>,
+        dt_s: f64,
+    ) -> Vector3<f64> {
+        let ramped = self.ramp.update(target_ned_m, dt_s);
+        self.trim.update(position_ned_m, &ramped, dt_s);
+        self.trim.target(&ramped)
+    }
+
+    /// The trim's current shift (m, NED).
+    pub fn trim_offset_ned_m(&self) -> Vector3<f64> {
+        self.trim.offset_ned_m()
+    }
+
+    /// Forget the ramp and the trim (a new controller).
+    pub fn reset(&mut self) {
+        self.ramp.reset();
+        self.trim.reset();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn two_motors_get_no_horizontal_trim_and_the_trim_follows_the_ramp() {
+        let shaping = TargetShaping::DEFAULT;
+        let target = Vector3::new(0.0, 0.0, -5.0);
+        let off = Vector3::new(0.5, 0.5, 0.5);
+        let mut three = ShownTarget::new(&shaping, 3);
+        let mut two = ShownTarget::new(&shaping, 2);
+        for _ in 0..100 {
+            three.update(&(target + off), &target, 0.01);
+            two.update(&(target + off), &target, 0.01);
+        }
+        let (t3, t2) = (three.trim_offset_ned_m(), two.trim_offset_ned_m());
+        assert!(t3.x < 0.0 && t3.y < 0.0 && t3.z < 0.0, "{t3}");
+        assert_eq!((t2.x, t2.y), (0.0, 0.0));
+        assert_eq!(t2.z, t3.z);
+
+        // A step: the shown target ramps, and the trim holds while it moves.
+        let held = three.trim_offset_ned_m();
+        let step = target + Vector3::new(0.0, 1.0, 0.0);
+        let shown = three.update(&(target + off), &step, 0.01);
+        assert!(
+            (shown - held - target - Vector3::new(0.0, 0.0025, 0.0)).norm() < 1e-12,
+            "{shown}"
+        );
+        assert_eq!(three.trim_offset_ned_m(), held);
+
+        three.reset();
+        assert_eq!(three.update(&(target + off), &step, 0.01), step);
+        let mut none = ShownTarget::new(&TargetShaping::NONE, 3);
+        for _ in 0..100 {
+            assert_eq!(none.update(&(target + off), &step, 0.01), step);
+        }
+    }
+}
