@@ -12,12 +12,12 @@ T=target/release/propguard-train
 D=out/det
 mkdir -p "$D"
 $T detector dataset --stage 4to3 --regime fc --flights 1000 --healthy-flights 200 --seed 101 --out $D/ds_4to3_fc.pgds
-$T detector dataset --stage 4to3 --regime policy --flights 500 --healthy-flights 60 --seed 102 --out $D/ds_4to3_policy.pgds
+$T detector dataset --stage 4to3 --regime policy --flights 500 --healthy-flights 60 --seed 102 --unshaped-targets --out $D/ds_4to3_policy.pgds
 # Randomized vehicles (each flight its own inertia and motor lag), so that an
 # unfamiliar vehicle is not taken for a fault.
 SPREAD="--inertia-range 0.85,1.2 --lag-range-s 0.025,0.05"
 $T detector dataset --stage 4to3 --regime fc --flights 400 --healthy-flights 300 --seed 104 $SPREAD --out $D/ds_4to3_fc_spread.pgds
-$T detector dataset --stage 4to3 --regime policy --flights 200 --healthy-flights 60 --seed 105 $SPREAD --out $D/ds_4to3_policy_spread.pgds
+$T detector dataset --stage 4to3 --regime policy --flights 200 --healthy-flights 60 --seed 105 $SPREAD --unshaped-targets --out $D/ds_4to3_policy_spread.pgds
 $T detector dataset --stage 3to2 --regime policy --flights 800 --healthy-flights 150 --seed 103 --out $D/ds_3to2_policy.pgds
 $T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds \
   --dataset $D/ds_4to3_fc_spread.pgds --dataset $D/ds_4to3_policy_spread.pgds --epochs 4 --seed 1 \
