@@ -71,11 +71,6 @@ impl ShownTarget {
         self.trim.target(&ramped)
     }
 
-    /// The trim's current shift (m, NED).
-    pub fn trim_offset_ned_m(&self) -> Vector3<f64> {
-        self.trim.offset_ned_m()
-    }
-
     /// Forget the ramp and the trim (a new controller).
     pub fn reset(&mut self) {
         self.ramp.reset();
@@ -94,24 +89,24 @@ mod tests {
         let off = Vector3::new(0.5, 0.5, 0.5);
         let mut three = ShownTarget::new(&shaping, 3);
         let mut two = ShownTarget::new(&shaping, 2);
+        let (mut s3, mut s2) = (target, target);
         for _ in 0..100 {
-            three.update(&(target + off), &target, 0.01);
-            two.update(&(target + off), &target, 0.01);
+            s3 = three.update(&(target + off), &target, 0.01);
+            s2 = two.update(&(target + off), &target, 0.01);
         }
-        let (t3, t2) = (three.trim_offset_ned_m(), two.trim_offset_ned_m());
+        // The still target is shown shifted by the trim alone.
+        let (t3, t2) = (s3 - target, s2 - target);
         assert!(t3.x < 0.0 && t3.y < 0.0 && t3.z < 0.0, "{t3}");
         assert_eq!((t2.x, t2.y), (0.0, 0.0));
         assert_eq!(t2.z, t3.z);
 
         // A step: the shown target ramps, and the trim holds while it moves.
-        let held = three.trim_offset_ned_m();
         let step = target + Vector3::new(0.0, 1.0, 0.0);
         let shown = three.update(&(target + off), &step, 0.01);
         assert!(
-            (shown - held - target - Vector3::new(0.0, 0.0025, 0.0)).norm() < 1e-12,
+            (shown - s3 - Vector3::new(0.0, 0.0025, 0.0)).norm() < 1e-12,
             "{shown}"
         );
-        assert_eq!(three.trim_offset_ned_m(), held);
 
         three.reset();
         assert_eq!(three.update(&(target + off), &step, 0.01), step);

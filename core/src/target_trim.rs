@@ -54,11 +54,6 @@ impl TargetTrim {
     /// (motors 2 and 3); the failure rate unchanged (2.0 / 1.0 %).
     pub const DEFAULT_HORIZONTAL_GAIN_PER_S: f64 = 0.2;
 
-    /// A vertical-only trim with `gain_per_s` (0: none).
-    pub fn vertical(gain_per_s: f64) -> TargetTrim {
-        TargetTrim::new(0.0, gain_per_s)
-    }
-
     /// A trim with `horizontal_gain_per_s` on north and east and
     /// `vertical_gain_per_s` on down (0: none).
     pub fn new(horizontal_gain_per_s: f64, vertical_gain_per_s: f64) -> TargetTrim {
@@ -128,7 +123,7 @@ mod tests {
 
     #[test]
     fn a_steady_sag_is_trimmed_out_on_the_trimmed_axis_only() {
-        let mut trim = TargetTrim::vertical(0.3);
+        let mut trim = TargetTrim::new(0.0, 0.3);
         let target = Vector3::new(0.0, 0.0, -5.0);
         let sag = Vector3::new(0.4, 0.0, 0.6);
         let p = settle(&mut trim, target, sag, 40.0);
@@ -139,7 +134,7 @@ mod tests {
 
     #[test]
     fn no_wind_up_outside_the_window_and_the_shift_is_bounded() {
-        let mut trim = TargetTrim::vertical(0.3);
+        let mut trim = TargetTrim::new(0.0, 0.3);
         let target = Vector3::new(0.0, 0.0, -5.0);
         // On the ground, 5 m below the target: nothing integrates.
         for _ in 0..1000 {
@@ -159,7 +154,7 @@ mod tests {
 
     #[test]
     fn a_moving_target_is_not_integrated() {
-        let mut trim = TargetTrim::vertical(0.3);
+        let mut trim = TargetTrim::new(0.0, 0.3);
         // Climbing at 0.5 m/s, 0.3 m behind the target: a lag, not a sag.
         for k in 0..500 {
             let target = Vector3::new(0.0, 0.0, -1.0 - 0.005 * k as f64);
@@ -180,7 +175,7 @@ mod tests {
 
     #[test]
     fn zero_gain_shows_the_target_as_it_is() {
-        let mut trim = TargetTrim::vertical(0.0);
+        let mut trim = TargetTrim::new(0.0, 0.0);
         let target = Vector3::new(1.0, 2.0, -5.0);
         settle(&mut trim, target, Vector3::new(0.3, 0.3, 0.3), 10.0);
         assert_eq!(trim.target(&target), target);
