@@ -260,9 +260,10 @@ pub struct SupervisorConfig {
     /// with three or four working motors only: the two-motor policy's
     /// horizontal error is an orbit, which an integral makes worse.
     pub horizontal_trim_gain_per_s: f64,
-    /// Speed limit of the target a policy is shown (m/s; 0 turns it off): a
-    /// jump of the target (`after_fault = follow`) becomes a ramp
-    /// (`propguard_core::target_ramp`).
+    /// Speed limit of the target a policy is shown once a motor is lost
+    /// (m/s; 0 turns it off): a jump of the target (`after_fault = follow`)
+    /// becomes a ramp (`propguard_core::target_ramp`). A healthy vehicle
+    /// (`engage = always`) follows its autopilot's setpoints unramped.
     pub target_speed_m_s: f64,
 }
 

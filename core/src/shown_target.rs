@@ -6,6 +6,7 @@
 
 use nalgebra::Vector3;
 
+use crate::motors::MOTOR_COUNT;
 use crate::target_ramp::TargetRamp;
 use crate::target_trim::TargetTrim;
 
@@ -17,7 +18,8 @@ pub struct TargetShaping {
     /// Integral gain of the horizontal trim (1/s; 0: none), applied with
     /// three or four working motors only (see [`crate::target_trim`]).
     pub horizontal_trim_gain_per_s: f64,
-    /// Speed limit of the shown target (m/s; 0: none).
+    /// Speed limit of the shown target (m/s; 0: none), applied once a
+    /// motor is lost only.
     pub target_speed_m_s: f64,
 }
 
@@ -52,8 +54,15 @@ impl ShownTarget {
         } else {
             0.0
         };
+        // A healthy vehicle (`engage = always`) follows its autopilot's
+        // setpoints at their own speed; the ramp is for a crippled one.
+        let speed = if working_motors < MOTOR_COUNT {
+            shaping.target_speed_m_s
+        } else {
+            0.0
+        };
         ShownTarget {
-            ramp: TargetRamp::new(shaping.target_speed_m_s),
+            ramp: TargetRamp::new(speed),
             trim: TargetTrim::new(horizontal, shaping.vertical_trim_gain_per_s),
         }
     }
@@ -110,6 +119,10 @@ mod tests {
 
         three.reset();
         assert_eq!(three.update(&(target + off), &step, 0.01), step);
+        // Four motors: the step is shown at once.
+        let mut four = ShownTarget::new(&shaping, 4);
+        four.update(&target, &target, 0.01);
+        assert_eq!(four.update(&target, &step, 0.01), step);
         let mut none = ShownTarget::new(&TargetShaping::NONE, 3);
         for _ in 0..100 {
             assert_eq!(none.update(&(target + off), &step, 0.01), step);

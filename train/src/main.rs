@@ -96,7 +96,7 @@ struct EvalCase {
     /// `supervisor.horizontal_trim_gain_per_s`).
     #[arg(long, default_value_t = TargetShaping::DEFAULT.horizontal_trim_gain_per_s)]
     horizontal_trim_gain: f64,
-    /// Speed limit of the target the policy is shown (m/s; 0 = none;
+    /// Speed limit of the target the policy is shown once a motor is lost (m/s; 0 = none;
     /// default: the daemon's `supervisor.target_speed_m_s`).
     #[arg(long, default_value_t = TargetShaping::DEFAULT.target_speed_m_s)]
     target_speed: f64,
