@@ -775,10 +775,8 @@ pub struct DatasetArgs {
     /// Each flight's real motor time constant drawn from LO,HI (s).
     #[arg(long, value_delimiter = ',')]
     pub lag_range_s: Option<Vec<f64>>,
-    /// A policy pilot shown its target as it is, without the daemon's ramp
-    /// and trim (as the datasets of the committed 4→3 model were flown).
-    #[arg(long)]
-    pub unshaped_targets: bool,
+    #[command(flatten)]
+    pub shaping: ShapingArg,
     /// Dataset file to write.
     #[arg(long)]
     pub out: PathBuf,
@@ -787,13 +785,24 @@ pub struct DatasetArgs {
     pub quiet: bool,
 }
 
-/// A policy pilot's target shaping: the daemon's, or none with `--unshaped-targets`.
-pub fn shaping(unshaped: bool) -> propguard_core::shown_target::TargetShaping {
-    use propguard_core::shown_target::TargetShaping;
-    if unshaped {
-        TargetShaping::NONE
-    } else {
-        TargetShaping::DEFAULT
+/// `--unshaped-targets`, of `detector dataset` and `eval detection`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ShapingArg {
+    /// A policy pilot shown its target as it is, without the daemon's ramp
+    /// and trim (as the datasets of the committed models were flown).
+    #[arg(long)]
+    pub unshaped_targets: bool,
+}
+
+impl ShapingArg {
+    /// A policy pilot's target shaping: the daemon's, or none.
+    pub fn shaping(&self) -> propguard_core::shown_target::TargetShaping {
+        use propguard_core::shown_target::TargetShaping;
+        if self.unshaped_targets {
+            TargetShaping::NONE
+        } else {
+            TargetShaping::DEFAULT
+        }
     }
 }
 
@@ -857,7 +866,7 @@ pub fn run_dataset(args: &DatasetArgs, command_line: &str) -> anyhow::Result<()>
     let spread = vehicle_spread(args, airframe.motor_time_constant_s)?;
     let scenario = super::flights::Scenario {
         vehicle_spread: spread,
-        target_shaping: shaping(args.unshaped_targets),
+        target_shaping: args.shaping.shaping(),
         ..default_scenario(airframe, stage, pilot)
     };
     let hours = args.healthy_flights as f64 * scenario.healthy_flight_s / 3600.0;

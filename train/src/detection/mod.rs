@@ -192,10 +192,8 @@ pub struct DetectionArgs {
     /// The paper's scenario (FC): take off to 5 m, +1 m step in Y and the fault at t = 10 s.
     #[arg(long)]
     pub paper_step: bool,
-    /// A policy pilot shown its target as it is, without the daemon's ramp
-    /// and trim (as the datasets of the committed 4→3 model were flown).
-    #[arg(long)]
-    pub unshaped_targets: bool,
+    #[command(flatten)]
+    pub shaping: learned::ShapingArg,
     /// LSTM detector ONNX for --detector lstm (default onnx/detector_4to3.onnx or onnx/detector_3to2.onnx).
     #[arg(long)]
     pub detector_model: Option<PathBuf>,
@@ -369,7 +367,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         healthy_flight_s: 60.0,
         paper_step: args.paper_step,
         vehicle_spread: None,
-        target_shaping: learned::shaping(args.unshaped_targets),
+        target_shaping: args.shaping.shaping(),
     };
     let quiet = args.quiet;
     if args.detector == DetectorArg::Lstm {
