@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use propguard_core::shown_target::TargetShaping;
+use propguard_core::target_boost::TargetBoost;
 use propguard_core::Airframe;
 use serde::Deserialize;
 
@@ -265,6 +266,12 @@ pub struct SupervisorConfig {
     /// becomes a ramp (`propguard_core::target_ramp`). A healthy vehicle
     /// (`engage = always`) follows its autopilot's setpoints unramped.
     pub target_speed_m_s: f64,
+    /// Gain on a small horizontal error shown to the two-motor policy (1
+    /// turns it off; `propguard_core::target_boost`): its own hold is loose.
+    pub two_motor_error_gain: f64,
+    /// Velocity lead of the two-motor policy's target (s; 0 turns it off):
+    /// the velocity times this is shown as an error against it.
+    pub two_motor_velocity_lead_s: f64,
 }
 
 impl SupervisorConfig {
@@ -274,6 +281,10 @@ impl SupervisorConfig {
             vertical_trim_gain_per_s: self.trim_gain_per_s,
             horizontal_trim_gain_per_s: self.horizontal_trim_gain_per_s,
             target_speed_m_s: self.target_speed_m_s,
+            two_motor_boost: TargetBoost {
+                gain: self.two_motor_error_gain,
+                velocity_lead_s: self.two_motor_velocity_lead_s,
+            },
         }
     }
 }
@@ -297,6 +308,8 @@ impl Default for SupervisorConfig {
             trim_gain_per_s: TargetShaping::DEFAULT.vertical_trim_gain_per_s,
             horizontal_trim_gain_per_s: TargetShaping::DEFAULT.horizontal_trim_gain_per_s,
             target_speed_m_s: TargetShaping::DEFAULT.target_speed_m_s,
+            two_motor_error_gain: TargetShaping::DEFAULT.two_motor_boost.gain,
+            two_motor_velocity_lead_s: TargetShaping::DEFAULT.two_motor_boost.velocity_lead_s,
         }
     }
 }
@@ -511,6 +524,18 @@ impl FileConfig {
             ),
             ("supervisor.target_speed_m_s", s.target_speed_m_s, 0.0, 10.0),
             (
+                "supervisor.two_motor_error_gain",
+                s.two_motor_error_gain,
+                1.0,
+                4.0,
+            ),
+            (
+                "supervisor.two_motor_velocity_lead_s",
+                s.two_motor_velocity_lead_s,
+                0.0,
+                2.0,
+            ),
+            (
                 "identify.solve_every_s",
                 self.identify.solve_every_s,
                 10.0,
@@ -601,6 +626,10 @@ mod tests {
                 "[supervisor]\nland_speed_m_s = -1.0\n[models]\ndir=\"src\"",
                 "supervisor.land_speed_m_s",
             ),
+            (
+                "[supervisor]\ntwo_motor_error_gain = 0.5\n[models]\ndir=\"src\"",
+                "supervisor.two_motor_error_gain",
+            ),
             ("[models]\ndir = \"/nonexistent\"", "models.dir"),
             (
                 "[supervisor]\ndetector = \"lstm\"\n[models]\ndir = \"src\"",
@@ -623,6 +652,9 @@ mod tests {
         let f = FileConfig::parse(&text).unwrap();
         assert_eq!(f.models.dir, PathBuf::from("/opt/propguard/onnx"));
         assert_eq!(f.supervisor.predict_ms, 10);
+        // The example says what the daemon does without it.
+        let shaping = f.supervisor.target_shaping();
+        assert_eq!(shaping, TargetShaping::DEFAULT);
     }
 
     #[test]

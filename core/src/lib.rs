@@ -13,6 +13,7 @@ pub mod motors;
 pub mod observation;
 pub mod shown_target;
 pub mod symmetry;
+pub mod target_boost;
 pub mod target_ramp;
 pub mod target_trim;
 

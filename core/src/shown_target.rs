@@ -1,12 +1,14 @@
 //! The position target a recovery policy is shown: the real target, ramped
 //! at a speed limit ([`TargetRamp`]), then shifted by the integral trim
-//! ([`TargetTrim`]) of the error against that ramped target. The daemon
+//! ([`TargetTrim`]) of the error against that ramped target, and for two
+//! motors by the outer horizontal loop ([`TargetBoost`]). The daemon
 //! and every evaluation fly a policy through this one type, so what was
 //! measured is what flies.
 
 use nalgebra::Vector3;
 
 use crate::motors::MOTOR_COUNT;
+use crate::target_boost::TargetBoost;
 use crate::target_ramp::TargetRamp;
 use crate::target_trim::TargetTrim;
 
@@ -21,6 +23,8 @@ pub struct TargetShaping {
     /// Speed limit of the shown target (m/s; 0: none), applied once a
     /// motor is lost only.
     pub target_speed_m_s: f64,
+    /// The outer horizontal loop, applied with two working motors only.
+    pub two_motor_boost: TargetBoost,
 }
 
 impl TargetShaping {
@@ -29,6 +33,10 @@ impl TargetShaping {
         vertical_trim_gain_per_s: TargetTrim::DEFAULT_GAIN_PER_S,
         horizontal_trim_gain_per_s: TargetTrim::DEFAULT_HORIZONTAL_GAIN_PER_S,
         target_speed_m_s: TargetRamp::DEFAULT_SPEED_M_S,
+        two_motor_boost: TargetBoost {
+            gain: TargetBoost::DEFAULT_GAIN,
+            velocity_lead_s: TargetBoost::DEFAULT_VELOCITY_LEAD_S,
+        },
     };
 
     /// The target as it is: no trim, no ramp.
@@ -36,6 +44,7 @@ impl TargetShaping {
         vertical_trim_gain_per_s: 0.0,
         horizontal_trim_gain_per_s: 0.0,
         target_speed_m_s: 0.0,
+        two_motor_boost: TargetBoost::NONE,
     };
 }
 
@@ -44,6 +53,7 @@ impl TargetShaping {
 pub struct ShownTarget {
     ramp: TargetRamp,
     trim: TargetTrim,
+    boost: TargetBoost,
 }
 
 impl ShownTarget {
@@ -61,23 +71,34 @@ impl ShownTarget {
         } else {
             0.0
         };
+        // The two-motor policy's horizontal hold is loose; the three- and
+        // four-motor policies' is not (their offset is the trim's).
+        let boost = if working_motors == 2 {
+            shaping.two_motor_boost
+        } else {
+            TargetBoost::NONE
+        };
         ShownTarget {
             ramp: TargetRamp::new(speed),
             trim: TargetTrim::new(horizontal, shaping.vertical_trim_gain_per_s),
+            boost,
         }
     }
 
-    /// One control period `dt_s` at `position_ned_m` towards `target_ned_m`:
-    /// the target to show the policy now.
+    /// One control period `dt_s` at `position_ned_m`, moving at
+    /// `velocity_ned_m_s`, towards `target_ned_m`: the target to show the
+    /// policy now.
     pub fn update(
         &mut self,
         position_ned_m: &Vector3<f64>,
+        velocity_ned_m_s: &Vector3<f64>,
         target_ned_m: &Vector3<f64>,
         dt_s: f64,
     ) -> Vector3<f64> {
         let ramped = self.ramp.update(target_ned_m, dt_s);
         self.trim.update(position_ned_m, &ramped, dt_s);
-        self.trim.target(&ramped)
+        self.boost
+            .target(position_ned_m, velocity_ned_m_s, &self.trim.target(&ramped))
     }
 
     /// Forget the ramp and the trim (a new controller).
@@ -92,40 +113,49 @@ mod tests {
     use super::*;
 
     #[test]
-    fn two_motors_get_no_horizontal_trim_and_the_trim_follows_the_ramp() {
+    fn two_motors_get_the_boost_not_the_horizontal_trim_and_the_trim_follows_the_ramp() {
         let shaping = TargetShaping::DEFAULT;
         let target = Vector3::new(0.0, 0.0, -5.0);
         let off = Vector3::new(0.5, 0.5, 0.5);
+        let still = Vector3::zeros();
         let mut three = ShownTarget::new(&shaping, 3);
         let mut two = ShownTarget::new(&shaping, 2);
         let (mut s3, mut s2) = (target, target);
         for _ in 0..100 {
-            s3 = three.update(&(target + off), &target, 0.01);
-            s2 = two.update(&(target + off), &target, 0.01);
+            s3 = three.update(&(target + off), &still, &target, 0.01);
+            s2 = two.update(&(target + off), &still, &target, 0.01);
         }
-        // The still target is shown shifted by the trim alone.
+        // The still target is shown shifted by the trim alone (three
+        // motors), or by the trim on height and the bounded boost
+        // horizontally (two).
         let (t3, t2) = (s3 - target, s2 - target);
         assert!(t3.x < 0.0 && t3.y < 0.0 && t3.z < 0.0, "{t3}");
-        assert_eq!((t2.x, t2.y), (0.0, 0.0));
+        let boosted = -(shaping.two_motor_boost.gain - 1.0) * TargetBoost::ERROR_LIMIT_M;
+        assert!(
+            (t2.x - boosted).abs() < 1e-12 && (t2.y - boosted).abs() < 1e-12,
+            "{t2}"
+        );
         assert_eq!(t2.z, t3.z);
 
         // A step: the shown target ramps, and the trim holds while it moves.
         let step = target + Vector3::new(0.0, 1.0, 0.0);
-        let shown = three.update(&(target + off), &step, 0.01);
+        let shown = three.update(&(target + off), &still, &step, 0.01);
         assert!(
             (shown - s3 - Vector3::new(0.0, 0.0025, 0.0)).norm() < 1e-12,
             "{shown}"
         );
 
         three.reset();
-        assert_eq!(three.update(&(target + off), &step, 0.01), step);
+        assert_eq!(three.update(&(target + off), &still, &step, 0.01), step);
         // Four motors: the step is shown at once.
         let mut four = ShownTarget::new(&shaping, 4);
-        four.update(&target, &target, 0.01);
-        assert_eq!(four.update(&target, &step, 0.01), step);
-        let mut none = ShownTarget::new(&TargetShaping::NONE, 3);
-        for _ in 0..100 {
-            assert_eq!(none.update(&(target + off), &step, 0.01), step);
+        four.update(&target, &still, &target, 0.01);
+        assert_eq!(four.update(&target, &still, &step, 0.01), step);
+        for motors in [2, 3] {
+            let mut none = ShownTarget::new(&TargetShaping::NONE, motors);
+            for _ in 0..100 {
+                assert_eq!(none.update(&(target + off), &off, &step, 0.01), step);
+            }
         }
     }
 }

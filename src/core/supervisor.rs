@@ -525,7 +525,7 @@ impl Core {
         if !landing {
             let (shown, last) = &mut self.shown;
             let dt = last.map_or(0.0, |t| state.t.secs_since(t).clamp(0.0, MAX_SHAPING_STEP_S));
-            target = shown.update(&state.position_ned_m, &target, dt);
+            target = shown.update(&state.position_ned_m, &state.velocity_ned_m_s, &target, dt);
             *last = Some(state.t);
         }
         // The command computed now acts from the next control step: fly the

@@ -123,7 +123,14 @@ pub fn failure_rate(
         let shown: Vec<Vector3<f64>> = shapes
             .iter_mut()
             .enumerate()
-            .map(|(i, s)| s.update(&batch.position_ned_m[i], &target, 0.01))
+            .map(|(i, s)| {
+                s.update(
+                    &batch.position_ned_m[i],
+                    &batch.velocity_ned_m_s[i],
+                    &target,
+                    0.01,
+                )
+            })
             .collect();
         let actions = act(&batch_observations(batch, map, &shown));
         let now: Vec<[f64; MOTOR_COUNT]> = (0..batch.len())
@@ -276,7 +283,7 @@ pub fn tracking(
         let o = ObservationV1::new(
             &b.rotation(),
             &b.position_ned_m,
-            &shown.update(&b.position_ned_m, &target, 0.01),
+            &shown.update(&b.position_ned_m, &b.velocity_ned_m_s, &target, 0.01),
             &b.velocity_ned_m_s,
             &b.rate_body_rad_s,
         );

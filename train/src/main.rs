@@ -10,6 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use propguard_core::actuation::ActionMap;
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::shown_target::TargetShaping;
+use propguard_core::target_boost::TargetBoost;
 use propguard_core::Airframe;
 use propguard_train::plot::{line_plots, Panel, Series};
 use propguard_train::ppo::{checkpoint_path, write_curve_csv, Checkpoint, PpoConfig, Trainer};
@@ -100,6 +101,14 @@ struct EvalCase {
     /// default: the daemon's `supervisor.target_speed_m_s`).
     #[arg(long, default_value_t = TargetShaping::DEFAULT.target_speed_m_s)]
     target_speed: f64,
+    /// Gain on a small horizontal error shown to the two-motor policy (1 = none;
+    /// default: the daemon's `supervisor.two_motor_error_gain`).
+    #[arg(long, default_value_t = TargetShaping::DEFAULT.two_motor_boost.gain)]
+    two_motor_error_gain: f64,
+    /// Velocity lead of the two-motor policy's target (s; 0 = none; default:
+    /// the daemon's `supervisor.two_motor_velocity_lead_s`).
+    #[arg(long, default_value_t = TargetShaping::DEFAULT.two_motor_boost.velocity_lead_s)]
+    two_motor_velocity_lead: f64,
 }
 
 impl EvalCase {
@@ -109,16 +118,26 @@ impl EvalCase {
             ("--trim-gain", self.trim_gain),
             ("--horizontal-trim-gain", self.horizontal_trim_gain),
             ("--target-speed", self.target_speed),
+            ("--two-motor-velocity-lead", self.two_motor_velocity_lead),
         ] {
             anyhow::ensure!(
                 v.is_finite() && v >= 0.0,
                 "{flag} must be a finite number ≥ 0, not {v}"
             );
         }
+        anyhow::ensure!(
+            self.two_motor_error_gain.is_finite() && self.two_motor_error_gain >= 1.0,
+            "--two-motor-error-gain must be a finite number ≥ 1 (1 = none), not {}",
+            self.two_motor_error_gain
+        );
         Ok(TargetShaping {
             vertical_trim_gain_per_s: self.trim_gain,
             horizontal_trim_gain_per_s: self.horizontal_trim_gain,
             target_speed_m_s: self.target_speed,
+            two_motor_boost: TargetBoost {
+                gain: self.two_motor_error_gain,
+                velocity_lead_s: self.two_motor_velocity_lead,
+            },
         })
     }
 

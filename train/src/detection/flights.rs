@@ -454,7 +454,12 @@ impl Scenario {
                     let obs = ObservationV1::new(
                         &r,
                         &m.position_ned_m,
-                        &shown.update(&m.position_ned_m, &target, sim.control_dt_s()),
+                        &shown.update(
+                            &m.position_ned_m,
+                            &m.velocity_ned_m_s,
+                            &target,
+                            sim.control_dt_s(),
+                        ),
                         &m.velocity_ned_m_s,
                         &m.rate_body_rad_s,
                     );

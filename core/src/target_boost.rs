@@ -1,0 +1,127 @@
+//! A stiffer, better damped horizontal hold for the two-motor policy: the
+//! target it is shown is moved so that a small horizontal error looks
+//! `gain` times larger, and a velocity looks like an error against it.
+//!
+//! The two-motor policy (`onnx/policy_2.onnx`) holds its horizontal position
+//! loosely: about a steady spin its error decays over ≈ 7 s and it wanders
+//! by ≈ 0.5 m as the spin rate changes (0.59 m median final error over the
+//! paper's 500 SO(3) starts). An integral trim makes that worse (measured in
+//! the card), and a plain gain beyond 1.5 destabilizes it. This is an outer
+//! proportional-derivative loop on top of the policy, bounded so that the
+//! large errors of a recovery (up to the ±3 m the policy's input is clamped
+//! to) are shown as the policy was trained on them:
+//!
+//! `shown error = e + (gain − 1)·clamp(e, ±ERROR_LIMIT_M) − clamp(lead·v, ±LEAD_LIMIT_M)`
+//!
+//! per horizontal axis, where `e` is target − position and `v` the
+//! velocity. Height is left to the trim. Chosen on seeds 3001/3002
+//! (`propguard-train eval failure-rate|tracking --motors 2
+//! --two-motor-error-gain G --two-motor-velocity-lead L`): gain 2, lead 0.6 s
+//! halve the final error (0.59 → 0.30 m) at a failure rate of 4.4 / 3.8 %
+//! (pairs 1+2 / 3+4) against 3.8 / 3.2 % without; gain 2 without the limits
+//! and the lead crashes in the step scenario.
+
+use nalgebra::Vector3;
+
+/// The outer horizontal loop on a two-motor policy's target (world NED).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TargetBoost {
+    /// Gain on the horizontal error within [`Self::ERROR_LIMIT_M`] (1: none).
+    pub gain: f64,
+    /// Velocity lead (s; 0: none): the velocity times this is shown as an error.
+    pub velocity_lead_s: f64,
+}
+
+impl TargetBoost {
+    /// The gain the two-motor policy is evaluated and flown with.
+    pub const DEFAULT_GAIN: f64 = 2.0;
+    /// The velocity lead it is evaluated and flown with (s).
+    pub const DEFAULT_VELOCITY_LEAD_S: f64 = 0.6;
+    /// The part of the error that is boosted, per axis (m).
+    pub const ERROR_LIMIT_M: f64 = 0.3;
+    /// The largest shift the velocity lead makes, per axis (m).
+    pub const LEAD_LIMIT_M: f64 = 0.2;
+    /// The target as it is.
+    pub const NONE: TargetBoost = TargetBoost {
+        gain: 1.0,
+        velocity_lead_s: 0.0,
+    };
+
+    /// The target to show at `position_ned_m` moving at `velocity_ned_m_s`
+    /// for `target_ned_m`. Non-finite input shows the target as it is (the
+    /// caller's observation check refuses it).
+    pub fn target(
+        &self,
+        position_ned_m: &Vector3<f64>,
+        velocity_ned_m_s: &Vector3<f64>,
+        target_ned_m: &Vector3<f64>,
+    ) -> Vector3<f64> {
+        let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
+        if *self == Self::NONE
+            || !(finite(position_ned_m) && finite(velocity_ned_m_s) && finite(target_ned_m))
+        {
+            return *target_ned_m;
+        }
+        let shift = |e: f64, v: f64| {
+            (self.gain - 1.0) * e.clamp(-Self::ERROR_LIMIT_M, Self::ERROR_LIMIT_M)
+                - (self.velocity_lead_s * v).clamp(-Self::LEAD_LIMIT_M, Self::LEAD_LIMIT_M)
+        };
+        let e = target_ned_m - position_ned_m;
+        target_ned_m
+            + Vector3::new(
+                shift(e.x, velocity_ned_m_s.x),
+                shift(e.y, velocity_ned_m_s.y),
+                0.0,
+            )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const BOOST: TargetBoost = TargetBoost {
+        gain: 2.0,
+        velocity_lead_s: 0.5,
+    };
+
+    #[test]
+    fn a_small_error_is_shown_larger_and_a_large_one_shifted_by_the_limit_only() {
+        let target = Vector3::new(0.0, 0.0, -5.0);
+        let still = Vector3::zeros();
+        // 0.1 m short in x: shown 0.2 m short; height untouched.
+        let shown = BOOST.target(&Vector3::new(-0.1, 0.0, -4.0), &still, &target);
+        assert!((shown - Vector3::new(0.1, 0.0, -5.0)).norm() < 1e-12, "{shown}");
+        // 2 m short in y: shown 2.3 m short, not 4 m.
+        let shown = BOOST.target(&Vector3::new(0.0, 2.0, -5.0), &still, &target);
+        assert!((shown - Vector3::new(0.0, -0.3, -5.0)).norm() < 1e-12, "{shown}");
+    }
+
+    #[test]
+    fn a_velocity_is_shown_as_an_error_against_it_up_to_the_limit() {
+        let target = Vector3::new(0.0, 0.0, -5.0);
+        // On target, moving +x at 0.2 m/s: shown 0.1 m behind; 2 m/s: 0.2 m.
+        let slow = BOOST.target(&target, &Vector3::new(0.2, 0.0, 1.0), &target);
+        assert!((slow - Vector3::new(-0.1, 0.0, -5.0)).norm() < 1e-12, "{slow}");
+        let fast = BOOST.target(&target, &Vector3::new(2.0, -2.0, 0.0), &target);
+        assert!((fast - Vector3::new(-0.2, 0.2, -5.0)).norm() < 1e-12, "{fast}");
+    }
+
+    #[test]
+    fn none_or_non_finite_input_shows_the_target_as_it_is() {
+        let target = Vector3::new(1.0, 2.0, -5.0);
+        let p = Vector3::new(0.9, 1.9, -5.0);
+        let v = Vector3::new(0.5, 0.5, 0.0);
+        assert_eq!(TargetBoost::NONE.target(&p, &v, &target), target);
+        assert_eq!(
+            BOOST.target(&p, &Vector3::new(f64::NAN, 0.0, 0.0), &target),
+            target
+        );
+        assert_eq!(
+            BOOST.target(&Vector3::new(0.0, f64::INFINITY, 0.0), &v, &target),
+            target
+        );
+        let bad = Vector3::new(f64::NAN, 0.0, -5.0);
+        assert!(BOOST.target(&p, &v, &bad).x.is_nan());
+    }
+}
