@@ -5,8 +5,8 @@
 # the 2-core machine; checkpoints every epoch in out/det/run_*, continue an
 # interrupted run by adding --resume). The 4→3 detector learns from both
 # regimes (built-in FC and 4-motor policy flying); 3→2 from the 3-motor policy.
-# The committed models' policy flights were flown before the daemon's
-# target shaping (--unshaped-targets).
+# The committed 4→3 model's policy flights were flown before the daemon's
+# target shaping (--unshaped-targets); the 3→2 model's with it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -q -p propguard-train
@@ -20,9 +20,10 @@ $T detector dataset --stage 4to3 --regime policy --flights 500 --healthy-flights
 SPREAD="--inertia-range 0.85,1.2 --lag-range-s 0.025,0.05"
 $T detector dataset --stage 4to3 --regime fc --flights 400 --healthy-flights 300 --seed 104 $SPREAD --out $D/ds_4to3_fc_spread.pgds
 $T detector dataset --stage 4to3 --regime policy --flights 200 --healthy-flights 60 --seed 105 $SPREAD --unshaped-targets --out $D/ds_4to3_policy_spread.pgds
-$T detector dataset --stage 3to2 --regime policy --flights 800 --healthy-flights 150 --seed 103 --unshaped-targets --out $D/ds_3to2_policy.pgds
+$T detector dataset --stage 3to2 --regime policy --flights 800 --healthy-flights 150 --seed 103 --out $D/ds_3to2_policy.pgds
+$T detector dataset --stage 3to2 --regime policy --flights 400 --healthy-flights 300 --seed 107 $SPREAD --out $D/ds_3to2_policy_spread.pgds
 $T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds \
   --dataset $D/ds_4to3_fc_spread.pgds --dataset $D/ds_4to3_policy_spread.pgds --epochs 4 --seed 1 \
   --out onnx/detector_4to3.onnx --run-dir $D/run_4to3 "$@"
-$T detector train --dataset $D/ds_3to2_policy.pgds --epochs 5 --seed 1 \
+$T detector train --dataset $D/ds_3to2_policy.pgds --dataset $D/ds_3to2_policy_spread.pgds --epochs 4 --seed 1 \
   --out onnx/detector_3to2.onnx --run-dir $D/run_3to2 "$@"
