@@ -94,10 +94,10 @@ pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
     };
     let detector: Box<dyn core::detector::FaultDetector> = match s.detector {
         config::DetectorKind::Residual => Box::new(residual()?),
-        config::DetectorKind::Lstm => Box::new(load_lstm(config)?),
+        config::DetectorKind::Lstm => Box::new(load_lstm(config, true)?),
         config::DetectorKind::Fused => Box::new(core::detector::Fused::with_rule(
             residual()?,
-            load_lstm(config)?,
+            load_lstm(config, false)?,
             core::detector::AgreementRule {
                 residual_agree: s.fused_residual_agree,
                 lstm_agree: s.fused_lstm_agree,
@@ -123,22 +123,42 @@ pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
     })
 }
 
-/// The 4→3 LSTM detector of `models.dir`.
-fn load_lstm(config: &Config) -> Result<core::detector::Lstm<detector_model::OnnxDetector>, RunError> {
+/// The LSTM detectors of `models.dir`: 4→3, and with `three_to_two` the
+/// 3→2 one where `detector_3to2.onnx` is present.
+///
+/// `fused` leaves 3→2 to the residual detector: its agreement thresholds
+/// were chosen on 4→3 flights. `lstm` flies the 3→2 LSTM. The previous 3→2
+/// model cried wolf on the daemon's three-motor flight over MAVLink and
+/// handed a healthy vehicle to the 2-motor policy. The current one, trained
+/// on randomized vehicles and shaped flights, false-alarmed once in 9.77
+/// simulated healthy hours (onnx/detector_3to2.md). Over MAVLink it stayed
+/// quiet for 2 × 60 s of three-motor flight and named the opposite loss in
+/// 40 ms (tests/daemon_sitl.rs).
+fn load_lstm(
+    config: &Config,
+    three_to_two: bool,
+) -> Result<core::detector::Lstm<detector_model::OnnxDetector>, RunError> {
     use propguard_core::detect::{Stage, WindowDetector};
-    let path = config.models.detector_path("4to3");
-    let model = detector_model::OnnxDetector::load(&path, "4to3", &config.airframe)?;
-    let info = model.info().clone();
-    tracing::info!(path = %path.display(), steps = info.steps, layout = info.layout.id(),
-        threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
-    let four = WindowDetector::new(model, info.layout, info.steps, Stage::FourToThree, info.debounce)
-        .map_err(|e| RunError::Detector(format!("{}: {e}", path.display())))?;
-    // The 3→2 LSTM is not flown: on the daemon's three-motor flight over
-    // MAVLink it cried wolf (the e2e flights crashed after it handed a healthy
-    // three-motor vehicle to the 2-motor policy), and it false-alarms in the
-    // simulated evaluation too (onnx/detector_3to2.md). In the 3→2 stage the
-    // residual detector watches (`fused`); `lstm` alone has no 3→2 detector.
-    Ok(core::detector::Lstm::new(four, None))
+    let window = |stage: &str, watch: Stage| -> Result<_, RunError> {
+        let path = config.models.detector_path(stage);
+        let model = detector_model::OnnxDetector::load(&path, stage, &config.airframe)?;
+        let info = model.info().clone();
+        tracing::info!(path = %path.display(), stage, steps = info.steps, layout = info.layout.id(),
+            threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
+        WindowDetector::new(model, info.layout, info.steps, watch, info.debounce)
+            .map_err(|e| RunError::Detector(format!("{}: {e}", path.display())))
+    };
+    let four = window("4to3", Stage::FourToThree)?;
+    let three = if three_to_two && config.models.detector_path("3to2").is_file() {
+        // Built for any first failure; its stage is set at the first loss.
+        let watch = Stage::ThreeToTwo {
+            first_failed: propguard_core::motors::Motor::M1,
+        };
+        Some(window("3to2", watch)?)
+    } else {
+        None
+    };
+    Ok(core::detector::Lstm::new(four, three))
 }
 
 /// The effective user id (from /proc; `None` where there is no /proc).

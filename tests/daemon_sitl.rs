@@ -657,6 +657,49 @@ fn opposing_double_failure_is_flown_on_two_motors() {
     );
 }
 
+/// `detector = "lstm"` flies both LSTMs: M1 at 10 s, M2 at 15 s, each named
+/// by its own model (the 3→2 window fills from 3 s after the first loss, so
+/// it watches from 15 s on), and nothing in between.
+#[test]
+fn the_lstm_detectors_name_both_losses_of_an_opposing_pair() {
+    if !ort_available() {
+        return;
+    }
+    if !models_dir().join("detector_3to2.onnx").is_file() {
+        eprintln!("skipped: no detector_3to2.onnx in {}", models_dir().display());
+        return;
+    }
+    let mut flight = Flight::new(Some(EngageMode::OnFault), Motor::M1, Injection::Double);
+    flight.detector = propguard::config::DetectorKind::Lstm;
+    let o = fly_flight(&flight);
+    let report = o.report.expect("daemon report");
+    let faults: Vec<(f64, Motor)> = report
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
+            _ => None,
+        })
+        .collect();
+    eprintln!(
+        "E2E lstm, double M1+M2: faults {faults:?}; crashed={}; error over the last 10 s: max {:.2} m, median {:.2} m",
+        o.summary.crashed(),
+        o.error_after_m.0,
+        o.error_after_m.1
+    );
+    assert_eq!(
+        faults.iter().map(|f| f.1).collect::<Vec<_>>(),
+        [Motor::M1, Motor::M2],
+        "{faults:?}"
+    );
+    let second_at = FAIL_AT_S + 5.0;
+    assert!(
+        faults[0].0 - FAIL_AT_S < 0.5 && faults[1].0 >= second_at && faults[1].0 - second_at < 1.0,
+        "{faults:?}"
+    );
+    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
+}
+
 #[test]
 fn always_mode_flies_the_four_motor_policy_from_take_off_then_three() {
     if !ort_available() {
