@@ -623,14 +623,7 @@ fn opposing_double_failure_is_flown_on_two_motors() {
     }
     let o = fly_with(true, Motor::M1, Injection::Double);
     let report = o.report.expect("daemon report");
-    let faults: Vec<(f64, Motor)> = report
-        .events
-        .iter()
-        .filter_map(|e| match e {
-            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
-            _ => None,
-        })
-        .collect();
+    let faults = flight::faults(&report);
     eprintln!(
         "E2E double M1+M2: faults {faults:?}; crashed={} {:?}; error over the last 10 s: max {:.2} m, median {:.2} m",
         o.summary.crashed(),
@@ -673,14 +666,7 @@ fn the_lstm_detectors_name_both_losses_of_an_opposing_pair() {
     flight.detector = propguard::config::DetectorKind::Lstm;
     let o = fly_flight(&flight);
     let report = o.report.expect("daemon report");
-    let faults: Vec<(f64, Motor)> = report
-        .events
-        .iter()
-        .filter_map(|e| match e {
-            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
-            _ => None,
-        })
-        .collect();
+    let faults = flight::faults(&report);
     eprintln!(
         "E2E lstm, double M1+M2: faults {faults:?}; crashed={}; error over the last 10 s: max {:.2} m, median {:.2} m",
         o.summary.crashed(),
@@ -772,13 +758,8 @@ fn when_the_daemon_stops_while_engaged_the_autopilot_takes_the_motors_back() {
 fn detection(o: &Outcome) -> (f64, Motor, f64) {
     let report = o.report.as_ref().expect("daemon report");
     let fault_t = o.fault_t_s.expect("the failure was injected");
-    let (t, motor) = report
-        .events
-        .iter()
-        .find_map(|e| match e {
-            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
-            _ => None,
-        })
+    let (t, motor) = *flight::faults(report)
+        .first()
         .unwrap_or_else(|| panic!("no fault detected; events {:?}", report.events));
     (t, motor, t - fault_t)
 }

@@ -10,9 +10,8 @@ mod flight;
 
 use std::time::Duration;
 
-use flight::{daemon_with, setpoint, sitl_of, take_off, vehicle_time};
+use flight::{daemon_with, faults, setpoint, sitl_of, take_off, vehicle_time};
 use propguard::config::DetectorKind;
-use propguard::core::supervisor::Event;
 use propguard::RunReport;
 use propguard_core::motors::Motor;
 use propguard_core::Airframe;
@@ -120,14 +119,7 @@ fn a_vehicle_unlike_its_preset_is_identified_saved_and_detected_with_its_own_mod
         thrust_scale: 0.0,
     };
     let failed = fly(&file, 20.0, vec![failure], 22);
-    let named: Vec<(f64, Motor)> = failed
-        .events
-        .iter()
-        .filter_map(|e| match e {
-            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
-            _ => None,
-        })
-        .collect();
+    let named = faults(&failed);
     eprintln!("second flight: {named:?}");
     assert_eq!(named.first().map(|n| n.1), Some(Motor::M2), "{:?}", failed.events);
     let latency = named[0].0 - 15.0;

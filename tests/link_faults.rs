@@ -27,7 +27,7 @@ mod proxy;
 
 use std::time::Duration;
 
-use flight::{daemon, sitl, take_off, vehicle_time};
+use flight::{daemon, faults, sitl, take_off, vehicle_time};
 use propguard::config::DetectorKind;
 use propguard::core::supervisor::Event;
 use propguard::RunReport;
@@ -87,17 +87,6 @@ fn fly_at(
         up,
         down,
     }
-}
-
-fn faults(report: &RunReport) -> Vec<(f64, Motor)> {
-    report
-        .events
-        .iter()
-        .filter_map(|e| match e {
-            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
-            _ => None,
-        })
-        .collect()
 }
 
 fn engaged(report: &RunReport) -> bool {

@@ -19,7 +19,7 @@ mod flight;
 
 use std::time::{Duration, Instant};
 
-use flight::{daemon, rss_mb, setpoint, sitl, take_off, vehicle_time};
+use flight::{daemon, faults, rss_mb, setpoint, sitl, take_off, vehicle_time};
 use propguard::config::DetectorKind;
 use propguard::core::supervisor::Event;
 use propguard::RunReport;
@@ -223,10 +223,7 @@ fn failure_soak(flights: u32, duration_s: f64) {
             thrust_scale: 0.0,
         };
         let f = fly(seed + u64::from(k), duration_s, vec![failure], detector);
-        let named = f.report.events.iter().find_map(|e| match e {
-            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
-            _ => None,
-        });
+        let named = faults(&f.report).first().copied();
         match named {
             Some((t, m)) if m == motor => {
                 detected += 1;

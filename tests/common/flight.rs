@@ -9,13 +9,27 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavCmd, MavMessage, MavResult};
 use propguard::config::{DetectorKind, EngageMode};
+use propguard::core::supervisor::Event;
 use propguard::RunReport;
+use propguard_core::motors::Motor;
 use propguard_core::Airframe;
 use propguard_sitl::disturbance::{SensorNoise, WindConfig};
 use propguard_sitl::server::client::GroundStation;
 use propguard_sitl::server::{LinkAddress, ServerConfig, ServerThread, Speed};
 use propguard_sitl::{Failure, SimConfig};
 use tokio_util::sync::CancellationToken;
+
+/// The (vehicle time, motor) of every Fault event of `report`, in order.
+pub fn faults(report: &RunReport) -> Vec<(f64, Motor)> {
+    report
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            Event::Fault { t, motor, .. } => Some((t.as_secs_f64(), *motor)),
+            _ => None,
+        })
+        .collect()
+}
 
 pub fn models_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("onnx")
