@@ -621,33 +621,7 @@ fn opposing_double_failure_is_flown_on_two_motors() {
     if !ort_available() {
         return;
     }
-    let o = fly_with(true, Motor::M1, Injection::Double);
-    let report = o.report.expect("daemon report");
-    let faults = flight::faults(&report);
-    eprintln!(
-        "E2E double M1+M2: faults {faults:?}; crashed={} {:?}; error over the last 10 s: max {:.2} m, median {:.2} m",
-        o.summary.crashed(),
-        o.summary.vehicle.crash,
-        o.error_after_m.0,
-        o.error_after_m.1
-    );
-    assert_eq!(
-        faults.iter().map(|f| f.1).collect::<Vec<_>>(),
-        [Motor::M1, Motor::M2]
-    );
-    assert!(
-        faults[0].0 - FAIL_AT_S < 0.5 && faults[1].0 - (FAIL_AT_S + 5.0) < 1.0,
-        "{faults:?}"
-    );
-    assert!(report
-        .events
-        .iter()
-        .any(|e| matches!(e, Event::Engaged { health, .. } if health.working_count() == 2)));
-    assert!(
-        !o.summary.crashed(),
-        "crashed on two motors: {:?}",
-        o.summary.vehicle.crash
-    );
+    check_opposing_double_failure(propguard::config::DetectorKind::Residual);
 }
 
 /// `detector = "lstm"` flies both LSTMs: M1 at 10 s, M2 at 15 s, each named
@@ -662,14 +636,23 @@ fn the_lstm_detectors_name_both_losses_of_an_opposing_pair() {
         eprintln!("skipped: no detector_3to2.onnx in {}", models_dir().display());
         return;
     }
+    check_opposing_double_failure(propguard::config::DetectorKind::Lstm);
+}
+
+/// M1 lost at 10 s, M2 at 15 s under `detector`: both named in order, the
+/// second no earlier than its loss and within 1 s, flown on two motors to
+/// the end.
+fn check_opposing_double_failure(detector: propguard::config::DetectorKind) {
     let mut flight = Flight::new(Some(EngageMode::OnFault), Motor::M1, Injection::Double);
-    flight.detector = propguard::config::DetectorKind::Lstm;
+    flight.detector = detector;
     let o = fly_flight(&flight);
     let report = o.report.expect("daemon report");
     let faults = flight::faults(&report);
     eprintln!(
-        "E2E lstm, double M1+M2: faults {faults:?}; crashed={}; error over the last 10 s: max {:.2} m, median {:.2} m",
+        "E2E {detector:?}, double M1+M2: faults {faults:?}; crashed={} {:?}; error over the last 10 s: max {:.2} m, \
+         median {:.2} m",
         o.summary.crashed(),
+        o.summary.vehicle.crash,
         o.error_after_m.0,
         o.error_after_m.1
     );
@@ -683,7 +666,15 @@ fn the_lstm_detectors_name_both_losses_of_an_opposing_pair() {
         faults[0].0 - FAIL_AT_S < 0.5 && faults[1].0 >= second_at && faults[1].0 - second_at < 1.0,
         "{faults:?}"
     );
-    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
+    assert!(report
+        .events
+        .iter()
+        .any(|e| matches!(e, Event::Engaged { health, .. } if health.working_count() == 2)));
+    assert!(
+        !o.summary.crashed(),
+        "crashed on two motors: {:?}",
+        o.summary.vehicle.crash
+    );
 }
 
 #[test]
