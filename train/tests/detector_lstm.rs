@@ -106,6 +106,54 @@ fn smoke_training_writes_a_model_that_reads_back_and_a_learning_curve() {
     assert!(!flights.is_empty(), "{cal}");
     assert_eq!(flights[0]["healthy_max"].as_array().unwrap().len(), 6);
     assert_eq!(cal["tail_rate_per_h"], 0.01);
+    // Fine-tuning from the model with mined hard negatives.
+    let tuned = train(&[
+        "--epochs",
+        "1",
+        "--no-calibration",
+        "--init",
+        model.to_str().unwrap(),
+        "--hard-negatives",
+        "12",
+        "--mine-stride",
+        "3",
+    ]);
+    assert!(
+        tuned.status.success(),
+        "{}",
+        String::from_utf8_lossy(&tuned.stderr)
+    );
+    assert!(String::from_utf8_lossy(&tuned.stderr).contains("mined 12 hard negatives"));
+    let mined: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("hard_negatives.json")).unwrap()).unwrap();
+    assert_eq!(mined["windows"].as_array().unwrap().len(), 12, "{mined}");
+    let out = train(&["--epochs", "1", "--hard-negatives", "5"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--hard-negatives needs --init"));
+    let out = Command::new(bin)
+        .args([
+            "detector",
+            "train",
+            "--steps",
+            "20",
+            "--hidden",
+            "8,4",
+            "--quiet",
+            "--dataset",
+        ])
+        .arg(&ds)
+        .args(["--out", "x.onnx", "--run-dir"])
+        .arg(&run)
+        .arg("--init")
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("--init"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let out = train(&["--epochs", "2", "--tail-rate-per-h=-1"]);
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--tail-rate-per-h"));
@@ -121,6 +169,58 @@ fn smoke_training_writes_a_model_that_reads_back_and_a_learning_curve() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a PropGuard dataset"));
+}
+
+#[test]
+fn mined_hard_negatives_are_the_highest_scoring_healthy_windows_one_per_window_length() {
+    let ds = small_dataset();
+    let steps = 30;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let net = LstmClassifier::new(
+        LstmShape {
+            inputs: 22,
+            hidden: vec![6, 5],
+            classes: 5,
+        },
+        &mut rng,
+    );
+    let flights: Vec<usize> = (0..ds.header.flights.len()).collect();
+    let n = 15;
+    let hard = learned::mine_hard_negatives(&net, &ds, &flights, steps, n, 1, true).unwrap();
+    assert_eq!(hard.len(), n);
+    assert!(hard.windows(2).all(|p| p[0].1 >= p[1].1), "best first");
+    for (w, score) in &hard {
+        let f = w.flight as usize;
+        let meta = &ds.header.flights[f];
+        assert_eq!(w.label, 0);
+        assert!(
+            meta.fault_tick.is_none_or(|ft| (w.end as usize) < ft),
+            "healthy window"
+        );
+        let ev = learned::flight_evidence(&net, &ds, f, steps).unwrap();
+        let here = ev[w.end as usize].unwrap().score;
+        assert!((here - score).abs() < 1e-9, "{here} vs {score}");
+        // Nothing healthy in the flight beats the weakest one kept unless it lies
+        // within a window length of a kept one.
+        let weakest = hard.last().unwrap().1;
+        let healthy_end = meta.fault_tick.unwrap_or(meta.ticks);
+        for (e, v) in ev.iter().enumerate().take(healthy_end) {
+            if let Some(v) = v {
+                if v.score > weakest + 1e-9 {
+                    assert!(
+                        hard.iter().any(|(k, _)| k.flight == w.flight && (k.end as usize).abs_diff(e) < steps),
+                        "flight {f} tick {e} scores {} above the list's weakest {weakest} but is not near a kept window",
+                        v.score
+                    );
+                }
+            }
+        }
+    }
+    let mut ends: Vec<(u32, u32)> = hard.iter().map(|(w, _)| (w.flight, w.end)).collect();
+    ends.sort();
+    assert!(ends
+        .windows(2)
+        .all(|p| p[0].0 != p[1].0 || (p[1].1 - p[0].1) as usize >= steps));
 }
 
 #[test]

@@ -114,6 +114,17 @@ pub struct TrainArgs {
     /// Continue from the checkpoint in --run-dir.
     #[arg(long)]
     pub resume: bool,
+    /// Start from this detector model's weights and normalization (fine-tuning;
+    /// same stage, layout, window and hidden sizes) instead of a random network.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Add the N healthy training windows that the --init model scores most
+    /// like a fault (hard negatives, [`mine_hard_negatives`]) to the training windows.
+    #[arg(long, default_value_t = 0)]
+    pub hard_negatives: usize,
+    /// Mining scores every k-th healthy tick.
+    #[arg(long, default_value_t = 8)]
+    pub mine_stride: usize,
     /// Skip the debounce calibration (smoke runs): threshold 0.5, 2 ticks.
     #[arg(long)]
     pub no_calibration: bool,
@@ -214,6 +225,72 @@ fn validate(
     }
     let n = windows.len().max(1) as f64;
     (loss / n, right as f64 / n)
+}
+
+/// Hard negatives: the `n` healthy windows of `flights` that `net` scores
+/// most like a fault (highest log-odds of the leading fault class), found
+/// on every `stride`-th airborne healthy tick, at most one per window
+/// length of a flight so that one long excursion does not fill the list.
+/// Returned best first with their scores. The random healthy windows of
+/// [`dataset::sample_windows`] rarely land on the rare stretches of healthy
+/// flight that look like a loss, and those are what false-alarms.
+pub fn mine_hard_negatives(
+    net: &LstmClassifier,
+    ds: &Dataset,
+    flights: &[usize],
+    steps: usize,
+    n: usize,
+    stride: usize,
+    quiet: bool,
+) -> anyhow::Result<Vec<(WindowRef, f64)>> {
+    let bar = campaign::progress(flights.len(), "mining flights", quiet);
+    let per_flight: Vec<Vec<(WindowRef, f64)>> = flights
+        .par_iter()
+        .map(|&f| {
+            let meta = &ds.header.flights[f];
+            let stage = stage_of(ds, f)?;
+            let healthy_end = meta.fault_tick.unwrap_or(meta.ticks);
+            let ends: Vec<usize> = (steps.saturating_sub(1)..healthy_end)
+                .step_by(stride.max(1))
+                .filter(|&e| meta.is_airborne(e))
+                .collect();
+            let mut scored = Vec::with_capacity(ends.len());
+            let mut x = Vec::new();
+            for chunk in ends.chunks(512) {
+                dataset::flight_windows(ds, f, chunk, steps, net.shape.inputs, &mut x);
+                let logits = net.logits_batch(&x, chunk.len(), steps);
+                for (&e, row) in chunk.iter().zip(logits.chunks_exact(net.shape.classes)) {
+                    if let Some(ev) = evidence(stage, row) {
+                        scored.push((e, ev.score));
+                    }
+                }
+            }
+            scored.sort_by(|a, b| b.1.total_cmp(&a.1));
+            let mut kept: Vec<(WindowRef, f64)> = Vec::new();
+            for (e, score) in scored {
+                if kept.len() == n {
+                    break;
+                }
+                if kept.iter().all(|(w, _)| (w.end as usize).abs_diff(e) >= steps) {
+                    kept.push((
+                        WindowRef {
+                            flight: f as u32,
+                            end: e as u32,
+                            label: ds.label(f, e),
+                        },
+                        score,
+                    ));
+                }
+            }
+            bar.inc(1);
+            Ok(kept)
+        })
+        .collect::<anyhow::Result<_>>()?;
+    bar.finish_and_clear();
+    let mut all: Vec<(WindowRef, f64)> = per_flight.into_iter().flatten().collect();
+    all.sort_by(|a, b| b.1.total_cmp(&a.1));
+    all.truncate(n);
+    Ok(all)
 }
 
 /// Per-tick evidence of flight `f` (`None` where the detector does not evaluate:
@@ -471,6 +548,70 @@ pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::
         !windows.is_empty(),
         "no training windows (flights shorter than the window?)"
     );
+    let init = match &args.init {
+        Some(path) => {
+            let file = crate::onnx::DetectorFile::read(path).context("--init")?;
+            anyhow::ensure!(
+                file.meta("stage") == Some(ds.header.stage.as_str())
+                    && file.meta("observation_layout") == Some(layout.id())
+                    && file.steps == steps
+                    && file.net.shape.hidden == hidden
+                    && file.net.shape.classes == classes,
+                "--init {}: stage {:?}, layout {:?}, window {}, hidden {:?}, {} classes; this run: {}, {}, {}, {:?}, {}",
+                path.display(),
+                file.meta("stage"),
+                file.meta("observation_layout"),
+                file.steps,
+                file.net.shape.hidden,
+                file.net.shape.classes,
+                ds.header.stage,
+                layout.id(),
+                steps,
+                hidden,
+                classes
+            );
+            Some(file.net)
+        }
+        None => None,
+    };
+    if args.hard_negatives > 0 {
+        let miner = init
+            .as_ref()
+            .context("--hard-negatives needs --init: the windows are mined with a trained model")?;
+        anyhow::ensure!(args.mine_stride > 0, "--mine-stride must be > 0");
+        let t0 = Instant::now();
+        let hard = mine_hard_negatives(
+            miner,
+            &ds,
+            &training,
+            steps,
+            args.hard_negatives,
+            args.mine_stride,
+            args.quiet,
+        )?;
+        let scores: Vec<f64> = hard.iter().map(|h| h.1).collect();
+        let at = |q: f64| scores.get(((scores.len() as f64 - 1.0) * q) as usize).copied();
+        let report = serde_json::json!({
+            "mined": hard.len(),
+            "stride": args.mine_stride,
+            "wall_s": t0.elapsed().as_secs_f64(),
+            "score_max": at(0.0),
+            "score_median": at(0.5),
+            "score_min": at(1.0),
+            "windows": hard.iter().map(|(w, s)| serde_json::json!([w.flight, w.end, s])).collect::<Vec<_>>(),
+        });
+        eprintln!(
+            "mined {} hard negatives in {:.0} s: log-odds {:.2} (max) / {:.2} (median) / {:.2} (min)",
+            hard.len(),
+            t0.elapsed().as_secs_f64(),
+            at(0.0).unwrap_or(f64::NAN),
+            at(0.5).unwrap_or(f64::NAN),
+            at(1.0).unwrap_or(f64::NAN)
+        );
+        std::fs::create_dir_all(&args.run_dir).with_context(|| format!("{}", args.run_dir.display()))?;
+        std::fs::write(args.run_dir.join("hard_negatives.json"), report.to_string())?;
+        windows.extend(hard.into_iter().map(|(w, _)| w));
+    }
     let mut counts = vec![0usize; classes];
     windows.iter().for_each(|w| counts[w.label as usize] += 1);
     eprintln!(
@@ -502,6 +643,9 @@ pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::
         );
         eprintln!("resuming after epoch {}", c.epoch);
         (c.net, c.adam, c.curve, c.epoch)
+    } else if let Some(net) = init {
+        let adam = Adam::new(net.params.len(), args.lr);
+        (net, adam, Vec::new(), 0)
     } else {
         let mut net = LstmClassifier::new(
             LstmShape {
