@@ -4,7 +4,10 @@
 //! runs the 4-motor policy; `--detector lstm|fused` adds an LSTM window per
 //! tick; the in-flight identification runs as in the daemon (`--no-identify`
 //! leaves it out). Prints `{"tick_us": {"p50","p99","max"}, "ticks",
-//! "rss_mb", "detector", "identify"}`.
+//! "rss_mb", "detector", "identify"}`. `--per-model` instead times each
+//! model of the folder alone — one inference at batch 1 on one thread, as
+//! the daemon runs it — and prints `{"inference_us": {"<file>": {"p50",
+//! "p99", "max"}}, "runs"}`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -36,6 +39,78 @@ pub struct BenchArgs {
     /// Without the in-flight identification of the residual model (on by default, as in the daemon).
     #[arg(long)]
     pub no_identify: bool,
+    /// Time each policy and detector model alone (batch 1, one thread) instead of the tick.
+    #[arg(long)]
+    pub per_model: bool,
+}
+
+/// p50, p99 and max of `times` (sorted in place).
+fn quantiles(times: &mut [f64]) -> serde_json::Value {
+    times.sort_by(f64::total_cmp);
+    let q = |x: f64| times[((times.len() - 1) as f64 * x).round() as usize];
+    serde_json::json!({"p50": q(0.5), "p99": q(0.99), "max": times[times.len() - 1]})
+}
+
+/// `--per-model`: every model of `args.models` that the daemon may load, timed alone.
+fn per_model(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
+    use crate::policy::PolicyModel;
+    use propguard_core::detect::WindowClassifier;
+    use propguard_core::observation::LAYOUT_V1_LEN;
+    crate::policy::init_runtime(args.ort_lib.as_deref())?;
+    let airframe = propguard_core::Airframe::paper();
+    let runs = args.ticks.min(20_000) as usize;
+    let mut out = serde_json::Map::new();
+    let mut time = |name: &str, mut once: Box<dyn FnMut(usize) -> anyhow::Result<()> + '_>| {
+        for i in 0..200 {
+            once(i)?;
+        }
+        let mut times = Vec::with_capacity(runs);
+        for i in 0..runs {
+            let started = Instant::now();
+            once(i)?;
+            times.push(started.elapsed().as_secs_f64() * 1e6);
+        }
+        let q = quantiles(&mut times);
+        println!(
+            "{name}: p50 {:.1} µs, p99 {:.1} µs (batch 1, one thread, {runs} runs)",
+            q["p50"].as_f64().unwrap_or(f64::NAN),
+            q["p99"].as_f64().unwrap_or(f64::NAN)
+        );
+        out.insert(name.to_string(), q);
+        anyhow::Ok(())
+    };
+    for motors in [4usize, 3, 2] {
+        let path = args.models.join(format!("policy_{motors}.onnx"));
+        let mut policy = crate::policy::OnnxPolicy::load(&path, motors, &airframe)?;
+        let mut action = vec![0.0f32; motors];
+        time(
+            &format!("policy_{motors}.onnx"),
+            Box::new(move |i| {
+                let obs: [f32; LAYOUT_V1_LEN] = std::array::from_fn(|k| (0.01 * (i + k) as f32).sin());
+                policy.act(&obs, &mut action)?;
+                Ok(())
+            }),
+        )?;
+    }
+    for stage in ["4to3", "3to2"] {
+        let path = args.models.join(format!("detector_{stage}.onnx"));
+        let mut detector = crate::detector_model::OnnxDetector::load(&path, stage, &airframe)?;
+        let info = detector.info().clone();
+        let mut window = vec![0.0f32; info.steps * info.layout.width()];
+        let mut logits = vec![0.0f32; info.classes];
+        time(
+            &format!("detector_{stage}.onnx"),
+            Box::new(move |i| {
+                window
+                    .iter_mut()
+                    .enumerate()
+                    .for_each(|(k, v)| *v = (0.001 * (i + k) as f32).sin());
+                detector.logits(&window, &mut logits)?;
+                Ok(())
+            }),
+        )?;
+    }
+    Ok(serde_json::json!({"inference_us": out, "runs": runs}))
 }
 
 /// Resident set size of this process (MB), from /proc.
@@ -48,6 +123,9 @@ pub fn rss_mb() -> Option<f64> {
 
 /// Run the benchmark; returns the JSON.
 pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
+    if args.per_model {
+        return per_model(args);
+    }
     let mut file = FileConfig::default();
     file.models.dir = args.models.clone();
     file.models.ort_lib = args.ort_lib.clone();
@@ -96,10 +174,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
         "bench: the policy never engaged (mode {})",
         core.mode().name()
     );
-    times.sort_by(f64::total_cmp);
-    let q = |x: f64| times[((times.len() - 1) as f64 * x).round() as usize];
     Ok(serde_json::json!({
-        "tick_us": {"p50": q(0.5), "p99": q(0.99), "max": times[times.len() - 1]},
+        "tick_us": quantiles(&mut times),
         "ticks": times.len(),
         "detector": format!("{:?}", args.detector).to_lowercase(),
         "identify": !args.no_identify,

@@ -170,3 +170,51 @@ fn detectors_that_do_not_fit_are_refused_naming_the_field() {
     .unwrap_err();
     assert!(matches!(err, ModelError::File { .. }), "{err}");
 }
+
+#[test]
+fn bench_per_model_times_every_committed_policy_and_detector() {
+    if !ort() {
+        return;
+    }
+    let args = propguard::bench::BenchArgs {
+        ticks: 30,
+        models: Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx"),
+        ort_lib: None,
+        out: None,
+        detector: propguard::config::DetectorKind::Residual,
+        no_identify: false,
+        per_model: true,
+    };
+    let json = propguard::bench::run(&args).unwrap();
+    assert_eq!(json["runs"], 30);
+    let times = json["inference_us"].as_object().unwrap();
+    let names: Vec<&str> = times.keys().map(String::as_str).collect();
+    assert_eq!(
+        names,
+        [
+            "detector_3to2.onnx",
+            "detector_4to3.onnx",
+            "policy_2.onnx",
+            "policy_3.onnx",
+            "policy_4.onnx"
+        ]
+    );
+    for (name, q) in times {
+        let (p50, p99) = (q["p50"].as_f64().unwrap(), q["p99"].as_f64().unwrap());
+        assert!(
+            p50 > 0.0 && p50 <= p99 && p99 <= q["max"].as_f64().unwrap(),
+            "{name}: {q}"
+        );
+    }
+    // A folder without the models is a clear error naming the file.
+    let empty = std::env::temp_dir().join(format!("propguard-bench-empty-{}", std::process::id()));
+    std::fs::create_dir_all(&empty).unwrap();
+    let err = propguard::bench::run(&propguard::bench::BenchArgs {
+        models: empty.clone(),
+        ..args
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("policy_4.onnx"), "{err}");
+    let _ = std::fs::remove_dir_all(&empty);
+}
