@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduce the committed LSTM detectors (onnx/detector_4to3.onnx,
-# onnx/detector_3to2.onnx): datasets (seeds 101–105, seconds) then training
-# with a debounce calibrated on the validation flights (≈ 15–25 min each on
+# onnx/detector_3to2.onnx): datasets (seeds 101–112, seconds) then training
+# with a debounce calibrated on the validation flights (≈ 15–45 min each on
 # the 2-core machine; checkpoints every epoch in out/det/run_*, continue an
 # interrupted run by adding --resume). The 4→3 detector learns from both
 # regimes (built-in FC and 4-motor policy flying); 3→2 from the 3-motor policy.
@@ -22,8 +22,21 @@ $T detector dataset --stage 4to3 --regime fc --flights 400 --healthy-flights 300
 $T detector dataset --stage 4to3 --regime policy --flights 200 --healthy-flights 60 --seed 105 $SPREAD --unshaped-targets --out $D/ds_4to3_policy_spread.pgds
 $T detector dataset --stage 3to2 --regime policy --flights 800 --healthy-flights 150 --seed 103 --out $D/ds_3to2_policy.pgds
 $T detector dataset --stage 3to2 --regime policy --flights 400 --healthy-flights 300 --seed 107 $SPREAD --out $D/ds_3to2_policy_spread.pgds
+# Healthy-only flights (new seeds) for the hard-negative fine-tune below.
+$T detector dataset --stage 4to3 --regime fc --flights 0 --healthy-flights 300 --seed 110 $SPREAD --out $D/ds_4to3_fc_healthy_spread.pgds
+$T detector dataset --stage 4to3 --regime fc --flights 0 --healthy-flights 150 --seed 111 --out $D/ds_4to3_fc_healthy.pgds
+$T detector dataset --stage 4to3 --regime policy --flights 0 --healthy-flights 100 --seed 112 $SPREAD --out $D/ds_4to3_policy_healthy_spread.pgds
+# The 4→3 model in two steps: a base model on the four datasets, then a
+# fine-tune of it on all seven with the 20,000 healthy windows it scores
+# most like a fault added (hard negatives).
 $T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds \
   --dataset $D/ds_4to3_fc_spread.pgds --dataset $D/ds_4to3_policy_spread.pgds --epochs 4 --seed 1 \
-  --out onnx/detector_4to3.onnx --run-dir $D/run_4to3 "$@"
+  --out $D/detector_4to3_base.onnx --run-dir $D/run_4to3 "$@"
+$T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds \
+  --dataset $D/ds_4to3_fc_spread.pgds --dataset $D/ds_4to3_policy_spread.pgds \
+  --dataset $D/ds_4to3_fc_healthy_spread.pgds --dataset $D/ds_4to3_fc_healthy.pgds \
+  --dataset $D/ds_4to3_policy_healthy_spread.pgds \
+  --init $D/detector_4to3_base.onnx --hard-negatives 20000 --mine-stride 10 --epochs 2 --lr 5e-4 --seed 1 \
+  --out onnx/detector_4to3.onnx --run-dir $D/run_4to3_hn "$@"
 $T detector train --dataset $D/ds_3to2_policy.pgds --dataset $D/ds_3to2_policy_spread.pgds --epochs 4 --seed 1 \
   --out onnx/detector_3to2.onnx --run-dir $D/run_3to2 "$@"

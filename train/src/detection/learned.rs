@@ -7,7 +7,11 @@
 //!   linear 5 over 100 ticks; 3→2: LSTM 96 → LSTM 32 → linear 2 over 200),
 //!   trained with Adam on windows drawn around and after the faults plus
 //!   healthy windows ([`dataset::sample_windows`]); flights are split into
-//!   training and validation by index (every `k`-th flight validates). After
+//!   training and validation by index (every `k`-th flight validates).
+//!   `--init MODEL --hard-negatives N` fine-tunes a trained model with the N
+//!   healthy training windows it scores most like a fault added
+//!   ([`mine_hard_negatives`]): random healthy windows seldom land on the
+//!   rare stretches of healthy flight that false-alarm. After
 //!   training, the debounce is chosen on the validation flights for zero
 //!   false alarms: every validation tick is evaluated (a full window each
 //!   tick, as in flight), the largest healthy log-odds held `k` ticks plus
