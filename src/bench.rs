@@ -39,7 +39,8 @@ pub struct BenchArgs {
     /// Without the in-flight identification of the residual model (on by default, as in the daemon).
     #[arg(long)]
     pub no_identify: bool,
-    /// Time each policy and detector model alone (batch 1, one thread) instead of the tick.
+    /// Time each model of --models alone (batch 1, one thread) instead of the tick: the
+    /// paper airframe's policy_4/3/2 and detector_4to3/3to2, each of which must be there.
     #[arg(long)]
     pub per_model: bool,
 }
@@ -51,7 +52,8 @@ fn quantiles(times: &mut [f64]) -> serde_json::Value {
     serde_json::json!({"p50": q(0.5), "p99": q(0.99), "max": times[times.len() - 1]})
 }
 
-/// `--per-model`: every model of `args.models` that the daemon may load, timed alone.
+/// `--per-model`: the five models the daemon loads for the paper airframe,
+/// each timed alone; a missing or unfit file is an error naming it.
 fn per_model(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
     use crate::policy::PolicyModel;
     use propguard_core::detect::WindowClassifier;
