@@ -44,6 +44,9 @@ fn a_tiny_campaign_runs_and_writes_its_json() {
         assert!(v.get(key).is_some(), "missing {key}: {v}");
     }
     assert!(v["healthy_hours"].as_f64().unwrap() > 0.02);
+    // Every false alarm is listed with its flight, so it can be flown again.
+    let listed = v["false_alarm_flights"].as_array().expect("false_alarm_flights");
+    assert_eq!(listed.len() as u64, v["false_alarms"].as_u64().unwrap(), "{v}");
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -224,6 +224,39 @@ fn mined_hard_negatives_are_the_highest_scoring_healthy_windows_one_per_window_l
 }
 
 #[test]
+fn a_replayed_false_alarm_is_reported_with_its_time_motor_and_score() {
+    let ds = small_dataset();
+    let f = (0..ds.header.flights.len())
+        .find(|&f| ds.header.flights[f].fault_tick.is_none())
+        .expect("a healthy flight");
+    let ticks = ds.header.flights[f].ticks;
+    let quiet = propguard_core::detect::WindowEvidence {
+        candidate: propguard_core::motors::Motor::M1,
+        score: -5.0,
+        probability: 0.01,
+    };
+    let mut ev = vec![Some(quiet); ticks];
+    for e in &mut ev[3000..3004] {
+        *e = Some(propguard_core::detect::WindowEvidence {
+            candidate: propguard_core::motors::Motor::M3,
+            score: 9.0,
+            probability: 0.99,
+        });
+    }
+    let debounce = DebounceConfig {
+        threshold: 5.0,
+        ticks: 2,
+    };
+    let s = learned::score(&ds, f, &ev, debounce).unwrap();
+    // Held two ticks from tick 3000: confirmed at 3001, one episode.
+    assert_eq!(s.false_alarms, 1);
+    assert_eq!(s.alarms.len(), 1);
+    let a = s.alarms[0];
+    assert_eq!((a.motor, a.score), (3, Some(9.0)));
+    assert!((a.t_s - 30.01).abs() < 1e-9, "{a:?}");
+}
+
+#[test]
 fn dataset_file_round_trips_and_labels_follow_the_fault() {
     let ds = small_dataset();
     let dir = scratch("roundtrip");
@@ -273,6 +306,7 @@ fn offline_replay_equals_the_online_detector_tick_by_tick() {
         )
         .unwrap();
         let mut online_alarm = false;
+        let mut first_alarm = None;
         let mut online_detection = None;
         for k in 0..meta.ticks {
             let row = &ds.features[f][k * 22..(k + 1) * 22];
@@ -305,13 +339,24 @@ fn offline_replay_equals_the_online_detector_tick_by_tick() {
                     Some(ft) if at.as_secs_f64() >= ft - 1e-9 => {
                         online_detection.get_or_insert((m, at.as_secs_f64() - ft));
                     }
-                    _ => online_alarm = true,
+                    _ => {
+                        online_alarm = true;
+                        first_alarm.get_or_insert((m, at.as_secs_f64()));
+                    }
                 }
             }
         }
         // The replay resets only the debounce after a false alarm; compare up to the first.
         let s = learned::score(&ds, f, &offline, debounce).unwrap();
         assert_eq!(s.false_alarms > 0, online_alarm, "flight {f}");
+        assert_eq!(s.alarms.len(), s.false_alarms, "flight {f}");
+        if let Some((m, at)) = first_alarm {
+            // The first alarm is reported as the online detector raised it.
+            let a = s.alarms[0];
+            assert_eq!(a.motor, m.number(), "flight {f}");
+            assert!((a.t_s - at).abs() < 1e-6, "flight {f}: {} vs {at}", a.t_s);
+            assert!(a.score.unwrap() >= debounce.threshold, "flight {f}: {a:?}");
+        }
         if !online_alarm {
             if let (Some((_, found)), Some((m, l))) = (s.failure, online_detection) {
                 let (fm, fl) = found.expect("offline detected too");

@@ -368,12 +368,26 @@ pub struct Scored {
     pub command_at_fault: f64,
     /// False alarms (confirmed faults before any fault).
     pub false_alarms: usize,
+    /// When each false alarm came, on which motor, at what score.
+    pub alarms: Vec<AlarmAt>,
     /// Healthy airborne time (s).
     pub healthy_s: f64,
     /// Ticks scored for accuracy, and those right.
     pub ticks: (usize, usize),
     /// The alignment report at the end.
     pub alignment: AlignmentReport,
+}
+
+/// One false alarm of a flight, for finding it again (`eval detection`'s
+/// `false_alarm_flights`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct AlarmAt {
+    /// Vehicle time (s).
+    pub t_s: f64,
+    /// Motor named.
+    pub motor: u8,
+    /// The detector's score at that tick, where it has one.
+    pub score: Option<f64>,
 }
 
 /// Fly `specs` with the online detector.
@@ -394,6 +408,7 @@ pub fn score(
                 failure: spec.fault.map(|(_, m)| (m, None)),
                 command_at_fault: f64::NAN,
                 false_alarms: 0,
+                alarms: Vec::new(),
                 healthy_s: 0.0,
                 ticks: (0, 0),
                 alignment: AlignmentReport::default(),
@@ -429,6 +444,11 @@ pub fn score(
                         return t_s < f + ACCURACY_AFTER_S;
                     }
                     s.false_alarms += 1;
+                    s.alarms.push(AlarmAt {
+                        t_s,
+                        motor: m.number(),
+                        score: Some(v.score),
+                    });
                     det.reset();
                 }
                 fault_t.is_none_or(|f| t_s < f + DETECT_WITHIN_S)

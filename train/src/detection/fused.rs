@@ -180,6 +180,7 @@ pub fn score_events(
         failure: fault.map(|(_, m)| (m, None)),
         command_at_fault: f64::NAN,
         false_alarms: 0,
+        alarms: Vec::new(),
         healthy_s: 0.0,
         ticks: (0, 0),
         alignment: Default::default(),
@@ -233,6 +234,11 @@ pub fn score_events(
             break;
         }
         s.false_alarms += 1;
+        s.alarms.push(super::campaign::AlarmAt {
+            t_s: tick.t_s,
+            motor: m.number(),
+            score: None,
+        });
         events.push(FalseAlarm {
             t_s: tick.t_s,
             motor: m.number(),
@@ -544,6 +550,14 @@ mod tests {
         let (s, events) = score_events(&healthy, None, STRICT, Some(&RULE), true, true);
         assert_eq!(s.false_alarms, 1);
         assert_eq!(events.len(), 1);
+        assert_eq!(
+            s.alarms,
+            vec![crate::detection::campaign::AlarmAt {
+                t_s: events[0].t_s,
+                motor: 4,
+                score: None
+            }]
+        );
         assert_eq!(
             (events[0].by, events[0].motor, events[0].agreement_ticks),
             ("agreement", 4, 1)

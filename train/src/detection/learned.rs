@@ -393,6 +393,7 @@ pub fn score(
         failure: motor.map(|m| (m, None)),
         command_at_fault: meta.command_at_fault.unwrap_or(f64::NAN),
         false_alarms: 0,
+        alarms: Vec::new(),
         healthy_s: 0.0,
         ticks: (0, 0),
         alignment: Default::default(),
@@ -441,6 +442,11 @@ pub fn score(
                 continue;
             }
             s.false_alarms += 1;
+            s.alarms.push(super::campaign::AlarmAt {
+                t_s,
+                motor: m.number(),
+                score: e.map(|e| e.score),
+            });
             deb.reset();
             muted = true;
         }

@@ -26,8 +26,9 @@
 //! Output: a human summary, then the JSON of DESIGN.md's contract as the last
 //! line of stdout (`{"latency_s": {"median","p95","max"}, "misses",
 //! "wrong_motor", "false_alarms", "healthy_hours", "false_alarms_per_hour",
-//! "window_accuracy", …}` — more keys follow the contract's), also written
-//! to `--out` with a PNG beside it.
+//! "window_accuracy", …}` — more keys follow the contract's, among them
+//! `false_alarm_flights`: each false alarm's flight index, time, motor and
+//! score, to fly it again), also written to `--out` with a PNG beside it.
 //!
 //! Scenario switches for the robustness cases: `--loss
 //! total|partial|gradual` (partial keeps 50 %; gradual ramps to zero over
@@ -242,6 +243,9 @@ pub struct DetectionResult {
     pub false_alarms_per_hour: f64,
     /// Fraction of scored ticks with the right debounced verdict.
     pub window_accuracy: f64,
+    /// Each false alarm: the flight's index among the evaluated flights
+    /// (the flight specs follow from the seed and the counts), time, motor, score.
+    pub false_alarm_flights: Vec<serde_json::Value>,
     /// Stage, regime, detector, model.
     pub stage: &'static str,
     /// Who flew.
@@ -548,6 +552,15 @@ fn summarize(
         })
         .collect();
     let false_alarms: usize = scored.iter().map(|s| s.false_alarms).sum();
+    let false_alarm_flights = scored
+        .iter()
+        .enumerate()
+        .flat_map(|(flight, s)| {
+            s.alarms
+                .iter()
+                .map(move |a| serde_json::json!({"flight": flight, "t_s": a.t_s, "motor": a.motor, "score": a.score}))
+        })
+        .collect();
     let healthy_hours = scored.iter().map(|s| s.healthy_s).sum::<f64>() / 3600.0;
     let (ticks, right) = scored
         .iter()
@@ -580,6 +593,7 @@ fn summarize(
         } else {
             f64::NAN
         },
+        false_alarm_flights,
         stage: match args.stage {
             StageArg::FourToThree => "4to3",
             StageArg::ThreeToTwo => "3to2",
