@@ -48,6 +48,19 @@ fn ort_available() -> bool {
     true
 }
 
+/// ONNX Runtime and the detector model `file` of [`models_dir`] are there
+/// (a skip with a message otherwise).
+fn detector_available(file: &str) -> bool {
+    if !ort_available() {
+        return false;
+    }
+    if !models_dir().join(file).is_file() {
+        eprintln!("skipped: no {file} in {}", models_dir().display());
+        return false;
+    }
+    true
+}
+
 /// The committed models, or `PROPGUARD_TEST_MODELS` (to try candidate models end to end).
 fn models_dir() -> PathBuf {
     std::env::var_os("PROPGUARD_TEST_MODELS")
@@ -452,14 +465,10 @@ fn every_single_motor_failure_is_detected_and_survived() {
 
 /// The LSTM detector (and its fusion with the residual) in the daemon,
 /// through MAVLink: the lost motor named and the vehicle kept flying (the
-/// daemon flies only the 4→3 LSTM; see `propguard::build_core`).
+/// first loss, which the 4→3 LSTM watches; see `propguard::build_core`).
 #[test]
 fn the_lstm_and_the_fused_detectors_name_the_lost_motor_in_flight() {
-    if !ort_available() {
-        return;
-    }
-    if !models_dir().join("detector_4to3.onnx").is_file() {
-        eprintln!("skipped: no detector_4to3.onnx in {}", models_dir().display());
+    if !detector_available("detector_4to3.onnx") {
         return;
     }
     check_detection_at(
@@ -629,11 +638,7 @@ fn opposing_double_failure_is_flown_on_two_motors() {
 /// it watches from 15 s on), and nothing in between.
 #[test]
 fn the_lstm_detectors_name_both_losses_of_an_opposing_pair() {
-    if !ort_available() {
-        return;
-    }
-    if !models_dir().join("detector_3to2.onnx").is_file() {
-        eprintln!("skipped: no detector_3to2.onnx in {}", models_dir().display());
+    if !detector_available("detector_3to2.onnx") {
         return;
     }
     check_opposing_double_failure(propguard::config::DetectorKind::Lstm);
