@@ -252,23 +252,15 @@ pub fn mine_hard_negatives(
         .par_iter()
         .map(|&f| {
             let meta = &ds.header.flights[f];
-            let stage = stage_of(ds, f)?;
             let healthy_end = meta.fault_tick.unwrap_or(meta.ticks);
             let ends: Vec<usize> = (steps.saturating_sub(1)..healthy_end)
                 .step_by(stride.max(1))
                 .filter(|&e| meta.is_airborne(e))
                 .collect();
-            let mut scored = Vec::with_capacity(ends.len());
-            let mut x = Vec::new();
-            for chunk in ends.chunks(512) {
-                dataset::flight_windows(ds, f, chunk, steps, net.shape.inputs, &mut x);
-                let logits = net.logits_batch(&x, chunk.len(), steps);
-                for (&e, row) in chunk.iter().zip(logits.chunks_exact(net.shape.classes)) {
-                    if let Some(ev) = evidence(stage, row) {
-                        scored.push((e, ev.score));
-                    }
-                }
-            }
+            let mut scored: Vec<(usize, f64)> = evidence_at(net, ds, f, steps, &ends)?
+                .into_iter()
+                .map(|(e, ev)| (e, ev.score))
+                .collect();
             scored.sort_by(|a, b| b.1.total_cmp(&a.1));
             let mut kept: Vec<(WindowRef, f64)> = Vec::new();
             for (e, score) in scored {
@@ -306,17 +298,33 @@ pub fn flight_evidence(
     steps: usize,
 ) -> anyhow::Result<Vec<Option<WindowEvidence>>> {
     let meta = &ds.header.flights[f];
-    let stage = stage_of(ds, f)?;
     let ends: Vec<usize> = (0..meta.ticks)
         .filter(|&e| e + 1 >= steps && meta.is_airborne(e))
         .collect();
     let mut out = vec![None; meta.ticks];
+    for (e, ev) in evidence_at(net, ds, f, steps, &ends)? {
+        out[e] = Some(ev);
+    }
+    Ok(out)
+}
+
+/// The evidence of the windows of flight `f` ending at `ends` (batched),
+/// for the ends where the model gives one.
+fn evidence_at(
+    net: &LstmClassifier,
+    ds: &Dataset,
+    f: usize,
+    steps: usize,
+    ends: &[usize],
+) -> anyhow::Result<Vec<(usize, WindowEvidence)>> {
+    let stage = stage_of(ds, f)?;
+    let mut out = Vec::with_capacity(ends.len());
     let mut x = Vec::new();
     for chunk in ends.chunks(512) {
         dataset::flight_windows(ds, f, chunk, steps, net.shape.inputs, &mut x);
         let logits = net.logits_batch(&x, chunk.len(), steps);
         for (&e, row) in chunk.iter().zip(logits.chunks_exact(net.shape.classes)) {
-            out[e] = evidence(stage, row);
+            out.extend(evidence(stage, row).map(|ev| (e, ev)));
         }
     }
     Ok(out)
