@@ -562,13 +562,23 @@ impl FileConfig {
                 format!("{} is not a folder", self.models.dir.display()),
             ));
         }
-        if s.detector != DetectorKind::Residual && !self.models.detector_path("4to3").is_file() {
+        // `lstm` flies both LSTMs; `fused` leaves 3→2 to the residual detector.
+        let stages: &[&str] = match s.detector {
+            DetectorKind::Residual => &[],
+            DetectorKind::Fused => &["4to3"],
+            DetectorKind::Lstm => &["4to3", "3to2"],
+        };
+        if let Some(missing) = stages
+            .iter()
+            .map(|st| self.models.detector_path(st))
+            .find(|p| !p.is_file())
+        {
             return Err(ConfigError::new(
                 "supervisor.detector",
                 format!(
                     "{:?} needs {} (train it with `propguard-train detector train`)",
                     s.detector,
-                    self.models.detector_path("4to3").display()
+                    missing.display()
                 ),
             ));
         }
@@ -643,6 +653,26 @@ mod tests {
         }
         let e = Config::from_toml_str("[link]\nbogus = 1").unwrap_err();
         assert!(e.reason.contains("bogus"), "{e}");
+    }
+
+    #[test]
+    fn lstm_needs_both_detectors_and_fused_only_the_first() {
+        let dir = std::env::temp_dir().join(format!("propguard-config-lstm-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("detector_4to3.onnx"), b"").unwrap();
+        let text = |detector: &str| {
+            format!(
+                "[supervisor]\ndetector = \"{detector}\"\n[models]\ndir = {:?}",
+                dir.display().to_string()
+            )
+        };
+        let e = Config::from_toml_str(&text("lstm")).unwrap_err();
+        assert_eq!(e.field, "supervisor.detector", "{e}");
+        assert!(e.reason.contains("detector_3to2.onnx"), "{e}");
+        Config::from_toml_str(&text("fused")).unwrap();
+        std::fs::write(dir.join("detector_3to2.onnx"), b"").unwrap();
+        Config::from_toml_str(&text("lstm")).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

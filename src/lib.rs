@@ -124,7 +124,8 @@ pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
 }
 
 /// The LSTM detectors of `models.dir`: 4→3, and with `three_to_two` the
-/// 3→2 one where `detector_3to2.onnx` is present.
+/// 3→2 one (`detector = "lstm"` is refused at config validation without
+/// `detector_3to2.onnx`: it would fly with no 3→2 detection at all).
 ///
 /// `fused` leaves 3→2 to the residual detector: its agreement thresholds
 /// were chosen on 4→3 flights. `lstm` flies the 3→2 LSTM. The previous 3→2
@@ -149,7 +150,8 @@ fn load_lstm(
             .map_err(|e| RunError::Detector(format!("{}: {e}", path.display())))
     };
     let four = window("4to3", Stage::FourToThree)?;
-    let three = if three_to_two && config.models.detector_path("3to2").is_file() {
+    // Config validation has checked that `lstm` has its 3→2 model.
+    let three = if three_to_two {
         // Built for any first failure; its stage is set at the first loss.
         let watch = Stage::ThreeToTwo {
             first_failed: propguard_core::motors::Motor::M1,
