@@ -1,19 +1,26 @@
 #!/usr/bin/env bash
-# The detectors' evaluation campaign (not part of the test run; ≈ 1 h on the
-# 2-core machine): the LSTM detectors of onnx/ and the residual detector side
-# by side over the same held-out flights (seed 2001; the detectors were
-# trained and calibrated on seeds 101–103), each writing JSON + PNG under
-# out/eval/. HOURS scales the healthy flight-hours of the 4→3 FC campaign.
+# The detectors' evaluation campaign behind README's detector table (not part
+# of the test run; ≈ 4 h on the 2-core machine, the 3→2 LSTM's 10 h alone
+# ≈ 80 min): the LSTM detectors of onnx/ and the residual detector side by
+# side over the same held-out flights (seeds 2001 and 2002; the detectors were
+# trained and calibrated on seeds 101–114), each writing JSON + PNG under
+# out/eval/. HOURS scales the healthy flight-hours of the 10 h campaigns.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -q -p propguard-train
 T=target/release/propguard-train
 mkdir -p out/eval
 HOURS=${HOURS:-10}
-run() { "$T" eval detection --quiet --seed 2001 "$@" | tail -n 2 | head -n 1; }
+run() { "$T" eval detection --quiet "$@" | tail -n 2 | head -n 1; }
 for d in lstm residual; do
-  run --detector $d --stage 4to3 --regime fc --flights 1000 --healthy-hours "$HOURS" --out "out/eval/detection_${d}_4to3_fc.json"
-  run --detector $d --stage 4to3 --regime fc --paper-step --flights 200 --healthy-hours 0 --out "out/eval/detection_${d}_4to3_paper_step.json"
-  run --detector $d --stage 4to3 --regime policy --flights 500 --healthy-hours 2 --out "out/eval/detection_${d}_4to3_policy.json"
-  run --detector $d --stage 3to2 --regime policy --flights 500 --healthy-hours 3 --out "out/eval/detection_${d}_3to2_policy.json"
+  run --detector $d --seed 2001 --stage 4to3 --regime fc --flights 200 --healthy-hours "$HOURS" \
+    --out "out/eval/detection_${d}_4to3_fc.json"
+  run --detector $d --seed 2001 --stage 4to3 --regime fc --flights 200 --healthy-hours "$HOURS" \
+    --inertia-scale 1.15 --lag-s 0.045 --out "out/eval/detection_${d}_4to3_fc_mismatch.json"
+  run --detector $d --seed 2001 --stage 4to3 --regime fc --paper-step --flights 200 --healthy-hours 0 \
+    --out "out/eval/detection_${d}_4to3_paper_step.json"
+  run --detector $d --seed 2001 --stage 4to3 --regime policy --flights 200 --healthy-hours 2 \
+    --out "out/eval/detection_${d}_4to3_policy.json"
+  run --detector $d --seed 2002 --stage 3to2 --regime policy --flights 200 --healthy-hours "$HOURS" \
+    --unshaped-targets --out "out/eval/detection_${d}_3to2_policy.json"
 done
