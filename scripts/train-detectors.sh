@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the committed LSTM detectors (onnx/detector_4to3.onnx,
-# onnx/detector_3to2.onnx): datasets (seeds 101–112, seconds) then training
+# onnx/detector_3to2.onnx): datasets (seeds 101–114, seconds) then training
 # with a debounce calibrated on the validation flights (≈ 15–45 min each on
 # the 2-core machine; checkpoints every epoch in out/det/run_*, continue an
 # interrupted run by adding --resume). The 4→3 detector learns from both
@@ -26,6 +26,8 @@ $T detector dataset --stage 3to2 --regime policy --flights 400 --healthy-flights
 $T detector dataset --stage 4to3 --regime fc --flights 0 --healthy-flights 300 --seed 110 $SPREAD --out $D/ds_4to3_fc_healthy_spread.pgds
 $T detector dataset --stage 4to3 --regime fc --flights 0 --healthy-flights 150 --seed 111 --out $D/ds_4to3_fc_healthy.pgds
 $T detector dataset --stage 4to3 --regime policy --flights 0 --healthy-flights 100 --seed 112 $SPREAD --out $D/ds_4to3_policy_healthy_spread.pgds
+$T detector dataset --stage 3to2 --regime policy --flights 0 --healthy-flights 200 --seed 113 $SPREAD --out $D/ds_3to2_policy_healthy_spread.pgds
+$T detector dataset --stage 3to2 --regime policy --flights 0 --healthy-flights 100 --seed 114 --out $D/ds_3to2_policy_healthy.pgds
 # The 4→3 model in two steps: a base model on the four datasets, then a
 # fine-tune of it on all seven with the 20,000 healthy windows it scores
 # most like a fault added (hard negatives).
@@ -38,5 +40,10 @@ $T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds 
   --dataset $D/ds_4to3_policy_healthy_spread.pgds \
   --init $D/detector_4to3_base.onnx --hard-negatives 20000 --mine-stride 10 --epochs 2 --lr 5e-4 --seed 1 \
   --out onnx/detector_4to3.onnx --run-dir $D/run_4to3_hn "$@"
+# The 3→2 model the same way: base on two datasets, fine-tune on four.
 $T detector train --dataset $D/ds_3to2_policy.pgds --dataset $D/ds_3to2_policy_spread.pgds --epochs 4 --seed 1 \
-  --out onnx/detector_3to2.onnx --run-dir $D/run_3to2 "$@"
+  --out $D/detector_3to2_base.onnx --run-dir $D/run_3to2 "$@"
+$T detector train --dataset $D/ds_3to2_policy.pgds --dataset $D/ds_3to2_policy_spread.pgds \
+  --dataset $D/ds_3to2_policy_healthy_spread.pgds --dataset $D/ds_3to2_policy_healthy.pgds \
+  --init $D/detector_3to2_base.onnx --hard-negatives 10000 --mine-stride 10 --epochs 2 --lr 5e-4 --seed 1 \
+  --out onnx/detector_3to2.onnx --run-dir $D/run_3to2_hn "$@"

@@ -131,10 +131,10 @@ pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
 /// were chosen on 4→3 flights. `lstm` flies the 3→2 LSTM. The previous 3→2
 /// model cried wolf on the daemon's three-motor flight over MAVLink and
 /// handed a healthy vehicle to the 2-motor policy. The current one, trained
-/// on randomized vehicles and shaped flights, false-alarmed once in 9.77
-/// simulated healthy hours (onnx/detector_3to2.md). Over MAVLink it stayed
-/// quiet for 2 × 60 s of three-motor flight and named the opposite loss in
-/// 40 ms (tests/daemon_sitl.rs).
+/// on randomized vehicles and shaped flights and fine-tuned on hard
+/// negatives, did not false-alarm in 9.77 simulated healthy hours
+/// (onnx/detector_3to2.md). Over MAVLink it named the opposite loss in 50 ms
+/// (tests/daemon_sitl.rs).
 fn load_lstm(
     config: &Config,
     three_to_two: bool,
