@@ -2,7 +2,7 @@
 # The detectors' evaluation campaign behind README's detector table (not part
 # of the test run; ≈ 4 h on the 2-core machine, the 3→2 LSTM's 10 h alone
 # ≈ 80 min): the LSTM detectors of onnx/ and the residual detector side by
-# side over the same held-out flights (seeds 2001 and 2002; the detectors were
+# side over the same held-out flights (seeds 2001–2003; the detectors were
 # trained and calibrated on seeds 101–114), each writing JSON + PNG under
 # out/eval/. HOURS scales the healthy flight-hours of the 10 h campaigns.
 set -euo pipefail
@@ -23,4 +23,6 @@ for d in lstm residual; do
     --out "out/eval/detection_${d}_4to3_policy.json"
   run --detector $d --seed 2002 --stage 3to2 --regime policy --flights 200 --healthy-hours "$HOURS" \
     --unshaped-targets --out "out/eval/detection_${d}_3to2_policy.json"
+  run --detector $d --seed 2003 --stage 3to2 --regime policy --flights 100 --healthy-hours 3 \
+    --out "out/eval/detection_${d}_3to2_policy_shaped.json"
 done
