@@ -249,7 +249,7 @@ fn a_replayed_false_alarm_is_reported_with_its_time_motor_and_score() {
     };
     let s = learned::score(&ds, f, &ev, debounce).unwrap();
     // Held two ticks from tick 3000: confirmed at 3001, one episode.
-    assert_eq!(s.false_alarms, 1);
+    assert_eq!(s.false_alarms(), 1);
     assert_eq!(s.alarms.len(), 1);
     let a = s.alarms[0];
     assert_eq!((a.motor, a.score), (3, Some(9.0)));
@@ -348,8 +348,8 @@ fn offline_replay_equals_the_online_detector_tick_by_tick() {
         }
         // The replay resets only the debounce after a false alarm; compare up to the first.
         let s = learned::score(&ds, f, &offline, debounce).unwrap();
-        assert_eq!(s.false_alarms > 0, online_alarm, "flight {f}");
-        assert_eq!(s.alarms.len(), s.false_alarms, "flight {f}");
+        assert_eq!(s.false_alarms() > 0, online_alarm, "flight {f}");
+        assert_eq!(s.alarms.len(), s.false_alarms(), "flight {f}");
         if let Some((m, at)) = first_alarm {
             // The first alarm is reported as the online detector raised it.
             let a = s.alarms[0];

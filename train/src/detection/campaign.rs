@@ -366,9 +366,8 @@ pub struct Scored {
     pub failure: Option<(Motor, Option<(Motor, f64)>)>,
     /// Command of the lost motor at the fault.
     pub command_at_fault: f64,
-    /// False alarms (confirmed faults before any fault).
-    pub false_alarms: usize,
-    /// When each false alarm came, on which motor, at what score.
+    /// False alarms (confirmed faults before any fault): when each came, on
+    /// which motor, at what score.
     pub alarms: Vec<AlarmAt>,
     /// Healthy airborne time (s).
     pub healthy_s: f64,
@@ -376,6 +375,13 @@ pub struct Scored {
     pub ticks: (usize, usize),
     /// The alignment report at the end.
     pub alignment: AlignmentReport,
+}
+
+impl Scored {
+    /// How many false alarms the flight had.
+    pub fn false_alarms(&self) -> usize {
+        self.alarms.len()
+    }
 }
 
 /// One false alarm of a flight, for finding it again (`eval detection`'s
@@ -407,7 +413,6 @@ pub fn score(
             let mut s = Scored {
                 failure: spec.fault.map(|(_, m)| (m, None)),
                 command_at_fault: f64::NAN,
-                false_alarms: 0,
                 alarms: Vec::new(),
                 healthy_s: 0.0,
                 ticks: (0, 0),
@@ -443,7 +448,6 @@ pub fn score(
                         // Latched: fly on only to the end of the accuracy window.
                         return t_s < f + ACCURACY_AFTER_S;
                     }
-                    s.false_alarms += 1;
                     s.alarms.push(AlarmAt {
                         t_s,
                         motor: m.number(),

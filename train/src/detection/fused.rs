@@ -179,7 +179,6 @@ pub fn score_events(
     let mut s = Scored {
         failure: fault.map(|(_, m)| (m, None)),
         command_at_fault: f64::NAN,
-        false_alarms: 0,
         alarms: Vec::new(),
         healthy_s: 0.0,
         ticks: (0, 0),
@@ -233,7 +232,6 @@ pub fn score_events(
             }
             break;
         }
-        s.false_alarms += 1;
         s.alarms.push(super::campaign::AlarmAt {
             t_s: tick.t_s,
             motor: m.number(),
@@ -373,7 +371,7 @@ fn replay<'a>(
     let mut lat = Vec::new();
     for (ticks, fault) in flights {
         let s = score(ticks, *fault, lstm_debounce, Some(rule), true, false);
-        errors += s.false_alarms;
+        errors += s.false_alarms();
         match s.failure {
             Some((m, Some((n, l)))) if m == n => lat.push(l),
             Some(_) => errors += 1,
@@ -548,7 +546,7 @@ mod tests {
             .collect();
         // 50 ticks of agreement: one episode, one false alarm, described.
         let (s, events) = score_events(&healthy, None, STRICT, Some(&RULE), true, true);
-        assert_eq!(s.false_alarms, 1);
+        assert_eq!(s.false_alarms(), 1);
         assert_eq!(events.len(), 1);
         assert_eq!(
             s.alarms,
@@ -579,7 +577,7 @@ mod tests {
         );
         let again: usize = flights
             .iter()
-            .map(|(t, f)| score(t, *f, STRICT, Some(&c.rule), true, true).false_alarms)
+            .map(|(t, f)| score(t, *f, STRICT, Some(&c.rule), true, true).false_alarms())
             .sum();
         assert_eq!(again, 0);
     }
@@ -647,7 +645,7 @@ mod tests {
         // A new healthy flight with a bigger spike: no false alarm; the failure is found.
         let fresh = healthy(12.0);
         assert_eq!(
-            score(&fresh, None, STRICT, Some(&c.rule), true, false).false_alarms,
+            score(&fresh, None, STRICT, Some(&c.rule), true, false).false_alarms(),
             0
         );
         let (m, l) = score(&failure(), fault, STRICT, Some(&c.rule), true, false)

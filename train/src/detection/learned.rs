@@ -400,7 +400,6 @@ pub fn score(
     let mut s = Scored {
         failure: motor.map(|m| (m, None)),
         command_at_fault: meta.command_at_fault.unwrap_or(f64::NAN),
-        false_alarms: 0,
         alarms: Vec::new(),
         healthy_s: 0.0,
         ticks: (0, 0),
@@ -449,7 +448,6 @@ pub fn score(
                 }
                 continue;
             }
-            s.false_alarms += 1;
             s.alarms.push(super::campaign::AlarmAt {
                 t_s,
                 motor: m.number(),

@@ -551,7 +551,7 @@ fn summarize(
             latency_s: latency(Stats::of(l)),
         })
         .collect();
-    let false_alarms: usize = scored.iter().map(|s| s.false_alarms).sum();
+    let false_alarms: usize = scored.iter().map(|s| s.false_alarms()).sum();
     let false_alarm_flights = scored
         .iter()
         .enumerate()
