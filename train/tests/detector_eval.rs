@@ -1,5 +1,5 @@
-//! The detection campaign through its library entry point (until the CLI's
-//! `eval detection` is wired, this is also the way to run it):
+//! The detection campaign through its library entry point (the same one
+//! `propguard-train eval detection` calls; this is another way to run it):
 //!
 //! ```text
 //! DETECTION_ARGS="--flights 1000 --healthy-hours 10 --seed 2001 --out out/detection_4to3.json" \
@@ -47,6 +47,13 @@ fn a_tiny_campaign_runs_and_writes_its_json() {
     // Every false alarm is listed with its flight, so it can be flown again.
     let listed = v["false_alarm_flights"].as_array().expect("false_alarm_flights");
     assert_eq!(listed.len() as u64, v["false_alarms"].as_u64().unwrap(), "{v}");
+    for alarm in listed {
+        assert!(
+            alarm["flight"].as_u64().is_some() && alarm["t_s"].as_f64().is_some(),
+            "{alarm}"
+        );
+        assert!((1..=4).contains(&alarm["motor"].as_u64().unwrap()), "{alarm}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
 

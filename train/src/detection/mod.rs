@@ -243,9 +243,8 @@ pub struct DetectionResult {
     pub false_alarms_per_hour: f64,
     /// Fraction of scored ticks with the right debounced verdict.
     pub window_accuracy: f64,
-    /// Each false alarm: the flight's index among the evaluated flights
-    /// (the flight specs follow from the seed and the counts), time, motor, score.
-    pub false_alarm_flights: Vec<serde_json::Value>,
+    /// Each false alarm: its flight, time, motor and score.
+    pub false_alarm_flights: Vec<FalseAlarm>,
     /// Stage, regime, detector, model.
     pub stage: &'static str,
     /// Who flew.
@@ -287,6 +286,18 @@ pub struct DetectionResult {
     pub calibration: Choice,
     /// Wall time (s).
     pub wall_s: f64,
+}
+
+/// One false alarm of the evaluation: which flight, then when, on which motor
+/// and at what score (serialized flat: `{"flight", "t_s", "motor", "score"}`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct FalseAlarm {
+    /// The flight's index among the evaluated flights (failure flights first,
+    /// then healthy ones; the specs follow from the seed and the counts).
+    pub flight: usize,
+    /// When, on which motor, at what score.
+    #[serde(flatten)]
+    pub alarm: campaign::AlarmAt,
 }
 
 /// One motor's line of the result.
@@ -555,11 +566,7 @@ fn summarize(
     let false_alarm_flights = scored
         .iter()
         .enumerate()
-        .flat_map(|(flight, s)| {
-            s.alarms
-                .iter()
-                .map(move |a| serde_json::json!({"flight": flight, "t_s": a.t_s, "motor": a.motor, "score": a.score}))
-        })
+        .flat_map(|(flight, s)| s.alarms.iter().map(move |&alarm| FalseAlarm { flight, alarm }))
         .collect();
     let healthy_hours = scored.iter().map(|s| s.healthy_s).sum::<f64>() / 3600.0;
     let (ticks, right) = scored
@@ -920,4 +927,25 @@ fn run_fused_eval(
     }
     println!("{text}");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_false_alarm_serializes_flat_with_its_flight() {
+        let alarm = FalseAlarm {
+            flight: 310,
+            alarm: campaign::AlarmAt {
+                t_s: 41.79,
+                motor: 2,
+                score: Some(6.47),
+            },
+        };
+        assert_eq!(
+            serde_json::to_value(alarm).unwrap(),
+            serde_json::json!({"flight": 310, "t_s": 41.79, "motor": 2, "score": 6.47})
+        );
+    }
 }
