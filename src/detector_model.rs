@@ -30,6 +30,8 @@ pub struct DetectorInfo {
     pub layout: FeatureLayout,
     /// Window (ticks).
     pub steps: usize,
+    /// Tick period the rows were recorded at (s).
+    pub dt_s: f64,
     /// Classes.
     pub classes: usize,
     /// The debounce chosen on validation flights.
@@ -76,6 +78,14 @@ impl OnnxDetector {
             return Err(mismatch("window_steps", steps.to_string(), "1..=1000".into()));
         }
         let steps = steps as usize;
+        let dt_s = number("dt_s", "the tick period in seconds")?;
+        if dt_s <= 0.0 {
+            return Err(mismatch(
+                "dt_s",
+                dt_s.to_string(),
+                "a positive number of seconds".into(),
+            ));
+        }
         let threshold = number("debounce_threshold", "a number")?;
         let ticks = number("debounce_ticks", "1..=50")?;
         if !(1.0..=50.0).contains(&ticks) {
@@ -120,6 +130,7 @@ impl OnnxDetector {
                 stage: stage.into(),
                 layout,
                 steps,
+                dt_s,
                 classes,
                 debounce: DebounceConfig {
                     threshold,

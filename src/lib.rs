@@ -144,9 +144,19 @@ fn load_lstm(
         let path = config.models.detector_path(stage);
         let model = detector_model::OnnxDetector::load(&path, stage, &config.airframe)?;
         let info = model.info().clone();
+        // The daemon ticks once per attitude sample: its rows come at the stream rate.
+        let stream_period_s = 1.0 / config.link.stream_hz;
+        if (stream_period_s - info.dt_s).abs() > 1e-6 {
+            return Err(RunError::Detector(format!(
+                "{}: trained on rows every {} s, but link.stream_hz = {} gives one every {stream_period_s} s",
+                path.display(),
+                info.dt_s,
+                config.link.stream_hz
+            )));
+        }
         tracing::info!(path = %path.display(), stage, steps = info.steps, layout = info.layout.id(),
             threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
-        WindowDetector::new(model, info.layout, info.steps, watch, info.debounce)
+        WindowDetector::new(model, info.layout, info.steps, info.dt_s, watch, info.debounce)
             .map_err(|e| RunError::Detector(format!("{}: {e}", path.display())))
     };
     let four = window("4to3", Stage::FourToThree)?;

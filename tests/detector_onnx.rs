@@ -24,15 +24,24 @@ fn ort() -> bool {
 }
 
 fn export(name: &str, stage: &str, net: &LstmClassifier, steps: usize, layout: &str) -> PathBuf {
+    export_with(
+        name,
+        net,
+        steps,
+        &[("stage", stage), ("observation_layout", layout), ("dt_s", "0.01")],
+    )
+}
+
+/// A detector file with the common metadata and `fields`.
+fn export_with(name: &str, net: &LstmClassifier, steps: usize, fields: &[(&str, &str)]) -> PathBuf {
     let meta: Vec<(String, String)> = [
         ("kind", "detector"),
-        ("stage", stage),
         ("airframe", "paper"),
-        ("observation_layout", layout),
         ("debounce_threshold", "3.5"),
         ("debounce_ticks", "2"),
     ]
     .iter()
+    .chain(fields)
     .map(|(k, v)| (k.to_string(), v.to_string()))
     .chain([("window_steps".to_string(), steps.to_string())])
     .collect();
@@ -155,6 +164,17 @@ fn detectors_that_do_not_fit_are_refused_naming_the_field() {
         matches!(&err, ModelError::Mismatch { field, .. } if field == "observation_layout"),
         "{err}"
     );
+    // The tick period the rows were recorded at is part of the contract.
+    for (name, dt) in [("no_dt", None), ("zero_dt", Some("0")), ("word_dt", Some("fast"))] {
+        let mut fields = vec![("stage", "4to3"), ("observation_layout", "v1+motor_commands")];
+        fields.extend(dt.map(|d| ("dt_s", d)));
+        let file = export_with(name, &net, 10, &fields);
+        let err = OnnxDetector::load(&file, "4to3", &Airframe::paper()).unwrap_err();
+        assert!(
+            matches!(&err, ModelError::Mismatch { field, .. } if field == "dt_s"),
+            "{err}"
+        );
+    }
     // A v1 layout on a 22-input graph: the input shape does not fit.
     let wrong = export("wrong_width", "4to3", &net, 10, "v1");
     let err = OnnxDetector::load(&wrong, "4to3", &Airframe::paper()).unwrap_err();
@@ -217,4 +237,23 @@ fn bench_per_model_times_every_committed_policy_and_detector() {
     .to_string();
     assert!(err.contains("policy_4.onnx"), "{err}");
     let _ = std::fs::remove_dir_all(&empty);
+}
+
+#[test]
+fn the_daemon_refuses_a_telemetry_rate_its_detectors_were_not_trained_at() {
+    if !ort() {
+        return;
+    }
+    let mut config = propguard::config::Config::for_airframe("paper").expect("config");
+    config.models.dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx");
+    config.supervisor.detector = propguard::config::DetectorKind::Lstm;
+    // One window row per attitude sample: at 50 Hz a 100-row window would span 2 s, not 1.
+    config.link.stream_hz = 50.0;
+    let Err(err) = propguard::build_core(&config) else {
+        panic!("a 50 Hz stream was accepted")
+    };
+    let err = err.to_string();
+    assert!(err.contains("link.stream_hz") && err.contains("0.01 s"), "{err}");
+    config.link.stream_hz = 100.0;
+    assert!(propguard::build_core(&config).is_ok());
 }

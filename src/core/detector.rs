@@ -341,6 +341,7 @@ mod tests {
             CommandProbe(classes),
             FeatureLayout::V1Commands,
             3,
+            0.01,
             stage,
             debounce,
         )
@@ -464,6 +465,7 @@ mod tests {
                 propguard_train::lstm::OnlineClassifier::new(file.net.clone(), file.steps),
                 FeatureLayout::V1Commands,
                 file.steps,
+                0.01,
                 Stage::FourToThree,
                 lstm_debounce,
             )

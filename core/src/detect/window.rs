@@ -15,8 +15,16 @@
 //!
 //! Windows: a row is pushed every tick the input is fresh; a stale tick (no
 //! input) empties the window, so a classifier never sees a window with a
-//! hole. The classifier runs only when the window is full and the vehicle is
-//! airborne — from the first full window on, with no blind spot in flight.
+//! hole. So does a row more than [`MAX_ROW_GAP_PERIODS`] tick periods after
+//! the one before it (attitude samples lost on the link, or a daemon that
+//! fell behind its telemetry, never tick at all): the classifier was trained
+//! on rows one period apart, and two stretches of flight joined as if
+//! adjacent look like a fault to it (over MAVLink at 30× real time, with
+//! 0.2–0.3 s of samples dropped by a daemon that could not keep up, the
+//! 4→3 LSTM named a healthy motor lost within 13 s, every time). A gap of
+//! up to 2 periods (one sample lost) is bridged. The classifier runs only
+//! when the window is full and the vehicle is airborne — from the first full
+//! window on, with no blind spot in flight.
 
 use super::debounce::{DebounceConfig, Debouncer};
 use super::verdict::{Stage, VehicleTime, Verdict};
@@ -141,7 +149,14 @@ pub enum WindowDetectorError {
     /// A window of zero steps.
     #[error("window of 0 steps")]
     EmptyWindow,
+    /// A tick period that is not a positive number of seconds.
+    #[error("tick period {0} s: expected a positive number of seconds")]
+    Period(f64),
 }
+
+/// The longest interval between two rows, in tick periods, that a window
+/// bridges; a longer one starts the window over.
+pub const MAX_ROW_GAP_PERIODS: f64 = 2.5;
 
 /// Classes a stage's classifier needs.
 pub fn classes_for(stage: Stage) -> usize {
@@ -167,19 +182,29 @@ pub struct WindowDetector<C> {
     logits: Vec<f32>,
     last: Option<WindowEvidence>,
     errors: u64,
+    /// Tick period of the rows (s).
+    period_s: f64,
+    /// When the newest row was pushed.
+    last_row: Option<VehicleTime>,
+    restarts: u64,
 }
 
 impl<C: WindowClassifier> WindowDetector<C> {
-    /// A detector of `stage` over windows of `steps` ticks.
+    /// A detector of `stage` over windows of `steps` rows, one every
+    /// `period_s` (the model's `dt_s`).
     pub fn new(
         classifier: C,
         layout: FeatureLayout,
         steps: usize,
+        period_s: f64,
         stage: Stage,
         debounce: DebounceConfig,
     ) -> Result<WindowDetector<C>, WindowDetectorError> {
         if steps == 0 {
             return Err(WindowDetectorError::EmptyWindow);
+        }
+        if !(period_s.is_finite() && period_s > 0.0) {
+            return Err(WindowDetectorError::Period(period_s));
         }
         let want = classes_for(stage);
         if classifier.classes() != want {
@@ -203,6 +228,9 @@ impl<C: WindowClassifier> WindowDetector<C> {
             window: vec![0.0; steps * width],
             last: None,
             errors: 0,
+            period_s,
+            last_row: None,
+            restarts: 0,
         })
     }
 
@@ -231,6 +259,12 @@ impl<C: WindowClassifier> WindowDetector<C> {
     /// Classifier evaluations that failed (each treated as "not evaluated").
     pub fn errors(&self) -> u64 {
         self.errors
+    }
+
+    /// Windows started over because a row came more than
+    /// [`MAX_ROW_GAP_PERIODS`] periods after the one before it.
+    pub fn restarts(&self) -> u64 {
+        self.restarts
     }
 
     /// Window length (ticks).
@@ -272,10 +306,19 @@ impl<C: WindowClassifier> Detector for WindowDetector<C> {
     fn update(&mut self, input: &WindowInput, now: VehicleTime) -> Verdict {
         let Some(obs) = input.observation.filter(ObservationV1::is_finite) else {
             self.filled = 0;
+            self.last_row = None;
             self.last = None;
             self.debouncer.clear_run();
             return self.verdict(false);
         };
+        if let Some(before) = self.last_row {
+            let gap_s = now.secs_since(before);
+            if !(gap_s > 0.0 && gap_s <= MAX_ROW_GAP_PERIODS * self.period_s) && self.filled > 0 {
+                self.filled = 0;
+                self.restarts += 1;
+            }
+        }
+        self.last_row = Some(now);
         let width = self.layout.width();
         let row = self.head * width;
         self.layout
@@ -309,6 +352,7 @@ impl<C: WindowClassifier> Detector for WindowDetector<C> {
     fn reset(&mut self) {
         self.filled = 0;
         self.head = 0;
+        self.last_row = None;
         self.last = None;
         self.debouncer.reset();
     }
@@ -364,6 +408,7 @@ mod tests {
             Probe::default(),
             FeatureLayout::V1,
             steps,
+            0.01,
             Stage::FourToThree,
             DebounceConfig {
                 threshold: 1.0,
@@ -421,6 +466,56 @@ mod tests {
     }
 
     #[test]
+    fn a_gap_in_the_rows_starts_the_window_over_and_one_lost_sample_is_bridged() {
+        let mut d = detector(3, 1);
+        for k in 0..3 {
+            assert_eq!(
+                d.update(&input(1.0), VehicleTime::from_ms(10 * k)).evaluated,
+                k == 2
+            );
+        }
+        // One sample lost (20 ms): bridged, still evaluated.
+        assert!(d.update(&input(1.0), VehicleTime::from_ms(40)).evaluated);
+        assert_eq!(d.restarts(), 0);
+        // 30 ms: started over, evaluated again only when three rows are in.
+        assert!(!d.update(&input(2.0), VehicleTime::from_ms(70)).evaluated);
+        assert_eq!(d.restarts(), 1);
+        assert!(!d.update(&input(3.0), VehicleTime::from_ms(80)).evaluated);
+        assert!(d.update(&input(4.0), VehicleTime::from_ms(90)).evaluated);
+        let newest: Vec<f32> = d
+            .classifier
+            .seen
+            .last()
+            .unwrap()
+            .chunks(18)
+            .map(|r| r[0])
+            .collect();
+        assert_eq!(newest, vec![2.0, 3.0, 4.0], "no row from before the gap");
+        // Time going backwards starts over too.
+        assert!(!d.update(&input(1.0), VehicleTime::from_ms(50)).evaluated);
+        assert_eq!(d.restarts(), 2);
+    }
+
+    #[test]
+    fn a_period_that_is_not_positive_is_an_error() {
+        for period_s in [0.0, -0.01, f64::NAN] {
+            let err = WindowDetector::new(
+                Probe::default(),
+                FeatureLayout::V1,
+                3,
+                period_s,
+                Stage::FourToThree,
+                DebounceConfig {
+                    threshold: 1.0,
+                    ticks: 1,
+                },
+            )
+            .unwrap_err();
+            assert!(matches!(err, WindowDetectorError::Period(_)), "{err}");
+        }
+    }
+
+    #[test]
     fn a_wrong_classifier_for_the_stage_is_an_error() {
         let stage = Stage::ThreeToTwo {
             first_failed: Motor::M1,
@@ -429,6 +524,7 @@ mod tests {
             Probe::default(),
             FeatureLayout::V1,
             4,
+            0.01,
             stage,
             DebounceConfig {
                 threshold: 0.0,
