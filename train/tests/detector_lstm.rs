@@ -106,6 +106,17 @@ fn smoke_training_writes_a_model_that_reads_back_and_a_learning_curve() {
     assert!(!flights.is_empty(), "{cal}");
     assert_eq!(flights[0]["healthy_max"].as_array().unwrap().len(), 6);
     assert_eq!(cal["tail_rate_per_h"], 0.01);
+    // … each named by its index in the dataset (every 5th flight validates) and its vehicle seed.
+    let recorded = Dataset::load(&ds).unwrap();
+    for (i, f) in flights.iter().enumerate() {
+        let index = f["flight"].as_u64().unwrap() as usize;
+        assert_eq!(index, 5 * i, "{f}");
+        assert_eq!(
+            f["seed"].as_u64(),
+            Some(recorded.header.flights[index].seed),
+            "{f}"
+        );
+    }
     // Fine-tuning from the model with mined hard negatives.
     let tuned = train(&[
         "--epochs",
@@ -301,6 +312,7 @@ fn offline_replay_equals_the_online_detector_tick_by_tick() {
             OnlineClassifier::new(net.clone(), steps),
             FeatureLayout::V1Commands,
             steps,
+            0.01,
             Stage::FourToThree,
             debounce,
         )

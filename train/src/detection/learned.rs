@@ -493,13 +493,24 @@ pub fn calibrate(
 }
 
 /// Write the calibration report: the choice, and each flight's healthy maxima
-/// and time (for refitting the tail offline).
-fn write_report(path: &Path, choice: &Choice, traces: &[Trace]) -> anyhow::Result<()> {
+/// and time (for refitting the tail offline), with the flight's index in the
+/// datasets as given (in order, flights counted from 0) and its vehicle seed,
+/// so that the flight behind a high maximum can be found and flown again.
+fn write_report(
+    path: &Path,
+    choice: &Choice,
+    traces: &[Trace],
+    ds: &Dataset,
+    flights: &[usize],
+) -> anyhow::Result<()> {
     let mut report = serde_json::to_value(choice)?;
     report["flights"] = traces
         .iter()
-        .map(|t| {
+        .zip(flights)
+        .map(|(t, &f)| {
             serde_json::json!({
+                "flight": f,
+                "seed": ds.header.flights[f].seed,
                 "healthy_s": t.healthy_s,
                 "healthy_max": t.healthy_max.iter().map(|m| m.is_finite().then_some(*m)).collect::<Vec<_>>(),
                 "failure": t.post.is_some(),
@@ -753,7 +764,13 @@ pub fn run_train(args: &TrainArgs, command_line: &str, commit: &str) -> anyhow::
         None
     } else {
         let (c, traces) = calibrate(&net, &ds, &validation, steps, args.margin, tail_rate, args.quiet)?;
-        write_report(&args.run_dir.join("calibration.json"), &c, &traces)?;
+        write_report(
+            &args.run_dir.join("calibration.json"),
+            &c,
+            &traces,
+            &ds,
+            &validation,
+        )?;
         Some(c)
     };
     let debounce = choice.as_ref().map_or(
@@ -1132,7 +1149,7 @@ pub fn run_calibrate(args: &CalibrateArgs, command_line: &str) -> anyhow::Result
     let model = crate::onnx::detector_model(&file.net, file.steps, &meta);
     std::fs::write(&out, crate::onnx::to_bytes(&model)?).with_context(|| format!("{}", out.display()))?;
     if let Some(r) = &args.report {
-        write_report(r, &choice, &traces)?;
+        write_report(r, &choice, &traces, &ds, &flights)?;
     }
     println!(
         "calibrated {} on {} flights ({:.2} healthy h, {} failures): threshold {:.2} held {} ticks, \
