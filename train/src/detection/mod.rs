@@ -475,16 +475,23 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
 }
 
 fn print_summary(name: &str, result: &DetectionResult) {
+    let latency = if result.flights == 0 {
+        "no failure flights".to_string()
+    } else {
+        format!(
+            "latency median {:.1} ms, p95 {:.1} ms, max {:.1} ms over {}/{} failures",
+            1e3 * result.latency_s.median,
+            1e3 * result.latency_s.p95,
+            1e3 * result.latency_s.max,
+            result.detected,
+            result.flights,
+        )
+    };
     println!(
-        "{name} detector {} ({}): latency median {:.1} ms, p95 {:.1} ms, max {:.1} ms over {}/{} failures; \
-         {} misses, {} wrong motor; {} false alarms in {:.2} healthy h ({:.3}/h); threshold {:.1} held {} ticks",
+        "{name} detector {} ({}): {latency}; {} misses, {} wrong motor; {} false alarms in {:.2} healthy h \
+         ({:.3}/h); threshold {:.1} held {} ticks",
         result.stage,
         result.regime,
-        1e3 * result.latency_s.median,
-        1e3 * result.latency_s.p95,
-        1e3 * result.latency_s.max,
-        result.detected,
-        result.flights,
         result.misses,
         result.wrong_motor,
         result.false_alarms,
