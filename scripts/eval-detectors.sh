@@ -23,6 +23,9 @@ for d in lstm residual; do
     --out "out/eval/detection_${d}_4to3_policy.json"
   run --detector $d --seed 2002 --stage 3to2 --regime policy --flights 200 --healthy-hours "$HOURS" \
     --unshaped-targets --out "out/eval/detection_${d}_3to2_policy.json"
+  # 600 healthy flights of 60 s hold 9.77 airborne h; one more hour on new flights.
+  run --detector $d --seed 2004 --stage 3to2 --regime policy --flights 0 --healthy-hours 1 \
+    --unshaped-targets --out "out/eval/detection_${d}_3to2_policy_healthy.json"
   run --detector $d --seed 2003 --stage 3to2 --regime policy --flights 100 --healthy-hours 3 \
     --out "out/eval/detection_${d}_3to2_policy_shaped.json"
 done
