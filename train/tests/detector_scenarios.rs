@@ -381,3 +381,39 @@ fn a_vehicle_spread_gives_each_flight_its_own_vehicle_within_the_ranges() {
         "a flight's vehicle is its seed's"
     );
 }
+
+/// The ground station's setpoints (tests/soak.rs over MAVLink) reach farther
+/// and in several axes at once; the single-axis steps stay within the steps.
+#[test]
+fn ground_station_setpoints_ask_for_bigger_moves_than_the_steps() {
+    use propguard_train::detection::flights::Setpoints;
+    let errors = |setpoints| {
+        let s = Scenario {
+            setpoints,
+            ..default_scenario(Airframe::paper(), StageKind::FourToThree, Pilot::Fc)
+        };
+        // Three healthy flights of 60 s: the largest horizontal and vertical
+        // position errors after the take-off (the first 10 s).
+        let mut worst = (0.0f64, 0.0f64);
+        for spec in &s.specs(9, 0, 3.0 * 60.0 / 3600.0) {
+            s.fly(spec, &s.pilot, |tick| {
+                if tick.t.as_secs_f64() < 10.0 {
+                    return true;
+                }
+                let e = &tick.observation.0[9..12];
+                worst.0 = worst.0.max(e[0].hypot(e[1]));
+                worst.1 = worst.1.max(e[2].abs());
+                true
+            })
+            .unwrap();
+        }
+        worst
+    };
+    let steps = errors(Setpoints::Steps);
+    let gcs = errors(Setpoints::Gcs);
+    eprintln!("largest position error (horizontal, vertical): steps {steps:?} m, gcs {gcs:?} m");
+    assert!(
+        gcs.0 > 1.5 * steps.0 && gcs.1 > 1.5 * steps.1,
+        "steps {steps:?}, gcs {gcs:?}"
+    );
+}

@@ -105,11 +105,27 @@ pub struct Scenario {
     /// `inertia_scale` and `true_lag_s` (training data for detectors that
     /// must not take an unfamiliar vehicle for a fault).
     pub vehicle_spread: Option<VehicleSpread>,
+    /// The setpoints the built-in FC is given in flight.
+    pub setpoints: Setpoints,
     /// How a policy pilot's target is shaped (the daemon's ramp and trim;
     /// [`TargetShaping::NONE`] as the datasets of the committed 4→3 model
     /// were flown). The detector sees the observation against the real
     /// target either way.
     pub target_shaping: TargetShaping,
+}
+
+/// The manoeuvres of an FC flight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Setpoints {
+    /// Steps along one axis every 1.5–4 s: 2 m horizontal, 1.5 m vertical,
+    /// 90° yaw turns, or a step and a turn (the committed datasets).
+    #[default]
+    Steps,
+    /// What a ground station sends: a new position anywhere in a box (x and
+    /// y within ±3 m of home, 3–7 m up), every 4–10 s, so up to 6 m
+    /// horizontally and 4 m vertically at once (tests/soak.rs flies these,
+    /// over MAVLink).
+    Gcs,
 }
 
 /// Ranges a flight's real vehicle is drawn from, uniformly.
@@ -407,6 +423,12 @@ impl Scenario {
                         if self.paper_step {
                             target.y += 1.0;
                             next_s = f64::INFINITY;
+                        } else if self.setpoints == Setpoints::Gcs {
+                            target = Vector3::new(
+                                rng.gen_range(-3.0..3.0),
+                                rng.gen_range(-3.0..3.0),
+                                rng.gen_range(-7.0..-3.0),
+                            );
                         } else {
                             manoeuvre(&mut rng, &mut target, &mut yaw);
                         }
@@ -415,7 +437,10 @@ impl Scenario {
                             position_ned_m: target,
                             yaw_rad: yaw,
                         });
-                        next_s += rng.gen_range(1.5..4.0);
+                        next_s += match self.setpoints {
+                            Setpoints::Steps => rng.gen_range(1.5..4.0),
+                            Setpoints::Gcs => rng.gen_range(4.0..10.0),
+                        };
                     }
                     let command = ap.update(&m, sim.contact() == Contact::Landed);
                     let target = ap.position_target().position_ned_m;

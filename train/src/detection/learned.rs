@@ -955,6 +955,9 @@ pub struct DatasetArgs {
     #[command(flatten)]
     pub shaping: ShapingArg,
     /// Dataset file to write.
+    /// The built-in FC's setpoints in flight (--regime fc).
+    #[arg(long, value_enum, default_value = "steps")]
+    pub setpoints: super::flights::Setpoints,
     #[arg(long)]
     pub out: PathBuf,
     /// No progress bars.
@@ -1026,6 +1029,7 @@ pub fn default_scenario(
         healthy_flight_s: 60.0,
         paper_step: false,
         vehicle_spread: None,
+        setpoints: super::flights::Setpoints::Steps,
         target_shaping: propguard_core::shown_target::TargetShaping::DEFAULT,
     }
 }
@@ -1043,6 +1047,7 @@ pub fn run_dataset(args: &DatasetArgs, command_line: &str) -> anyhow::Result<()>
     let spread = vehicle_spread(args, airframe.motor_time_constant_s)?;
     let scenario = super::flights::Scenario {
         vehicle_spread: spread,
+        setpoints: args.setpoints,
         target_shaping: args.shaping.shaping(),
         ..default_scenario(airframe, stage, pilot)
     };

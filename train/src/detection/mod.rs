@@ -193,6 +193,9 @@ pub struct DetectionArgs {
     /// The paper's scenario (FC): take off to 5 m, +1 m step in Y and the fault at t = 10 s.
     #[arg(long)]
     pub paper_step: bool,
+    /// The built-in FC's setpoints in flight (--regime fc): single-axis steps, or a ground station's.
+    #[arg(long, value_enum, default_value = "steps")]
+    pub setpoints: flights::Setpoints,
     #[command(flatten)]
     pub shaping: learned::ShapingArg,
     /// LSTM detector ONNX for --detector lstm (default onnx/detector_4to3.onnx or onnx/detector_3to2.onnx).
@@ -382,6 +385,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         healthy_flight_s: 60.0,
         paper_step: args.paper_step,
         vehicle_spread: None,
+        setpoints: args.setpoints,
         target_shaping: args.shaping.shaping(),
     };
     let quiet = args.quiet;
@@ -635,6 +639,7 @@ fn summarize(
         scenario: serde_json::json!({
             "airframe": scenario.nominal.name,
             "paper_step": scenario.paper_step,
+            "setpoints": format!("{:?}", scenario.setpoints).to_lowercase(),
             "loss": format!("{:?}", scenario.loss),
             "misalign_ticks": scenario.misalign_ticks,
             "sample_loss": scenario.sample_loss,
