@@ -203,14 +203,16 @@ fn healthy_soak(hours: f64) {
 }
 
 /// `flights` flights of `duration_s`, each with one motor lost at a random
-/// time: prints the JSON line; asserts every loss named right, no second
-/// fault named in the three-motor flight after it (a 3→2 false alarm), and
-/// every flight survived.
+/// time: prints the JSON line; asserts no fault named before the loss (a
+/// false alarm), every loss named right, no second fault named in the
+/// three-motor flight after it (a 3→2 false alarm), and every flight
+/// survived.
 fn failure_soak(flights: u32, duration_s: f64) {
     let seed: u64 = env_or("PROPGUARD_SOAK_SEED", 7);
     let detector = detector();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let (mut detected, mut wrong, mut survived, mut second) = (0u32, 0u32, 0u32, 0u32);
+    let (mut detected, mut wrong, mut survived) = (0u32, 0u32, 0u32);
+    let (mut before_loss, mut second) = (0u32, 0u32);
     // Vehicle time flown on three motors after the first named fault (the 3→2 detector's watch).
     let mut after_first_fault_s = 0.0;
     let mut latencies_ms = Vec::new();
@@ -228,12 +230,14 @@ fn failure_soak(flights: u32, duration_s: f64) {
         };
         let f = fly(seed + u64::from(k), duration_s, vec![failure], detector);
         let named_all = faults(&f.report);
-        let named = named_all.first().copied();
-        let named_after = named_all.get(1..).unwrap_or(&[]);
-        second += named_after.len() as u32;
-        if let Some((t, _)) = named {
+        if let Some((t, _)) = named_all.first() {
             after_first_fault_s += (f.summary.vehicle.t_s - t).max(0.0);
         }
+        let (early, late): (Vec<_>, Vec<_>) = named_all.iter().partition(|(t, _)| *t < t_s);
+        let named = late.first().copied();
+        let named_after = late.get(1..).unwrap_or(&[]);
+        before_loss += early.len() as u32;
+        second += named_after.len() as u32;
         match named {
             Some((t, m)) if m == motor => {
                 detected += 1;
@@ -244,7 +248,9 @@ fn failure_soak(flights: u32, duration_s: f64) {
         }
         let ok = !f.summary.crashed();
         survived += u32::from(ok);
-        let line = format!("{motor} at {t_s:.1} s: named {named:?}, then {named_after:?}, survived {ok}");
+        let line = format!(
+            "{motor} at {t_s:.1} s: before it {early:?}, named {named:?}, then {named_after:?}, survived {ok}"
+        );
         eprintln!("soak flight {}: {line}", k + 1);
         lines.push(line);
     }
@@ -257,6 +263,7 @@ fn failure_soak(flights: u32, duration_s: f64) {
         "flight_s": duration_s,
         "detected": detected,
         "wrong_motor": wrong,
+        "false_alarms_before_loss": before_loss,
         "second_faults_named": second,
         "after_first_fault_s": after_first_fault_s,
         "survived": survived,
@@ -264,7 +271,11 @@ fn failure_soak(flights: u32, duration_s: f64) {
         "wall_s": started.elapsed().as_secs_f64(),
     });
     println!("{json}");
-    assert_eq!((detected, wrong, second), (flights, 0, 0), "{lines:#?}");
+    assert_eq!(
+        (before_loss, detected, wrong, second),
+        (0, flights, 0, 0),
+        "{lines:#?}"
+    );
     assert_eq!(survived, flights, "{lines:#?}");
 }
 
