@@ -72,6 +72,13 @@ fn unavailable_detectors_and_regimes_are_clear_errors() {
         .unwrap_err()
         .to_string();
     assert!(err.contains("cannot fly on three motors"), "{err}");
+    for line in [
+        "--setpoints gcs --regime policy --flights 1",
+        "--setpoints gcs --paper-step --flights 1",
+    ] {
+        let err = run_detection_eval(&parse(line)).unwrap_err().to_string();
+        assert!(err.contains("--setpoints gcs"), "{line}: {err}");
+    }
     let err = run_detection_eval(&parse("--seed 3 --calibration-seed 3 --flights 1"))
         .unwrap_err()
         .to_string();

@@ -128,6 +128,21 @@ pub enum Setpoints {
     Gcs,
 }
 
+impl Setpoints {
+    /// Refuse `--setpoints gcs` where nothing would fly it: only the
+    /// built-in FC takes setpoints, and the paper's step scenario has its own.
+    pub fn check(self, fc: bool, paper_step: bool) -> anyhow::Result<()> {
+        if self == Setpoints::Gcs {
+            anyhow::ensure!(
+                fc,
+                "--setpoints gcs needs --regime fc (a policy flies its own steps)"
+            );
+            anyhow::ensure!(!paper_step, "--setpoints gcs and --paper-step exclude each other");
+        }
+        Ok(())
+    }
+}
+
 /// Ranges a flight's real vehicle is drawn from, uniformly.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VehicleSpread {

@@ -1038,6 +1038,7 @@ pub fn default_scenario(
 pub fn run_dataset(args: &DatasetArgs, command_line: &str) -> anyhow::Result<()> {
     let started = Instant::now();
     anyhow::ensure!(args.flights + args.healthy_flights > 0, "no flights asked for");
+    args.setpoints.check(args.regime == super::RegimeArg::Fc, false)?;
     let stage = match args.stage {
         super::StageArg::FourToThree => super::flights::StageKind::FourToThree,
         super::StageArg::ThreeToTwo => super::flights::StageKind::ThreeToTwo,

@@ -336,6 +336,8 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         "--healthy-hours must be ≥ 0"
     );
     anyhow::ensure!(args.threshold_margin >= 1.0, "--threshold-margin must be ≥ 1");
+    args.setpoints
+        .check(args.regime == RegimeArg::Fc, args.paper_step)?;
     let tail_rate = tail::rate_arg(args.tail_rate_per_h)?;
     anyhow::ensure!(
         args.bridge_ms.is_finite() && (0.0..=100.0).contains(&args.bridge_ms),
