@@ -954,10 +954,10 @@ pub struct DatasetArgs {
     pub lag_range_s: Option<Vec<f64>>,
     #[command(flatten)]
     pub shaping: ShapingArg,
-    /// Dataset file to write.
     /// The built-in FC's setpoints in flight (--regime fc).
     #[arg(long, value_enum, default_value = "steps")]
     pub setpoints: super::flights::Setpoints,
+    /// Dataset file to write.
     #[arg(long)]
     pub out: PathBuf,
     /// No progress bars.
