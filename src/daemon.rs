@@ -7,8 +7,12 @@
 //!   [`crate::autopilot`]), MAV_CMD_SET_MESSAGE_INTERVAL for
 //!   ATTITUDE_QUATERNION, LOCAL_POSITION_NED and its motor outputs
 //!   (ACTUATOR_OUTPUT_STATUS on PX4, SERVO_OUTPUT_RAW on ArduPilot) at
-//!   `link.stream_hz` (plus EXTENDED_SYS_STATE and POSITION_TARGET_LOCAL_NED
-//!   slower), repeated each second while no attitude arrives; after each
+//!   `link.stream_hz`, POSITION_TARGET_LOCAL_NED too (the learned detectors
+//!   were trained seeing the autopilot's new target on the tick it starts to
+//!   fly to it; at 10 Hz the target lags the move by up to 100 ms, and the
+//!   4→3 LSTM took the unexplained start of a big move for a fault), plus
+//!   EXTENDED_SYS_STATE at 10 Hz; repeated each second while no attitude
+//!   arrives; after each
 //!   second of vehicle time the measured rates are checked and the requests
 //!   repeated while a stream is below 80 %;
 //! - ArduPilot: its motor curve parameters ([`MotorCurve::PARAMS`]) are read
@@ -143,17 +147,15 @@ pub async fn run_loop<T: Transport>(
     let request = |flavour: Flavour| {
         let mut msgs: Vec<MavMessage> = FAST_STREAMS
             .iter()
-            .chain(&[flavour.output_stream()])
+            .chain(&[
+                flavour.output_stream(),
+                dialect::POSITION_TARGET_LOCAL_NED_DATA::ID,
+            ])
             .map(|&id| link::set_message_interval(target, id, config.stream_hz))
             .collect();
         msgs.push(link::set_message_interval(
             target,
             dialect::EXTENDED_SYS_STATE_DATA::ID,
-            10.0,
-        ));
-        msgs.push(link::set_message_interval(
-            target,
-            dialect::POSITION_TARGET_LOCAL_NED_DATA::ID,
             10.0,
         ));
         msgs

@@ -452,7 +452,7 @@ fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_p
             ("RC3_MAX", 2000.0),
         ];
         let mut asked_params = std::collections::BTreeSet::new();
-        let mut intervals = std::collections::BTreeSet::new();
+        let mut intervals = std::collections::BTreeMap::new();
         let mut pwm_commands: Vec<[f32; 4]> = Vec::new();
         let mut buf = vec![0u8; 2048];
         let start = tokio::time::Instant::now();
@@ -509,7 +509,7 @@ fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_p
                             ap.send(&frame(AUTOPILOT, &answer, None)).await;
                         }
                         MavMessage::COMMAND_LONG(d) if d.command == dialect::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
-                            intervals.insert(d.param1 as u32);
+                            intervals.insert(d.param1 as u32, d.param2);
                         }
                         MavMessage::SET_ACTUATOR_CONTROL_TARGET(d) => {
                             pwm_commands.push(d.controls[..4].try_into().unwrap());
@@ -530,8 +530,17 @@ fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_p
         );
         assert_eq!(report.flavour, Some(Flavour::ArduPilot));
         assert_eq!(asked_params.len(), 7, "{asked_params:?}");
-        assert!(intervals.contains(&dialect::SERVO_OUTPUT_RAW_DATA::ID), "{intervals:?}");
-        assert!(!intervals.contains(&dialect::ACTUATOR_OUTPUT_STATUS_DATA::ID), "{intervals:?}");
+        assert!(intervals.contains_key(&dialect::SERVO_OUTPUT_RAW_DATA::ID), "{intervals:?}");
+        assert!(!intervals.contains_key(&dialect::ACTUATOR_OUTPUT_STATUS_DATA::ID), "{intervals:?}");
+        // The position target at the attitude's rate: the learned detectors
+        // see the autopilot's new target on the tick it flies to it.
+        let every_us = |id| intervals.get(&id).copied();
+        assert_eq!(
+            every_us(dialect::POSITION_TARGET_LOCAL_NED_DATA::ID),
+            every_us(dialect::ATTITUDE_QUATERNION_DATA::ID),
+            "{intervals:?}"
+        );
+        assert!(every_us(dialect::ATTITUDE_QUATERNION_DATA::ID).is_some(), "{intervals:?}");
         // Once the curve is in, the motors are commanded in PWM inside MOT_SPIN_MIN..MAX.
         assert!(pwm_commands.len() > 150, "{} commands", pwm_commands.len());
         for c in &pwm_commands {
