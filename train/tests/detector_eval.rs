@@ -75,9 +75,11 @@ fn unavailable_detectors_and_regimes_are_clear_errors() {
     for line in [
         "--setpoints gcs --regime policy --flights 1",
         "--setpoints gcs --paper-step --flights 1",
+        "--setpoints soak --regime policy --flights 1",
     ] {
         let err = run_detection_eval(&parse(line)).unwrap_err().to_string();
-        assert!(err.contains("--setpoints gcs"), "{line}: {err}");
+        let name = line.split(' ').nth(1).unwrap();
+        assert!(err.contains(&format!("--setpoints {name}")), "{line}: {err}");
     }
     let err = run_detection_eval(&parse("--seed 3 --calibration-seed 3 --flights 1"))
         .unwrap_err()

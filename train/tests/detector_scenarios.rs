@@ -417,3 +417,38 @@ fn ground_station_setpoints_ask_for_bigger_moves_than_the_steps() {
         "steps {steps:?}, gcs {gcs:?}"
     );
 }
+
+/// The soak's profile: the target moves only at 15 s (from a settled
+/// hover) and then every 20 s.
+#[test]
+fn soak_setpoints_come_at_15_s_and_then_every_20_s() {
+    use propguard_train::detection::flights::Setpoints;
+    let s = Scenario {
+        setpoints: Setpoints::Soak,
+        ..default_scenario(Airframe::paper(), StageKind::FourToThree, Pilot::Fc)
+    };
+    let spec = &s.specs(5, 0, 60.0 / 3600.0)[0];
+    // A jump of the position error between two 10 ms ticks is the target moving.
+    let mut jumps = Vec::new();
+    let mut last: Option<[f64; 3]> = None;
+    s.fly(spec, &s.pilot, |tick| {
+        let e = [
+            tick.observation.0[9],
+            tick.observation.0[10],
+            tick.observation.0[11],
+        ];
+        if let Some(l) = last {
+            let d = ((e[0] - l[0]).powi(2) + (e[1] - l[1]).powi(2) + (e[2] - l[2]).powi(2)).sqrt();
+            if d > 0.2 && tick.t.as_secs_f64() > 10.0 {
+                jumps.push(tick.t.as_secs_f64());
+            }
+        }
+        last = Some(e);
+        true
+    })
+    .unwrap();
+    assert_eq!(jumps.len(), 3, "{jumps:?}");
+    for (t, want) in jumps.iter().zip([15.0, 35.0, 55.0]) {
+        assert!((t - want).abs() < 0.02, "{jumps:?}");
+    }
+}

@@ -114,6 +114,11 @@ pub struct Scenario {
     pub target_shaping: TargetShaping,
 }
 
+/// [`Setpoints::Soak`]: vehicle time of the first setpoint (s) …
+const SOAK_FIRST_SETPOINT_S: f64 = 15.0;
+/// … and between two (s), as tests/soak.rs.
+const SOAK_SETPOINT_EVERY_S: f64 = 20.0;
+
 /// The manoeuvres of an FC flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum Setpoints {
@@ -126,18 +131,25 @@ pub enum Setpoints {
     /// horizontally and 4 m vertically at once (tests/soak.rs flies these,
     /// over MAVLink).
     Gcs,
+    /// The ground station's points on the timing tests/soak.rs flies them:
+    /// the first at 15 s, from a settled hover, then one every 20 s.
+    Soak,
 }
 
 impl Setpoints {
     /// Refuse `--setpoints gcs` where nothing would fly it: only the
     /// built-in FC takes setpoints, and the paper's step scenario has its own.
     pub fn check(self, fc: bool, paper_step: bool) -> anyhow::Result<()> {
-        if self == Setpoints::Gcs {
+        if self != Setpoints::Steps {
+            let name = format!("{self:?}").to_lowercase();
             anyhow::ensure!(
                 fc,
-                "--setpoints gcs needs --regime fc (a policy flies its own steps)"
+                "--setpoints {name} needs --regime fc (a policy flies its own steps)"
             );
-            anyhow::ensure!(!paper_step, "--setpoints gcs and --paper-step exclude each other");
+            anyhow::ensure!(
+                !paper_step,
+                "--setpoints {name} and --paper-step exclude each other"
+            );
         }
         Ok(())
     }
@@ -421,10 +433,10 @@ impl Scenario {
                     .map_err(|e| anyhow::anyhow!("takeoff: {e}"))?;
                 let mut target = Vector3::new(0.0, 0.0, -altitude);
                 let mut yaw = ap.position_target().yaw_rad;
-                let mut next_s = if self.paper_step {
-                    PAPER_STEP_S
-                } else {
-                    rng.gen_range(2.5..4.0)
+                let mut next_s = match (self.paper_step, self.setpoints) {
+                    (true, _) => PAPER_STEP_S,
+                    (false, Setpoints::Soak) => SOAK_FIRST_SETPOINT_S,
+                    (false, _) => rng.gen_range(2.5..4.0),
                 };
                 let mut m = m0;
                 for k in 0..ticks {
@@ -438,7 +450,7 @@ impl Scenario {
                         if self.paper_step {
                             target.y += 1.0;
                             next_s = f64::INFINITY;
-                        } else if self.setpoints == Setpoints::Gcs {
+                        } else if self.setpoints != Setpoints::Steps {
                             target = Vector3::new(
                                 rng.gen_range(-3.0..3.0),
                                 rng.gen_range(-3.0..3.0),
@@ -455,6 +467,7 @@ impl Scenario {
                         next_s += match self.setpoints {
                             Setpoints::Steps => rng.gen_range(1.5..4.0),
                             Setpoints::Gcs => rng.gen_range(4.0..10.0),
+                            Setpoints::Soak => SOAK_SETPOINT_EVERY_S,
                         };
                     }
                     let command = ap.update(&m, sim.contact() == Contact::Landed);
