@@ -62,6 +62,8 @@ pub struct RunReport {
     pub ticks: u64,
     /// Ticks without fresh state.
     pub stale_ticks: u64,
+    /// Times a learned detector's window started over on a gap in its rows.
+    pub window_restarts: u64,
     /// Override messages sent.
     pub commands_sent: u64,
     /// Link counters.
@@ -329,6 +331,13 @@ pub async fn run_loop<T: Transport>(
     io.emit(&mut events).await;
     io.report.ticks = core.ticks;
     io.report.stale_ticks = core.stale_ticks;
+    io.report.window_restarts = core.window_restarts();
+    if io.report.window_restarts > 0 {
+        tracing::warn!(
+            restarts = io.report.window_restarts,
+            "the LSTM window started over on gaps in the telemetry (no detection until it refilled)"
+        );
+    }
     io.report.link = io.link.counts;
     say(&|n| n.stopping("shutting down"));
     if let Some(r) = io.record.as_mut() {

@@ -161,6 +161,7 @@ fn healthy_soak(hours: f64) {
         "crashed": f.summary.crashed(),
         "ticks": f.report.ticks,
         "stale_ticks": f.report.stale_ticks,
+        "window_restarts": f.report.window_restarts,
         "rss_mb": {"first": rss[0], "settled": settled, "last": last,
                    "max": rss.iter().copied().fold(f64::MIN, f64::max), "samples": rss.len()},
         "link": format!("{:?}", f.report.link),

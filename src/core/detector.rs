@@ -37,6 +37,12 @@ pub trait FaultDetector: Send + std::fmt::Debug {
     fn take_identified(&mut self) -> Option<Identified> {
         None
     }
+    /// Times a learned detector's window started over on a gap in its rows
+    /// (telemetry lost, or a daemon that fell behind and skipped samples);
+    /// 0 for detectors without a window.
+    fn window_restarts(&self) -> u64 {
+        0
+    }
 }
 
 /// The nominal residual model of `airframe` for 100 Hz telemetry.
@@ -201,6 +207,10 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Lstm<C> {
         }
     }
 
+    fn window_restarts(&self) -> u64 {
+        self.four.restarts() + self.three.as_ref().map_or(0, WindowDetector::restarts)
+    }
+
     fn enter_three_to_two(&mut self, first_failed: Motor) {
         self.stage = Stage::ThreeToTwo { first_failed };
         self.three_from = None;
@@ -306,6 +316,10 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
     fn take_identified(&mut self) -> Option<Identified> {
         self.residual.take_identified()
     }
+
+    fn window_restarts(&self) -> u64 {
+        self.lstm.window_restarts()
+    }
 }
 
 #[cfg(test)]
@@ -395,6 +409,22 @@ mod tests {
             .all(|v| !v.evaluated && !v.fault.is_fault()));
         assert!(verdicts[settle + 2].evaluated);
         assert_eq!(verdicts[settle + 3].fault, Fault::OppositeLost(Motor::M2));
+    }
+
+    #[test]
+    fn lstm_window_restarts_on_a_telemetry_gap_are_counted_for_the_report() {
+        let mut d = Lstm::new(detector(5, Stage::FourToThree), None);
+        let evaluated = |d: &mut Lstm<CommandProbe>, ts: &[u64]| -> Vec<bool> {
+            ts.iter()
+                .map(|&t| d.update(&input(t, 0.5), VehicleTime::from_ms(t)).evaluated)
+                .collect()
+        };
+        // A 3-row window: evaluated from the third row on.
+        assert_eq!(evaluated(&mut d, &[10, 20, 30, 40]), [false, false, true, true]);
+        assert_eq!(d.window_restarts(), 0);
+        // 100 ms without a row (10 periods): the window starts over.
+        assert_eq!(evaluated(&mut d, &[140, 150, 160]), [false, false, true]);
+        assert_eq!(d.window_restarts(), 1);
     }
 
     /// The daemon's `Fused`, fed a simulated flight tick by tick, confirms

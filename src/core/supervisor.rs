@@ -239,6 +239,11 @@ impl Core {
         self.mode
     }
 
+    /// Times the learned detectors' windows started over on a gap in their rows.
+    pub fn window_restarts(&self) -> u64 {
+        self.detector.window_restarts()
+    }
+
     /// Forget the `motors`-motor policy (tests: a case no policy serves).
     #[cfg(test)]
     pub(crate) fn drop_policy(&mut self, motors: usize) {
