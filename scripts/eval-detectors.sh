@@ -21,9 +21,11 @@ for d in lstm residual; do
     --out "out/eval/detection_${d}_4to3_paper_step.json"
   run --detector $d --seed 2001 --stage 4to3 --regime policy --flights 200 --healthy-hours 2 \
     --out "out/eval/detection_${d}_4to3_policy.json"
-  # A ground station's setpoints, which the 4→3 LSTM's training flights lack.
+  # A ground station's setpoints, and the same on the MAVLink soak's timing.
   run --detector $d --seed 2005 --stage 4to3 --regime fc --setpoints gcs --flights 100 --healthy-hours 1 \
     --out "out/eval/detection_${d}_4to3_fc_gcs.json"
+  run --detector $d --seed 2006 --stage 4to3 --regime fc --setpoints soak --flights 20 --healthy-hours 1 \
+    --out "out/eval/detection_${d}_4to3_fc_soak.json"
   run --detector $d --seed 2002 --stage 3to2 --regime policy --flights 200 --healthy-hours "$HOURS" \
     --unshaped-targets --out "out/eval/detection_${d}_3to2_policy.json"
   # 600 healthy flights of 60 s hold 9.77 airborne h; one more hour on new flights.

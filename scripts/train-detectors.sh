@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Reproduce the committed LSTM detectors (onnx/detector_4to3.onnx,
-# onnx/detector_3to2.onnx): datasets (seeds 101–114, seconds) then training
+# onnx/detector_3to2.onnx): datasets (seeds 101–116, minutes) then training
 # with a debounce calibrated on the validation flights (≈ 15–45 min each on
 # the 2-core machine; checkpoints every epoch in out/det/run_*, continue an
 # interrupted run by adding --resume). The 4→3 detector learns from both
@@ -28,9 +28,13 @@ $T detector dataset --stage 4to3 --regime fc --flights 0 --healthy-flights 150 -
 $T detector dataset --stage 4to3 --regime policy --flights 0 --healthy-flights 100 --seed 112 $SPREAD --out $D/ds_4to3_policy_healthy_spread.pgds
 $T detector dataset --stage 3to2 --regime policy --flights 0 --healthy-flights 200 --seed 113 $SPREAD --out $D/ds_3to2_policy_healthy_spread.pgds
 $T detector dataset --stage 3to2 --regime policy --flights 0 --healthy-flights 100 --seed 114 --out $D/ds_3to2_policy_healthy.pgds
-# The 4→3 model in two steps: a base model on the four datasets, then a
+# A ground station's setpoints (a point anywhere within ±3 m, 3–7 m up), which
+# the steps of the FC datasets above do not ask for.
+$T detector dataset --stage 4to3 --regime fc --setpoints gcs --flights 300 --healthy-flights 300 --seed 116 $SPREAD --out $D/ds_4to3_fc_gcs_spread.pgds
+# The 4→3 model in three steps: a base model on the four datasets, a
 # fine-tune of it on all seven with the 20,000 healthy windows it scores
-# most like a fault added (hard negatives).
+# most like a fault added (hard negatives), then one epoch more with the
+# ground station's flights and their hard negatives.
 $T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds \
   --dataset $D/ds_4to3_fc_spread.pgds --dataset $D/ds_4to3_policy_spread.pgds --epochs 4 --seed 1 \
   --out $D/detector_4to3_base.onnx --run-dir $D/run_4to3 "$@"
@@ -39,7 +43,11 @@ $T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds 
   --dataset $D/ds_4to3_fc_healthy_spread.pgds --dataset $D/ds_4to3_fc_healthy.pgds \
   --dataset $D/ds_4to3_policy_healthy_spread.pgds \
   --init $D/detector_4to3_base.onnx --hard-negatives 20000 --mine-stride 10 --epochs 2 --lr 5e-4 --seed 1 \
-  --out onnx/detector_4to3.onnx --run-dir $D/run_4to3_hn "$@"
+  --out $D/detector_4to3_hn.onnx --run-dir $D/run_4to3_hn "$@"
+$T detector train --dataset $D/ds_4to3_fc.pgds --dataset $D/ds_4to3_policy.pgds \
+  --dataset $D/ds_4to3_fc_spread.pgds --dataset $D/ds_4to3_policy_spread.pgds --dataset $D/ds_4to3_fc_gcs_spread.pgds \
+  --init $D/detector_4to3_hn.onnx --hard-negatives 20000 --mine-stride 20 --epochs 1 --lr 5e-4 --seed 1 \
+  --out onnx/detector_4to3.onnx --run-dir $D/run_4to3_gcs "$@"
 # The 3→2 model the same way: base on two datasets, fine-tune on four.
 $T detector train --dataset $D/ds_3to2_policy.pgds --dataset $D/ds_3to2_policy_spread.pgds --epochs 4 --seed 1 \
   --out $D/detector_3to2_base.onnx --run-dir $D/run_3to2 "$@"
