@@ -137,7 +137,7 @@ pub enum Setpoints {
 }
 
 impl Setpoints {
-    /// Refuse `--setpoints gcs` where nothing would fly it: only the
+    /// Refuse `--setpoints gcs|soak` where nothing would fly them: only the
     /// built-in FC takes setpoints, and the paper's step scenario has its own.
     pub fn check(self, fc: bool, paper_step: bool) -> anyhow::Result<()> {
         if self != Setpoints::Steps {
