@@ -26,11 +26,13 @@ use propguard::RunReport;
 use propguard_core::motors::Motor;
 use propguard_sitl::server::Summary;
 use propguard_sitl::Failure;
+// Vehicle seconds of the first position setpoint and between two: the
+// trainer's `--setpoints soak` flies the same timing.
+use propguard_train::detection::flights::{
+    SOAK_FIRST_SETPOINT_S as FIRST_MANOEUVRE_S, SOAK_SETPOINT_EVERY_S as MANOEUVRE_EVERY_S,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-
-/// Vehicle seconds between two position setpoints.
-const MANOEUVRE_EVERY_S: f64 = 20.0;
 
 fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
     match std::env::var(name) {
@@ -84,7 +86,7 @@ fn fly(seed: u64, duration_s: f64, failures: Vec<Failure>, detector: DetectorKin
     let (rss, manoeuvres) = rt.block_on(async {
         let mut gcs = take_off(gcs_addr).await;
         let mut rss = vec![(0.0, rss_mb())];
-        let mut next_manoeuvre_s = 15.0;
+        let mut next_manoeuvre_s = FIRST_MANOEUVRE_S;
         let mut next_rss_s = 300.0;
         let mut manoeuvres = 0;
         while !server.is_finished() {

@@ -430,18 +430,11 @@ fn soak_setpoints_come_at_15_s_and_then_every_20_s() {
     let spec = &s.specs(5, 0, 60.0 / 3600.0)[0];
     // A jump of the position error between two 10 ms ticks is the target moving.
     let mut jumps = Vec::new();
-    let mut last: Option<[f64; 3]> = None;
+    let mut last: Option<nalgebra::Vector3<f64>> = None;
     s.fly(spec, &s.pilot, |tick| {
-        let e = [
-            tick.observation.0[9],
-            tick.observation.0[10],
-            tick.observation.0[11],
-        ];
-        if let Some(l) = last {
-            let d = ((e[0] - l[0]).powi(2) + (e[1] - l[1]).powi(2) + (e[2] - l[2]).powi(2)).sqrt();
-            if d > 0.2 && tick.t.as_secs_f64() > 10.0 {
-                jumps.push(tick.t.as_secs_f64());
-            }
+        let e = nalgebra::Vector3::from_column_slice(&tick.observation.0[9..12]);
+        if last.is_some_and(|l| (e - l).norm() > 0.2) && tick.t.as_secs_f64() > 10.0 {
+            jumps.push(tick.t.as_secs_f64());
         }
         last = Some(e);
         true

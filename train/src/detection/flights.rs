@@ -114,10 +114,10 @@ pub struct Scenario {
     pub target_shaping: TargetShaping,
 }
 
-/// [`Setpoints::Soak`]: vehicle time of the first setpoint (s) …
-const SOAK_FIRST_SETPOINT_S: f64 = 15.0;
-/// … and between two (s), as tests/soak.rs.
-const SOAK_SETPOINT_EVERY_S: f64 = 20.0;
+/// [`Setpoints::Soak`] and tests/soak.rs: vehicle time of the first setpoint (s) …
+pub const SOAK_FIRST_SETPOINT_S: f64 = 15.0;
+/// … and between two (s).
+pub const SOAK_SETPOINT_EVERY_S: f64 = 20.0;
 
 /// The manoeuvres of an FC flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -137,11 +137,20 @@ pub enum Setpoints {
 }
 
 impl Setpoints {
+    /// The name `--setpoints` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Setpoints::Steps => "steps",
+            Setpoints::Gcs => "gcs",
+            Setpoints::Soak => "soak",
+        }
+    }
+
     /// Refuse `--setpoints gcs|soak` where nothing would fly them: only the
     /// built-in FC takes setpoints, and the paper's step scenario has its own.
     pub fn check(self, fc: bool, paper_step: bool) -> anyhow::Result<()> {
         if self != Setpoints::Steps {
-            let name = format!("{self:?}").to_lowercase();
+            let name = self.name();
             anyhow::ensure!(
                 fc,
                 "--setpoints {name} needs --regime fc (a policy flies its own steps)"

@@ -641,7 +641,7 @@ fn summarize(
         scenario: serde_json::json!({
             "airframe": scenario.nominal.name,
             "paper_step": scenario.paper_step,
-            "setpoints": format!("{:?}", scenario.setpoints).to_lowercase(),
+            "setpoints": scenario.setpoints.name(),
             "loss": format!("{:?}", scenario.loss),
             "misalign_ticks": scenario.misalign_ticks,
             "sample_loss": scenario.sample_loss,
