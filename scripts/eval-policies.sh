@@ -2,7 +2,9 @@
 # The policies' evaluation campaign (not part of the test run): the paper's
 # failure rate over 500 random SO(3) starts for every failure case, and the
 # step-tracking scenario, each writing JSON + PNG under out/eval/.
-# Seeds differ from every training seed.
+# Seeds differ from every training seed. The two-motor policy is also flown
+# for 60 s (beyond the paper), where a policy that cannot hold its steady
+# spin shows.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -q -p propguard-train
@@ -15,6 +17,8 @@ for m in 1 2 3 4; do
 done
 for pair in 1,2 3,4; do
   $T eval failure-rate --motors 2 --failed "$pair" --runs "$RUNS" --seed 1001 --out "out/eval/failure_rate_2_m${pair/,/}.json" | tail -n 2 | head -n 1
+  # Beyond the paper's 10 s: a vehicle must hold its spin until it lands.
+  $T eval failure-rate --motors 2 --failed "$pair" --runs "$RUNS" --seed 1001 --flight-s 60 --out "out/eval/failure_rate_2_m${pair/,/}_60s.json" | tail -n 2 | head -n 1
 done
 $T eval tracking --motors 4 --seed 1002 --out out/eval/tracking_4.json | tail -n 2 | head -n 1
 for m in 1 2 3 4; do

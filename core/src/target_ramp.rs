@@ -3,9 +3,9 @@
 //! trajectory generator turns a setpoint step into a bounded-speed path.
 //!
 //! The recovery policies were trained to hold a target, not to fly a step:
-//! shown the paper's +1 m step at once, the two-motor policy overshoots to
-//! ≈ 1.85 m and the manoeuvre swings its height by ±0.43 m for the next
-//! 10 s (onnx/policy_2.tracking.png). Ramped at 0.25 m/s the same step
+//! shown the paper's +1 m step at once, the previous two-motor policy
+//! (5 s training episodes) overshot to ≈ 1.85 m and the manoeuvre swung its
+//! height by ±0.43 m for the next 10 s. Ramped at 0.25 m/s the same step
 //! costs 0.24 m of height (`propguard-train eval tracking --motors 2
 //! --target-speed S`; 0.5 → 0.41, 0.3 → 0.29, 0.2 → 0.19 m). The errors
 //! are still measured against the real, stepped target.
