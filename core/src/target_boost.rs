@@ -3,23 +3,31 @@
 //! `gain` times larger, and a velocity looks like an error against it.
 //!
 //! The two-motor policy (`onnx/policy_2.onnx`) holds its horizontal position
-//! loosely: about a steady spin its error decays over ≈ 7 s and it wanders
-//! by ≈ 0.5 m as the spin rate changes (0.59 m median final error over the
-//! paper's 500 SO(3) starts). An integral trim makes that worse (measured in
-//! the card), and a plain gain beyond 1.5 destabilizes it. This is an outer
-//! proportional-derivative loop on top of the policy, bounded so that the
-//! large errors of a recovery (up to the ±3 m the policy's input is clamped
-//! to) are shown as the policy was trained on them:
+//! loosely: about its steady spin its error circles (≈ 5 s a turn) and decays slowly
+//! (0.93 m median final error over the paper's 500 SO(3) starts, shown the
+//! target as it is). This is an outer proportional-derivative loop on top
+//! of the policy, bounded so that the large errors of a recovery (up to the
+//! ±3 m the policy's input is clamped to) are shown as the policy was
+//! trained on them:
 //!
 //! `shown error = e + (gain − 1)·clamp(e, ±ERROR_LIMIT_M) − clamp(lead·v, ±LEAD_LIMIT_M)`
 //!
 //! per horizontal axis, where `e` is target − position and `v` the
 //! velocity. Height is left to the trim. Chosen on seeds 3001/3002
 //! (`propguard-train eval failure-rate|tracking --motors 2
-//! --two-motor-error-gain G --two-motor-velocity-lead L`): gain 2, lead 0.6 s
-//! halve the final error (0.59 → 0.30 m) at a failure rate of 4.4 / 3.8 %
-//! (pairs 1+2 / 3+4) against 3.8 / 3.2 % without; gain 2 without the limits
-//! and the lead crashes in the step scenario.
+//! --two-motor-error-gain G --two-motor-velocity-lead L`, the step flown in
+//! each of four directions on both pairs, failure rates over 10 and 60 s):
+//! gain 2, lead 0.6 s, lead limit 0.2 m → largest error along the step
+//! 0.72–1.39 m, 14.8 / 12.6 % failed (pairs 1+2 / 3+4); gain 3, lead 1 s,
+//! lead limit 0.4 m (chosen) → 0.95–1.07 m, 16.4 / 14.4 %; gain 4 or 5
+//! (lead 1–2 s) → worst 1.12–1.31 m, 16.6–20.8 % on 1+2. The failure rates
+//! are the same over 60 s: the current model (20 s training episodes) holds
+//! its spin under this loop. The previous model (5 s episodes) crashed
+//! every flight within 60 s with gain 2.
+//!
+//! A horizontal integral on top (0.1–0.2 /s) took the 60 s error to
+//! 0.00–0.06 m but the worst step error to 1.08–1.18 m (0.4 /s: 1.45 m):
+//! not used.
 
 use nalgebra::Vector3;
 
@@ -34,13 +42,13 @@ pub struct TargetBoost {
 
 impl TargetBoost {
     /// The gain the two-motor policy is evaluated and flown with.
-    pub const DEFAULT_GAIN: f64 = 2.0;
+    pub const DEFAULT_GAIN: f64 = 3.0;
     /// The velocity lead it is evaluated and flown with (s).
-    pub const DEFAULT_VELOCITY_LEAD_S: f64 = 0.6;
+    pub const DEFAULT_VELOCITY_LEAD_S: f64 = 1.0;
     /// The part of the error that is boosted, per axis (m).
     pub const ERROR_LIMIT_M: f64 = 0.3;
     /// The largest shift the velocity lead makes, per axis (m).
-    pub const LEAD_LIMIT_M: f64 = 0.2;
+    pub const LEAD_LIMIT_M: f64 = 0.4;
     /// The target as it is.
     pub const NONE: TargetBoost = TargetBoost {
         gain: 1.0,
@@ -100,11 +108,16 @@ mod tests {
     #[test]
     fn a_velocity_is_shown_as_an_error_against_it_up_to_the_limit() {
         let target = Vector3::new(0.0, 0.0, -5.0);
-        // On target, moving +x at 0.2 m/s: shown 0.1 m behind; 2 m/s: 0.2 m.
+        // On target, moving +x at 0.2 m/s: shown 0.1 m behind; 2 m/s: the limit.
         let slow = BOOST.target(&target, &Vector3::new(0.2, 0.0, 1.0), &target);
         assert!((slow - Vector3::new(-0.1, 0.0, -5.0)).norm() < 1e-12, "{slow}");
         let fast = BOOST.target(&target, &Vector3::new(2.0, -2.0, 0.0), &target);
-        assert!((fast - Vector3::new(-0.2, 0.2, -5.0)).norm() < 1e-12, "{fast}");
+        let limit = TargetBoost::LEAD_LIMIT_M;
+        assert!(limit < 2.0 * BOOST.velocity_lead_s);
+        assert!(
+            (fast - Vector3::new(-limit, limit, -5.0)).norm() < 1e-12,
+            "{fast}"
+        );
     }
 
     #[test]

@@ -1,8 +1,9 @@
 //! Integral trim of a policy's position target: removes the steady offset a
 //! proportional policy leaves where its equilibrium is not the target.
 //!
-//! The two-motor policy hovers 0.6 m below its target once the vehicle
-//! spins up (onnx/policy_2.tracking.png): the rotors' thrust limits bias
+//! The two-motor policy sits up to 0.95 m below its target in the step
+//! scenario (the previous, 5 s-episode model 0.6 m once the vehicle spun
+//! up; `eval tracking --motors 2 --trim-gain 0`): the rotors' thrust limits bias
 //! its mean action, and a feed-forward policy has no integral to take that
 //! out. The trim shifts the target the policy is shown by the integral of
 //! the real error, so the policy's own equilibrium (target + its offset)
@@ -11,8 +12,9 @@
 //!
 //! The three-motor policy also sits ≈ 0.5 m off its target horizontally;
 //! a horizontal gain takes that out too. The two-motor policy's horizontal
-//! error is not an offset but a slow (≈ 5 s) orbit, which a horizontal
-//! integral makes worse: [`crate::shown_target`] leaves it off there.
+//! error is mostly a slow (≈ 5 s) orbit; a horizontal integral takes out
+//! its 60 s offset but makes the step scenario worse (measured in
+//! [`crate::target_boost`]): [`crate::shown_target`] leaves it off there.
 //!
 //! The integral runs only while every axis of the error is inside
 //! [`TargetTrim::integrate_within_m`] (no wind-up through a take-off or a
