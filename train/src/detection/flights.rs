@@ -137,13 +137,13 @@ pub enum Setpoints {
 }
 
 impl Setpoints {
-    /// The name `--setpoints` takes.
-    pub fn name(self) -> &'static str {
-        match self {
-            Setpoints::Steps => "steps",
-            Setpoints::Gcs => "gcs",
-            Setpoints::Soak => "soak",
-        }
+    /// The name `--setpoints` takes (clap's, so the two cannot differ).
+    pub fn name(self) -> String {
+        use clap::ValueEnum;
+        // Every variant is a value (none is skipped), so this is never empty.
+        self.to_possible_value()
+            .map(|v| v.get_name().to_owned())
+            .unwrap_or_default()
     }
 
     /// Refuse `--setpoints gcs|soak` where nothing would fly them: only the
