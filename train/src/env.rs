@@ -13,6 +13,13 @@
 //! alive bonus per step, −1 when the vehicle touches the ground or leaves a
 //! 20 m ball (and the episode ends). Episodes are truncated after
 //! `episode_steps` and bootstrapped with the value function.
+//!
+//! A share of the episodes ([`RecoveryEnv::takeoff_fraction`]) can start
+//! on the ground below the target, level and at rest, as the paper's step
+//! scenario does (`eval tracking`): the two-motor vehicle's take-off, its
+//! spin rising from zero while it climbs 5 m, is far from every airborne
+//! start. Such a vehicle may sit on the ground until it lifts off; touching
+//! the ground after that is a failure, as in the evaluation.
 
 use nalgebra::{UnitQuaternion, Vector3};
 pub use propguard_core::actuation::{pd_gains_for, ActionMap};
@@ -109,7 +116,13 @@ pub struct RecoveryEnv {
     /// taking effect: 1 models the MAVLink round trip of the daemon (the
     /// override computed from state t acts during the next period).
     pub action_delay_steps: u32,
+    /// Share of episodes that start on the ground below the target (a
+    /// take-off), the rest in the air as `initial` says.
+    pub takeoff_fraction: f64,
     pending: Vec<[f64; MOTOR_COUNT]>,
+    /// Whether vehicle `i` has been airborne this episode (a take-off start
+    /// may rest on the ground until it lifts off; after that, a touch fails).
+    airborne_once: Vec<bool>,
 }
 
 fn truncated_normal(rng: &mut ChaCha8Rng, std: f64) -> f64 {
@@ -205,7 +218,9 @@ impl RecoveryEnv {
             reward: RewardWeights::default(),
             extra_yaw_rate_rad_s: 0.0,
             action_delay_steps: 0,
+            takeoff_fraction: 0.0,
             pending: vec![[0.0; MOTOR_COUNT]; count],
+            airborne_once: vec![true; count],
         };
         for i in 0..count {
             env.reset(i);
@@ -218,8 +233,20 @@ impl RecoveryEnv {
     /// Start a new episode for vehicle `i` (public so that settings changed
     /// after construction, like the yaw-rate spread, apply from the start).
     pub fn reset(&mut self, i: usize) {
-        let mut body = initial_state(self.initial, &self.target, &self.map, &mut self.rng);
-        if self.extra_yaw_rate_rad_s > 0.0 {
+        // No draw at all without take-off starts, so older runs replay exactly.
+        let takeoff = self.takeoff_fraction > 0.0 && self.rng.gen_bool(self.takeoff_fraction.min(1.0));
+        let mut body = if takeoff {
+            let yaw = self.rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
+            BodyState {
+                position_ned_m: Vector3::new(self.target.x, self.target.y, 0.0),
+                attitude: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+                ..BodyState::on_ground()
+            }
+        } else {
+            initial_state(self.initial, &self.target, &self.map, &mut self.rng)
+        };
+        self.airborne_once[i] = !takeoff;
+        if self.extra_yaw_rate_rad_s > 0.0 && !takeoff {
             body.rate_body_rad_s.z += self
                 .rng
                 .gen_range(-self.extra_yaw_rate_rad_s..=self.extra_yaw_rate_rad_s);
@@ -313,7 +340,14 @@ impl RecoveryEnv {
             self.steps[i] += 1;
             let b = self.batch.body(i);
             let err = b.position_ned_m - self.target;
-            let failed = self.batch.contact[i] != Contact::Airborne || err.norm() > OUT_OF_BOUNDS_M;
+            let failed = match self.batch.contact[i] {
+                Contact::Airborne => {
+                    self.airborne_once[i] = true;
+                    err.norm() > OUT_OF_BOUNDS_M
+                }
+                Contact::Landed => self.airborne_once[i],
+                Contact::Crashed { .. } => true,
+            };
             let reward = if failed {
                 CRASH_PENALTY
             } else {
@@ -341,5 +375,78 @@ impl RecoveryEnv {
                 self.reset(i);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn env_with_takeoffs(fraction: f64) -> RecoveryEnv {
+        let airframe = Airframe::resolve("paper").unwrap();
+        use propguard_core::motors::Motor;
+        let health = MotorHealth::ALL_WORKING
+            .with_failed(Motor::M1)
+            .with_failed(Motor::M2);
+        let scale = 0.5 * airframe.motor_max_thrust_n;
+        let initial = InitialStates::Training { max_angle_rad: 0.5 };
+        let mut env = RecoveryEnv::new(&airframe, health, scale, 64, 1000, initial, 3).unwrap();
+        env.takeoff_fraction = fraction;
+        env.restart_keeping_clocks();
+        // Every episode at its start, so none is truncated within a test.
+        env.steps.fill(0);
+        env
+    }
+
+    #[test]
+    fn takeoff_starts_rest_on_the_ground_below_the_target_and_are_not_failures() {
+        let mut env = env_with_takeoffs(1.0);
+        let mut out = StepOutcome::default();
+        for i in 0..env.len() {
+            let b = env.batch.body(i);
+            assert_eq!(env.batch.contact[i], Contact::Landed);
+            assert_eq!(b.position_ned_m, Vector3::new(0.0, 0.0, 0.0));
+            assert!(tilt_rad(&b.rotation()) < 1e-6);
+        }
+        // Least thrust (the weight less 4.5 N): the vehicles stay on the ground, and that is no failure.
+        let actions = vec![-1.0f32; env.len() * 2];
+        for _ in 0..50 {
+            env.step(&actions, &mut out);
+            assert!(out.failed.iter().all(|f| !f), "{:?}", out.failed);
+        }
+        assert!(env.batch.contact.iter().all(|c| *c == Contact::Landed));
+    }
+
+    #[test]
+    fn a_takeoff_that_comes_back_down_fails() {
+        let mut env = env_with_takeoffs(1.0);
+        let mut out = StepOutcome::default();
+        // Most thrust lifts every vehicle off; least brings them down.
+        let up = vec![1.0f32; env.len() * 2];
+        for _ in 0..30 {
+            env.step(&up, &mut out);
+        }
+        assert!(env.batch.contact.iter().all(|c| *c == Contact::Airborne));
+        let down = vec![-1.0f32; env.len() * 2];
+        let mut failed = 0;
+        for _ in 0..300 {
+            env.step(&down, &mut out);
+            failed += out.failed.iter().filter(|f| **f).count();
+        }
+        assert!(failed >= env.len(), "only {failed} of {} failed", env.len());
+    }
+
+    #[test]
+    fn without_takeoff_starts_every_episode_starts_in_the_air() {
+        let env = env_with_takeoffs(0.0);
+        assert!(env.batch.contact.iter().all(|c| *c == Contact::Airborne));
+        let half = env_with_takeoffs(0.5);
+        let landed = half
+            .batch
+            .contact
+            .iter()
+            .filter(|c| **c == Contact::Landed)
+            .count();
+        assert!((16..=48).contains(&landed), "{landed} of 64 on the ground");
     }
 }

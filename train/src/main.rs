@@ -303,6 +303,10 @@ struct PolicyArgs {
     /// steady spin (≈ 26 rad/s after ≈ 10 s) if it is to learn to fly there.
     #[arg(long, default_value_t = 5.0)]
     episode_s: f64,
+    /// Share of episodes (0..=1) that start on the ground below the target,
+    /// level and at rest: a take-off, as `eval tracking` flies.
+    #[arg(long, default_value_t = 0.0)]
+    takeoff_starts: f64,
     /// No progress bar (logs one line per update instead).
     #[arg(long)]
     quiet: bool,
@@ -315,6 +319,15 @@ fn episode_steps(seconds: f64) -> anyhow::Result<u32> {
         "--episode-s must be 0.1..=120 s, not {seconds}"
     );
     Ok((seconds * 100.0).round() as u32)
+}
+
+/// A checked `--takeoff-starts`.
+fn takeoff_fraction(share: f64) -> anyhow::Result<f64> {
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&share),
+        "--takeoff-starts is a share of the episodes, 0..=1, not {share}"
+    );
+    Ok(share)
 }
 
 fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
@@ -346,6 +359,7 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             extra_yaw_rate_rad_s: args.init_yaw_rate,
             action_delay_steps: args.action_delay,
             episode_steps: episode_steps(args.episode_s)?,
+            takeoff_fraction: takeoff_fraction(args.takeoff_starts)?,
             reward,
             ..PpoConfig::default()
         };
@@ -713,6 +727,29 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Detector(DetectorCommand::Train(args)) => {
             propguard_train::detection::learned::run_train(&args, &command_line(), &git_commit())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_takeoff_share_outside_0_to_1_is_refused_by_name() {
+        assert_eq!(takeoff_fraction(0.25).unwrap(), 0.25);
+        for bad in [-0.1, 1.5, f64::NAN] {
+            let e = takeoff_fraction(bad).unwrap_err().to_string();
+            assert!(e.contains("--takeoff-starts"), "{e}");
+        }
+    }
+
+    #[test]
+    fn an_episode_length_outside_its_range_is_refused_by_name() {
+        assert_eq!(episode_steps(20.0).unwrap(), 2000);
+        for bad in [0.0, 121.0, f64::INFINITY] {
+            let e = episode_steps(bad).unwrap_err().to_string();
+            assert!(e.contains("--episode-s"), "{e}");
         }
     }
 }

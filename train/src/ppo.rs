@@ -80,6 +80,9 @@ pub struct PpoConfig {
     /// Command delay in control periods, see [`RecoveryEnv`].
     #[serde(default)]
     pub action_delay_steps: u32,
+    /// Share of episodes that start with a take-off from the ground, see [`RecoveryEnv`].
+    #[serde(default)]
+    pub takeoff_fraction: f64,
 }
 
 fn default_action_scale_fraction() -> f64 {
@@ -111,6 +114,7 @@ impl Default for PpoConfig {
             action_scale_fraction: default_action_scale_fraction(),
             extra_yaw_rate_rad_s: 0.0,
             action_delay_steps: 0,
+            takeoff_fraction: 0.0,
         }
     }
 }
@@ -471,6 +475,7 @@ impl Trainer {
         env.reward = config.reward;
         env.extra_yaw_rate_rad_s = config.extra_yaw_rate_rad_s;
         env.action_delay_steps = config.action_delay_steps;
+        env.takeoff_fraction = config.takeoff_fraction;
         env.restart_keeping_clocks();
         let policy_adam = Adam::new(agent.policy.params.len() + agent.log_std.len(), config.lr);
         let value_adam = Adam::new(agent.value.params.len(), config.lr);
