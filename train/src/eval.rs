@@ -229,6 +229,8 @@ pub fn failure_rate(
 /// The result of `eval tracking` (DESIGN.md's keys plus context).
 #[derive(Debug, Clone, Serialize)]
 pub struct Tracking {
+    /// The step at t = 10 s (m, NED).
+    pub step_ned_m: [f64; 3],
     /// Working motors.
     pub motors: usize,
     /// Failed motors.
@@ -247,15 +249,21 @@ pub struct Tracking {
     pub final_err_m: f64,
 }
 
+/// The paper's step at t = 10 s: +1 m in Y (east).
+pub const PAPER_STEP_NED_M: Vector3<f64> = Vector3::new(0.0, 1.0, 0.0);
+
 /// The paper's step scenario: take off from the ground to 5 m, at t = 10 s
-/// the target steps +1 m in Y; errors are measured from the step to t = 20 s
+/// the target steps by `step_ned_m` (the paper's: +1 m in Y,
+/// [`PAPER_STEP_NED_M`]); errors are measured from the step to t = 20 s
 /// against the new target. The policy is shown the target shaped by
 /// `shaping` (ramped, trimmed). `trace` receives (t, position, target, yaw rate) each tick.
+#[allow(clippy::too_many_arguments)]
 pub fn tracking(
     airframe: &Airframe,
     health: MotorHealth,
     map: &ActionMap,
     shaping: &TargetShaping,
+    step_ned_m: Vector3<f64>,
     seed: u64,
     act: impl Fn(&[f32]) -> Vec<f32>,
     mut trace: impl FnMut(f64, &Vector3<f64>, &Vector3<f64>, f64),
@@ -277,7 +285,7 @@ pub fn tracking(
     let mut shown = ShownTarget::new(shaping, health.working_count());
     while sim.time_s() < end_s {
         if sim.time_s() >= step_s {
-            target = default_target() + Vector3::new(0.0, 1.0, 0.0);
+            target = default_target() + step_ned_m;
         }
         let b = *sim.state();
         let o = ObservationV1::new(
@@ -320,6 +328,7 @@ pub fn tracking(
         }
     }
     Ok(Tracking {
+        step_ned_m: step_ned_m.into(),
         motors: health.working_count(),
         failed: health.failed().map(|m| m.number()).collect(),
         max_err_x_m: ex,

@@ -68,9 +68,23 @@ struct TrackingArgs {
     /// Seed.
     #[arg(long, default_value_t = 1001)]
     seed: u64,
+    /// The step at t = 10 s, north,east in metres (the paper's: 0,1). Other
+    /// directions show a hold error that the paper's direction hides.
+    #[arg(long, value_delimiter = ',', default_values_t = [0.0, 1.0], allow_hyphen_values = true)]
+    step_ne_m: Vec<f64>,
     /// Also write the JSON here (and the trajectory CSV beside it).
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+/// The checked `--step-ne-m` as a NED vector.
+fn step_ned_m(north_east_m: &[f64]) -> anyhow::Result<nalgebra::Vector3<f64>> {
+    match north_east_m {
+        [n, e] if n.is_finite() && e.is_finite() && n.hypot(*e) <= 3.0 => {
+            Ok(nalgebra::Vector3::new(*n, *e, 0.0))
+        }
+        other => anyhow::bail!("--step-ne-m takes north,east within 3 m of the target, not {other:?}"),
+    }
 }
 
 /// What an evaluation flies: the failure case, the policy and the airframe.
@@ -553,6 +567,7 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
         health,
         &map,
         &args.case.shaping()?,
+        step_ned_m(&args.step_ne_m)?,
         args.seed,
         |o| policy.act(o),
         |t, p, g, w| {
@@ -560,9 +575,10 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
         },
     )?;
     println!(
-        "tracking with {} motors (failed {:?}): max error x {:.2} y {:.2} z {:.2} m, max yaw rate {:.1} rad/s, {}",
+        "tracking with {} motors (failed {:?}), step {:?} m NED: max error x {:.2} y {:.2} z {:.2} m, max yaw rate {:.1} rad/s, {}",
         r.motors,
         r.failed,
+        r.step_ned_m,
         r.max_err_x_m,
         r.max_err_y_m,
         r.max_err_z_m,
@@ -590,13 +606,14 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
                 ),
                 x_label: "t (s)".into(),
                 y_label: "m".into(),
-                series: vec![
-                    col(1, "x"),
-                    col(2, "y"),
-                    col(3, "z"),
-                    col(5, "target y"),
-                    col(6, "target z"),
-                ],
+                series: {
+                    let mut s = vec![col(1, "x"), col(2, "y"), col(3, "z")];
+                    if r.step_ned_m[0] != 0.0 {
+                        s.push(col(4, "target x"));
+                    }
+                    s.extend([col(5, "target y"), col(6, "target z")]);
+                    s
+                },
             },
             Panel {
                 title: "yaw rate".into(),
@@ -741,6 +758,22 @@ mod tests {
         for bad in [-0.1, 1.5, f64::NAN] {
             let e = takeoff_fraction(bad).unwrap_err().to_string();
             assert!(e.contains("--takeoff-starts"), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_step_is_north_east_and_bounded() {
+        assert_eq!(
+            step_ned_m(&[0.0, 1.0]).unwrap(),
+            propguard_train::eval::PAPER_STEP_NED_M
+        );
+        assert_eq!(
+            step_ned_m(&[-1.0, 0.0]).unwrap(),
+            nalgebra::Vector3::new(-1.0, 0.0, 0.0)
+        );
+        for bad in [&[4.0, 0.0][..], &[f64::NAN, 0.0], &[1.0]] {
+            let e = step_ned_m(bad).unwrap_err().to_string();
+            assert!(e.contains("--step-ne-m"), "{e}");
         }
     }
 
