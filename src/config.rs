@@ -261,6 +261,9 @@ pub struct SupervisorConfig {
     /// with three or four working motors only: the two-motor policy's
     /// horizontal error is an orbit, which an integral makes worse.
     pub horizontal_trim_gain_per_s: f64,
+    /// Integral gain of the horizontal target trim with two working motors
+    /// (1/s; 0 turns it off), on top of the outer loop below.
+    pub two_motor_horizontal_trim_gain_per_s: f64,
     /// Speed limit of the target a policy is shown once a motor is lost
     /// (m/s; 0 turns it off): a jump of the target (`after_fault = follow`)
     /// becomes a ramp (`propguard_core::target_ramp`). A healthy vehicle
@@ -280,6 +283,7 @@ impl SupervisorConfig {
         TargetShaping {
             vertical_trim_gain_per_s: self.trim_gain_per_s,
             horizontal_trim_gain_per_s: self.horizontal_trim_gain_per_s,
+            two_motor_horizontal_trim_gain_per_s: self.two_motor_horizontal_trim_gain_per_s,
             target_speed_m_s: self.target_speed_m_s,
             two_motor_boost: TargetBoost {
                 gain: self.two_motor_error_gain,
@@ -307,6 +311,7 @@ impl Default for SupervisorConfig {
             predict_ms: 10,
             trim_gain_per_s: TargetShaping::DEFAULT.vertical_trim_gain_per_s,
             horizontal_trim_gain_per_s: TargetShaping::DEFAULT.horizontal_trim_gain_per_s,
+            two_motor_horizontal_trim_gain_per_s: TargetShaping::DEFAULT.two_motor_horizontal_trim_gain_per_s,
             target_speed_m_s: TargetShaping::DEFAULT.target_speed_m_s,
             two_motor_error_gain: TargetShaping::DEFAULT.two_motor_boost.gain,
             two_motor_velocity_lead_s: TargetShaping::DEFAULT.two_motor_boost.velocity_lead_s,
@@ -519,6 +524,12 @@ impl FileConfig {
             (
                 "supervisor.horizontal_trim_gain_per_s",
                 s.horizontal_trim_gain_per_s,
+                0.0,
+                2.0,
+            ),
+            (
+                "supervisor.two_motor_horizontal_trim_gain_per_s",
+                s.two_motor_horizontal_trim_gain_per_s,
                 0.0,
                 2.0,
             ),

@@ -18,8 +18,10 @@ pub struct TargetShaping {
     /// Integral gain of the height trim (1/s; 0: none).
     pub vertical_trim_gain_per_s: f64,
     /// Integral gain of the horizontal trim (1/s; 0: none), applied with
-    /// three or four working motors only (see [`crate::target_trim`]).
+    /// three or four working motors (see [`crate::target_trim`]).
     pub horizontal_trim_gain_per_s: f64,
+    /// The same with two working motors, on top of the outer loop.
+    pub two_motor_horizontal_trim_gain_per_s: f64,
     /// Speed limit of the shown target (m/s; 0: none), applied once a
     /// motor is lost only.
     pub target_speed_m_s: f64,
@@ -32,6 +34,7 @@ impl TargetShaping {
     pub const DEFAULT: TargetShaping = TargetShaping {
         vertical_trim_gain_per_s: TargetTrim::DEFAULT_GAIN_PER_S,
         horizontal_trim_gain_per_s: TargetTrim::DEFAULT_HORIZONTAL_GAIN_PER_S,
+        two_motor_horizontal_trim_gain_per_s: TargetTrim::DEFAULT_TWO_MOTOR_HORIZONTAL_GAIN_PER_S,
         target_speed_m_s: TargetRamp::DEFAULT_SPEED_M_S,
         two_motor_boost: TargetBoost {
             gain: TargetBoost::DEFAULT_GAIN,
@@ -43,6 +46,7 @@ impl TargetShaping {
     pub const NONE: TargetShaping = TargetShaping {
         vertical_trim_gain_per_s: 0.0,
         horizontal_trim_gain_per_s: 0.0,
+        two_motor_horizontal_trim_gain_per_s: 0.0,
         target_speed_m_s: 0.0,
         two_motor_boost: TargetBoost::NONE,
     };
@@ -62,7 +66,7 @@ impl ShownTarget {
         let horizontal = if working_motors >= 3 {
             shaping.horizontal_trim_gain_per_s
         } else {
-            0.0
+            shaping.two_motor_horizontal_trim_gain_per_s
         };
         // A healthy vehicle (`engage = always`) follows its autopilot's
         // setpoints at their own speed; the ramp is for a crippled one.
@@ -151,6 +155,18 @@ mod tests {
         let mut four = ShownTarget::new(&shaping, 4);
         four.update(&target, &still, &target, 0.01);
         assert_eq!(four.update(&target, &still, &step, 0.01), step);
+        // Two motors with their own horizontal trim: it adds to the boost.
+        let trimmed = TargetShaping {
+            two_motor_horizontal_trim_gain_per_s: 0.2,
+            ..shaping
+        };
+        let mut two_trimmed = ShownTarget::new(&trimmed, 2);
+        let mut s2t = target;
+        for _ in 0..100 {
+            s2t = two_trimmed.update(&(target + off), &still, &target, 0.01);
+        }
+        let t2t = s2t - target;
+        assert!(t2t.x < t2.x && t2t.y < t2.y && t2t.z == t2.z, "{t2t} vs {t2}");
         for motors in [2, 3] {
             let mut none = ShownTarget::new(&TargetShaping::NONE, motors);
             for _ in 0..100 {

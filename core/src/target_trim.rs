@@ -56,6 +56,10 @@ impl TargetTrim {
     /// (motors 2 and 3); the failure rate unchanged (2.0 / 1.0 %).
     pub const DEFAULT_HORIZONTAL_GAIN_PER_S: f64 = 0.2;
 
+    /// The horizontal gain with two motors, on top of the outer loop of
+    /// [`crate::target_boost`] (measured there).
+    pub const DEFAULT_TWO_MOTOR_HORIZONTAL_GAIN_PER_S: f64 = 0.0;
+
     /// A trim with `horizontal_gain_per_s` on north and east and
     /// `vertical_gain_per_s` on down (0: none).
     pub fn new(horizontal_gain_per_s: f64, vertical_gain_per_s: f64) -> TargetTrim {

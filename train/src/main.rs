@@ -111,6 +111,10 @@ struct EvalCase {
     /// `supervisor.horizontal_trim_gain_per_s`).
     #[arg(long, default_value_t = TargetShaping::DEFAULT.horizontal_trim_gain_per_s)]
     horizontal_trim_gain: f64,
+    /// Integral gain of the horizontal target trim with two motors (1/s; 0
+    /// = none; default: the daemon's `supervisor.two_motor_horizontal_trim_gain_per_s`).
+    #[arg(long, default_value_t = TargetShaping::DEFAULT.two_motor_horizontal_trim_gain_per_s)]
+    two_motor_horizontal_trim_gain: f64,
     /// Speed limit of the target the policy is shown once a motor is lost (m/s; 0 = none;
     /// default: the daemon's `supervisor.target_speed_m_s`).
     #[arg(long, default_value_t = TargetShaping::DEFAULT.target_speed_m_s)]
@@ -131,6 +135,10 @@ impl EvalCase {
         for (flag, v) in [
             ("--trim-gain", self.trim_gain),
             ("--horizontal-trim-gain", self.horizontal_trim_gain),
+            (
+                "--two-motor-horizontal-trim-gain",
+                self.two_motor_horizontal_trim_gain,
+            ),
             ("--target-speed", self.target_speed),
             ("--two-motor-velocity-lead", self.two_motor_velocity_lead),
         ] {
@@ -147,6 +155,7 @@ impl EvalCase {
         Ok(TargetShaping {
             vertical_trim_gain_per_s: self.trim_gain,
             horizontal_trim_gain_per_s: self.horizontal_trim_gain,
+            two_motor_horizontal_trim_gain_per_s: self.two_motor_horizontal_trim_gain,
             target_speed_m_s: self.target_speed,
             two_motor_boost: TargetBoost {
                 gain: self.two_motor_error_gain,
