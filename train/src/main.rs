@@ -65,7 +65,9 @@ enum EvalCommand {
 struct TrackingArgs {
     #[command(flatten)]
     case: EvalCase,
-    /// Seed.
+    /// Seed of the simulator's wind and sensor noise. Both are off in this
+    /// scenario (the policy flies the true state in still air), so the
+    /// flight is the same for every seed; `--step-ne-m` varies it.
     #[arg(long, default_value_t = 1001)]
     seed: u64,
     /// The step at t = 10 s, north,east in metres (the paper's: 0,1). Other
