@@ -13,7 +13,7 @@
 //! `shown error = e + (gain − 1)·clamp(e, ±ERROR_LIMIT_M) − clamp(lead·v, ±LEAD_LIMIT_M)`
 //!
 //! per horizontal axis, where `e` is target − position and `v` the
-//! velocity. Height is left to the trim. Chosen on seeds 3001/3002
+//! velocity. Height is left to the trim. Chosen on seed 3001 and the step flight (which has no random part)
 //! (`propguard-train eval failure-rate|tracking --motors 2
 //! --two-motor-error-gain G --two-motor-velocity-lead L`, the step flown in
 //! each of four directions on both pairs, failure rates over 10 and 60 s):
