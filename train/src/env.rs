@@ -428,12 +428,15 @@ mod tests {
         }
         assert!(env.batch.contact.iter().all(|c| *c == Contact::Airborne));
         let down = vec![-1.0f32; env.len() * 2];
-        let mut failed = 0;
+        let mut failed = vec![false; env.len()];
         for _ in 0..300 {
             env.step(&down, &mut out);
-            failed += out.failed.iter().filter(|f| **f).count();
+            for (seen, now) in failed.iter_mut().zip(&out.failed) {
+                *seen |= *now;
+            }
         }
-        assert!(failed >= env.len(), "only {failed} of {} failed", env.len());
+        let n = failed.iter().filter(|f| **f).count();
+        assert_eq!(n, env.len(), "only {n} of {} came down as failures", env.len());
     }
 
     #[test]
