@@ -81,6 +81,21 @@ pub fn default_target() -> Vector3<f64> {
     Vector3::new(0.0, 0.0, -5.0)
 }
 
+/// Whether `contact` ends a flight that may start on the ground: resting
+/// there before the first lift-off is no failure, any contact after it is.
+/// Marks `airborne_once` while the vehicle flies. The training episodes and
+/// `eval tracking` judge take-offs by this one rule.
+pub fn touched_down(contact: Contact, airborne_once: &mut bool) -> bool {
+    match contact {
+        Contact::Airborne => {
+            *airborne_once = true;
+            false
+        }
+        Contact::Landed => *airborne_once,
+        Contact::Crashed { .. } => true,
+    }
+}
+
 /// What one step of every vehicle gave.
 #[derive(Debug, Clone, Default)]
 pub struct StepOutcome {
@@ -340,14 +355,8 @@ impl RecoveryEnv {
             self.steps[i] += 1;
             let b = self.batch.body(i);
             let err = b.position_ned_m - self.target;
-            let failed = match self.batch.contact[i] {
-                Contact::Airborne => {
-                    self.airborne_once[i] = true;
-                    err.norm() > OUT_OF_BOUNDS_M
-                }
-                Contact::Landed => self.airborne_once[i],
-                Contact::Crashed { .. } => true,
-            };
+            let failed = touched_down(self.batch.contact[i], &mut self.airborne_once[i])
+                || err.norm() > OUT_OF_BOUNDS_M;
             let reward = if failed {
                 CRASH_PENALTY
             } else {

@@ -15,7 +15,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::env::{default_target, initial_state, ActionMap, InitialStates};
+use crate::env::{default_target, initial_state, touched_down, ActionMap, InitialStates};
 
 /// The result of `eval failure-rate` (DESIGN.md's keys).
 #[derive(Debug, Clone, Serialize)]
@@ -307,12 +307,8 @@ pub fn tracking(
         sim.step(&command);
         let s = sim.state();
         trace(sim.time_s(), &s.position_ned_m, &target, s.rate_body_rad_s.z);
-        match sim.contact() {
-            Contact::Airborne => airborne_once = true,
-            Contact::Landed if !airborne_once => {}
-            _ => survived = false,
-        }
-        if !survived {
+        if touched_down(sim.contact(), &mut airborne_once) {
+            survived = false;
             break;
         }
         if sim.time_s() >= step_s {
