@@ -81,6 +81,16 @@ pub fn default_target() -> Vector3<f64> {
     Vector3::new(0.0, 0.0, -5.0)
 }
 
+/// At rest on the ground below `target_ned_m`, level, heading `yaw_rad`:
+/// the start of a take-off (the step scenario's, and training's take-off starts).
+pub fn on_ground_below(target_ned_m: &Vector3<f64>, yaw_rad: f64) -> BodyState {
+    BodyState {
+        position_ned_m: Vector3::new(target_ned_m.x, target_ned_m.y, 0.0),
+        attitude: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw_rad),
+        ..BodyState::on_ground()
+    }
+}
+
 /// Whether `contact` ends a flight that may start on the ground: resting
 /// there before the first lift-off is no failure, any contact after it is.
 /// Marks `airborne_once` while the vehicle flies. The training episodes and
@@ -252,11 +262,7 @@ impl RecoveryEnv {
         let takeoff = self.takeoff_fraction > 0.0 && self.rng.gen_bool(self.takeoff_fraction.min(1.0));
         let mut body = if takeoff {
             let yaw = self.rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
-            BodyState {
-                position_ned_m: Vector3::new(self.target.x, self.target.y, 0.0),
-                attitude: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
-                ..BodyState::on_ground()
-            }
+            on_ground_below(&self.target, yaw)
         } else {
             initial_state(self.initial, &self.target, &self.map, &mut self.rng)
         };

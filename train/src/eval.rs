@@ -15,7 +15,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::env::{default_target, initial_state, touched_down, ActionMap, InitialStates};
+use crate::env::{default_target, initial_state, on_ground_below, touched_down, ActionMap, InitialStates};
 
 /// The result of `eval failure-rate` (DESIGN.md's keys).
 #[derive(Debug, Clone, Serialize)]
@@ -231,6 +231,8 @@ pub fn failure_rate(
 pub struct Tracking {
     /// The step at t = 10 s (m, NED).
     pub step_ned_m: [f64; 3],
+    /// Heading on the ground before the take-off (rad; the paper's flight: 0).
+    pub heading_rad: f64,
     /// Working motors.
     pub motors: usize,
     /// Failed motors.
@@ -247,6 +249,32 @@ pub struct Tracking {
     pub survived: bool,
     /// Error 0–10 s after the step has settled: mean |error| over the last 2 s (m).
     pub final_err_m: f64,
+    /// Where the vehicle was held when the step came: its offset from the
+    /// old target along the step (m; positive: already towards the new
+    /// target). The largest error along the step is at least the step's
+    /// length minus this, so a hold error on the far side shows in full.
+    pub along_step_at_step_m: f64,
+}
+
+/// One flight of the step scenario.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepScenario {
+    /// The step at t = 10 s (m, NED).
+    pub step_ned_m: Vector3<f64>,
+    /// Heading on the ground before the take-off (rad).
+    pub heading_rad: f64,
+    /// Seed of the simulator. Wind and sensor noise are off in this
+    /// scenario, so the flight is the same for every seed.
+    pub seed: u64,
+}
+
+impl StepScenario {
+    /// The paper's flight: facing north, +1 m in Y.
+    pub const PAPER: StepScenario = StepScenario {
+        step_ned_m: PAPER_STEP_NED_M,
+        heading_rad: 0.0,
+        seed: 1001,
+    };
 }
 
 /// The paper's step at t = 10 s: +1 m in Y (east).
@@ -257,26 +285,27 @@ pub const PAPER_STEP_NED_M: Vector3<f64> = Vector3::new(0.0, 1.0, 0.0);
 /// [`PAPER_STEP_NED_M`]); errors are measured from the step to t = 20 s
 /// against the new target. The policy is shown the target shaped by
 /// `shaping` (ramped, trimmed). `trace` receives (t, position, target, yaw rate) each tick.
-#[allow(clippy::too_many_arguments)]
 pub fn tracking(
     airframe: &Airframe,
     health: MotorHealth,
     map: &ActionMap,
     shaping: &TargetShaping,
-    step_ned_m: Vector3<f64>,
-    seed: u64,
+    scenario: &StepScenario,
     act: impl Fn(&[f32]) -> Vec<f32>,
     mut trace: impl FnMut(f64, &Vector3<f64>, &Vector3<f64>, f64),
 ) -> anyhow::Result<Tracking> {
+    let step_ned_m = scenario.step_ned_m;
     let failures = Failure::lost_from_start(health);
     let config = SimConfig {
-        seed,
+        seed: scenario.seed,
         failures,
         ..SimConfig::new(airframe.clone())
     };
     let mut sim = propguard_sitl::Sim::new(config)?;
+    sim.set_state(on_ground_below(&default_target(), scenario.heading_rad));
     let (step_s, end_s) = (10.0, 20.0);
     let mut target = default_target();
+    let mut along_step_at_step_m = f64::NAN;
     let (mut ex, mut ey, mut ez, mut yaw, mut final_sum, mut final_n) =
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0, 0);
     let mut airborne_once = false;
@@ -284,7 +313,9 @@ pub fn tracking(
     let mut survived = true;
     let mut shown = ShownTarget::new(shaping, health.working_count());
     while sim.time_s() < end_s {
-        if sim.time_s() >= step_s {
+        if sim.time_s() >= step_s && along_step_at_step_m.is_nan() {
+            let along = step_ned_m.try_normalize(0.0).unwrap_or_else(Vector3::zeros);
+            along_step_at_step_m = (sim.state().position_ned_m - target).dot(&along);
             target = default_target() + step_ned_m;
         }
         let b = *sim.state();
@@ -325,6 +356,7 @@ pub fn tracking(
     }
     Ok(Tracking {
         step_ned_m: step_ned_m.into(),
+        heading_rad: scenario.heading_rad,
         motors: health.working_count(),
         failed: health.failed().map(|m| m.number()).collect(),
         max_err_x_m: ex,
@@ -337,6 +369,164 @@ pub fn tracking(
         } else {
             f64::NAN
         },
+        along_step_at_step_m,
+    })
+}
+
+/// The tracking targets of the issue (the model-based reference's errors in
+/// the paper's Table 1), per axis X, Y, Z (m), for three and two working motors.
+pub fn tracking_target_m(motors: usize) -> Option<[f64; 3]> {
+    match motors {
+        3 => Some([0.7, 1.5, 0.4]),
+        2 => Some([1.0, 1.0, 0.4]),
+        _ => None,
+    }
+}
+
+/// Smallest, median, 90th percentile and largest of a set of numbers.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct Spread {
+    /// Smallest.
+    pub min: f64,
+    /// Median (the upper one of an even count).
+    pub median: f64,
+    /// 90th percentile (nearest rank).
+    pub p90: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Spread {
+    /// The spread of `values` (NaN everywhere when there are none).
+    pub fn of(values: impl IntoIterator<Item = f64>) -> Spread {
+        let mut v: Vec<f64> = values.into_iter().collect();
+        if v.is_empty() {
+            return Spread {
+                min: f64::NAN,
+                median: f64::NAN,
+                p90: f64::NAN,
+                max: f64::NAN,
+            };
+        }
+        v.sort_by(f64::total_cmp);
+        let rank = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        Spread {
+            min: v[0],
+            median: v[v.len() / 2],
+            p90: rank(0.9),
+            max: v[v.len() - 1],
+        }
+    }
+}
+
+/// The result of `eval tracking --runs N`: the step flight flown from N
+/// take-off headings, stratified over the circle (flight i at
+/// `(i + u)·2π/N`, u uniform from the seed). The paper's flight faces north
+/// only; the hold error the step finds depends on where the take-off's
+/// swing has left the vehicle, and so on the heading. This is the tracking
+/// number that was not tuned on.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackingSpread {
+    /// The step at t = 10 s (m, NED).
+    pub step_ned_m: [f64; 3],
+    /// Working motors.
+    pub motors: usize,
+    /// Failed motors.
+    pub failed: Vec<u8>,
+    /// Flights.
+    pub runs: usize,
+    /// Seed of the headings.
+    pub seed: u64,
+    /// Flights that survived.
+    pub survived: usize,
+    /// The issue's targets per axis (m), if it has some for this motor count.
+    pub target_m: Option<[f64; 3]>,
+    /// Survivors within the target on all three axes.
+    pub within_target: Option<usize>,
+    /// Over the survivors: largest |error| in X after the step (m).
+    pub max_err_x_m: Spread,
+    /// The same in Y.
+    pub max_err_y_m: Spread,
+    /// The same in Z.
+    pub max_err_z_m: Spread,
+    /// The same for the yaw rate (rad/s).
+    pub max_yaw_rate_rad_s: Spread,
+    /// Over the survivors: the hold at the step, along it (m; see [`Tracking`]).
+    pub along_step_at_step_m: Spread,
+    /// Every flight.
+    pub flights: Vec<Tracking>,
+}
+
+/// `runs` headings (rad, in (−π, π]), one in each of `runs` equal sectors
+/// of the circle, where in its sector drawn from `seed`.
+pub fn stratified_headings_rad(runs: usize, seed: u64) -> Vec<f64> {
+    use rand::Rng;
+    use std::f64::consts::{PI, TAU};
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    (0..runs)
+        .map(|i| {
+            let u: f64 = rng.gen();
+            let h = (i as f64 + u) * TAU / runs as f64;
+            if h > PI {
+                h - TAU
+            } else {
+                h
+            }
+        })
+        .collect()
+}
+
+/// Fly the step scenario from `runs` headings (see [`TrackingSpread`]), in parallel.
+#[allow(clippy::too_many_arguments)]
+pub fn tracking_spread(
+    airframe: &Airframe,
+    health: MotorHealth,
+    map: &ActionMap,
+    shaping: &TargetShaping,
+    step_ned_m: Vector3<f64>,
+    runs: usize,
+    seed: u64,
+    act: impl Fn(&[f32]) -> Vec<f32> + Sync,
+) -> anyhow::Result<TrackingSpread> {
+    use rayon::prelude::*;
+    if runs == 0 {
+        anyhow::bail!("a tracking spread needs at least one flight");
+    }
+    let flights = stratified_headings_rad(runs, seed)
+        .par_iter()
+        .map(|&heading_rad| {
+            let scenario = StepScenario {
+                step_ned_m,
+                heading_rad,
+                seed,
+            };
+            tracking(airframe, health, map, shaping, &scenario, &act, |_, _, _, _| {})
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let alive: Vec<&Tracking> = flights.iter().filter(|f| f.survived).collect();
+    let spread = |f: fn(&Tracking) -> f64| Spread::of(alive.iter().map(|t| f(t)));
+    let target_m = tracking_target_m(health.working_count());
+    let within_target = target_m.map(|t| {
+        alive
+            .iter()
+            .filter(|f| f.max_err_x_m <= t[0] && f.max_err_y_m <= t[1] && f.max_err_z_m <= t[2])
+            .count()
+    });
+    Ok(TrackingSpread {
+        step_ned_m: step_ned_m.into(),
+        motors: health.working_count(),
+        failed: health.failed().map(|m| m.number()).collect(),
+        runs,
+        seed,
+        survived: alive.len(),
+        target_m,
+        within_target,
+        max_err_x_m: spread(|t| t.max_err_x_m),
+        max_err_y_m: spread(|t| t.max_err_y_m),
+        max_err_z_m: spread(|t| t.max_err_z_m),
+        max_yaw_rate_rad_s: spread(|t| t.max_yaw_rate_rad_s),
+        along_step_at_step_m: spread(|t| t.along_step_at_step_m),
+        flights,
     })
 }
 
@@ -346,4 +536,50 @@ fn median(v: &mut [f64]) -> f64 {
     }
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_spread_is_min_median_p90_max_and_nan_when_empty() {
+        let s = Spread::of((1..=10).rev().map(f64::from));
+        assert_eq!(
+            s,
+            Spread {
+                min: 1.0,
+                median: 6.0,
+                p90: 9.0,
+                max: 10.0
+            }
+        );
+        let one = Spread::of([0.5]);
+        assert_eq!(
+            one,
+            Spread {
+                min: 0.5,
+                median: 0.5,
+                p90: 0.5,
+                max: 0.5
+            }
+        );
+        let none = Spread::of([]);
+        assert!(none.min.is_nan() && none.median.is_nan() && none.p90.is_nan() && none.max.is_nan());
+    }
+
+    #[test]
+    fn headings_fall_one_in_each_sector_and_follow_the_seed() {
+        use std::f64::consts::{PI, TAU};
+        let runs = 12;
+        let a = stratified_headings_rad(runs, 1001);
+        assert_eq!(a.len(), runs);
+        for (i, h) in a.iter().enumerate() {
+            assert!(*h > -PI && *h <= PI, "{h}");
+            let sector = (h.rem_euclid(TAU) / (TAU / runs as f64)).floor() as usize;
+            assert_eq!(sector, i, "heading {h} of flight {i}");
+        }
+        assert_eq!(a, stratified_headings_rad(runs, 1001));
+        assert_ne!(a, stratified_headings_rad(runs, 1002));
+    }
 }

@@ -65,11 +65,25 @@ enum EvalCommand {
 struct TrackingArgs {
     #[command(flatten)]
     case: EvalCase,
-    /// Seed of the simulator's wind and sensor noise. Both are off in this
-    /// scenario (the policy flies the true state in still air), so the
-    /// flight is the same for every seed; `--step-ne-m` varies it.
+    /// Seed of the take-off headings of `--runs`. A single flight has no
+    /// random part (the policy flies the true state in still air), so it is
+    /// the same for every seed; `--heading-deg` and `--step-ne-m` vary it.
     #[arg(long, default_value_t = 1001)]
     seed: u64,
+    /// Fly this many flights from take-off headings spread over the circle
+    /// (stratified, drawn from `--seed`) and report the spread of the
+    /// errors; 1 = the paper's single flight, facing north.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    runs: u32,
+    /// Heading on the ground before the take-off, one flight (degrees; the
+    /// paper's flight: 0). Reproduces one flight of `--runs`.
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        allow_hyphen_values = true,
+        conflicts_with = "runs"
+    )]
+    heading_deg: f64,
     /// The step at t = 10 s, north,east in metres (the paper's: 0,1). Other
     /// directions show a hold error that the paper's direction hides.
     #[arg(long, value_delimiter = ',', default_values_t = [0.0, 1.0], allow_hyphen_values = true)]
@@ -86,6 +100,15 @@ fn step_ned_m(north_east_m: &[f64]) -> anyhow::Result<nalgebra::Vector3<f64>> {
             Ok(nalgebra::Vector3::new(*n, *e, 0.0))
         }
         other => anyhow::bail!("--step-ne-m takes north,east within 3 m of the target, not {other:?}"),
+    }
+}
+
+/// `--heading-deg` in radians.
+fn heading_rad(degrees: f64) -> anyhow::Result<f64> {
+    if degrees.is_finite() && degrees.abs() <= 360.0 {
+        Ok(degrees.to_radians())
+    } else {
+        anyhow::bail!("--heading-deg takes degrees within ±360, not {degrees}")
     }
 }
 
@@ -569,17 +592,110 @@ fn load_policy(
     Ok(policy)
 }
 
-fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
-    use std::fmt::Write as _;
+/// `eval tracking --runs N`: the spread over take-off headings, JSON + PNG.
+fn eval_tracking_spread(args: &TrackingArgs) -> anyhow::Result<()> {
     let (airframe, health, policy, map) = args.case.resolve()?;
-    let mut csv = String::from("t_s,x_m,y_m,z_m,target_x_m,target_y_m,target_z_m,yaw_rate_rad_s\n");
-    let r = propguard_train::eval::tracking(
+    let r = propguard_train::eval::tracking_spread(
         &airframe,
         health,
         &map,
         &args.case.shaping()?,
         step_ned_m(&args.step_ne_m)?,
+        args.runs as usize,
         args.seed,
+        |o| policy.act(o),
+    )?;
+    let within = match (r.within_target, r.target_m) {
+        (Some(n), Some(t)) => format!(
+            ", {n} of {} within the target {:.1} / {:.1} / {:.1} m",
+            r.survived, t[0], t[1], t[2]
+        ),
+        _ => String::new(),
+    };
+    println!(
+        "tracking spread with {} motors (failed {:?}), step {:?} m NED, {} headings (seed {}): {} survived; \
+         max error median / p90 / max: x {:.2} / {:.2} / {:.2}, y {:.2} / {:.2} / {:.2}, z {:.2} / {:.2} / {:.2} m; \
+         hold along the step at the step {:+.2} to {:+.2} m{within}",
+        r.motors,
+        r.failed,
+        r.step_ned_m,
+        r.runs,
+        r.seed,
+        r.survived,
+        r.max_err_x_m.median,
+        r.max_err_x_m.p90,
+        r.max_err_x_m.max,
+        r.max_err_y_m.median,
+        r.max_err_y_m.p90,
+        r.max_err_y_m.max,
+        r.max_err_z_m.median,
+        r.max_err_z_m.p90,
+        r.max_err_z_m.max,
+        r.along_step_at_step_m.min,
+        r.along_step_at_step_m.max,
+    );
+    let json = serde_json::to_string(&r)?;
+    if let Some(out) = &args.out {
+        std::fs::write(out, format!("{json}\n"))?;
+        let mut by_heading: Vec<&propguard_train::eval::Tracking> =
+            r.flights.iter().filter(|f| f.survived).collect();
+        by_heading.sort_by(|a, b| a.heading_rad.total_cmp(&b.heading_rad));
+        let series = |name: &str, f: fn(&propguard_train::eval::Tracking) -> f64| Series {
+            name: name.into(),
+            points: by_heading
+                .iter()
+                .map(|t| (t.heading_rad.to_degrees(), f(t)))
+                .collect(),
+        };
+        let mut errors = vec![
+            series("max |error| x", |t| t.max_err_x_m),
+            series("max |error| y", |t| t.max_err_y_m),
+            series("max |error| z", |t| t.max_err_z_m),
+            series("hold along the step at the step", |t| t.along_step_at_step_m),
+        ];
+        if let Some(t) = r.target_m {
+            let flat = |name: &str, v: f64| Series {
+                name: name.into(),
+                points: vec![(-180.0, v), (180.0, v)],
+            };
+            errors.push(flat("target x", t[0]));
+            errors.push(flat("target y", t[1]));
+            errors.push(flat("target z", t[2]));
+        }
+        let panels = [Panel {
+            title: format!(
+                "tracking over {} take-off headings, {} motors (failed {:?}), {} of {} survived",
+                r.runs, r.motors, r.failed, r.survived, r.runs
+            ),
+            x_label: "heading before take-off (deg)".into(),
+            y_label: "m".into(),
+            series: errors,
+        }];
+        plot_or_warn(&out.with_extension("png"), &panels);
+    }
+    println!("{json}");
+    Ok(())
+}
+
+fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
+    use std::fmt::Write as _;
+    let heading_rad = heading_rad(args.heading_deg)?;
+    if args.runs > 1 {
+        return eval_tracking_spread(args);
+    }
+    let (airframe, health, policy, map) = args.case.resolve()?;
+    let mut csv = String::from("t_s,x_m,y_m,z_m,target_x_m,target_y_m,target_z_m,yaw_rate_rad_s\n");
+    let scenario = propguard_train::eval::StepScenario {
+        step_ned_m: step_ned_m(&args.step_ne_m)?,
+        heading_rad,
+        seed: args.seed,
+    };
+    let r = propguard_train::eval::tracking(
+        &airframe,
+        health,
+        &map,
+        &args.case.shaping()?,
+        &scenario,
         |o| policy.act(o),
         |t, p, g, w| {
             let _ = writeln!(csv, "{t:.2},{},{},{},{},{},{},{w}", p.x, p.y, p.z, g.x, g.y, g.z);
@@ -786,6 +902,27 @@ mod tests {
             let e = step_ned_m(bad).unwrap_err().to_string();
             assert!(e.contains("--step-ne-m"), "{e}");
         }
+    }
+
+    #[test]
+    fn a_heading_is_bounded_and_one_flight_only() {
+        assert_eq!(heading_rad(-90.0).unwrap(), -std::f64::consts::FRAC_PI_2);
+        for bad in [361.0, f64::NAN, f64::NEG_INFINITY] {
+            let e = heading_rad(bad).unwrap_err().to_string();
+            assert!(e.contains("--heading-deg"), "{e}");
+        }
+        let parse = |extra: &[&str]| {
+            let base = ["propguard-train", "eval", "tracking", "--motors", "2"];
+            Cli::try_parse_from(base.iter().chain(extra))
+        };
+        assert!(parse(&["--runs", "8"]).is_ok());
+        assert!(parse(&["--heading-deg", "-45"]).is_ok());
+        let e = parse(&["--runs", "8", "--heading-deg", "30"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--heading-deg") && e.contains("--runs"), "{e}");
+        let e = parse(&["--runs", "0"]).unwrap_err().to_string();
+        assert!(e.contains("--runs"), "{e}");
     }
 
     #[test]

@@ -47,3 +47,65 @@ fn the_two_motor_policy_flies_a_minute_as_well_as_ten_seconds() {
     );
     assert!(long.failure_rate <= 0.3, "{:?}", long);
 }
+
+/// The step scenario's error along the step starts at the step's length
+/// less where the hold had the vehicle when the step came, so a hold error
+/// on the far side shows in full. From other take-off headings the flight
+/// differs, and every one of them survives.
+#[test]
+fn the_step_error_starts_from_the_hold_and_every_heading_survives() {
+    use propguard_train::eval::{tracking, tracking_spread, StepScenario};
+
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/policy_2.onnx");
+    let policy = PolicyFile::read(&path).expect("committed policy");
+    let airframe = Airframe::paper();
+    let health = MotorHealth::ALL_WORKING
+        .with_failed(Motor::M3)
+        .with_failed(Motor::M4);
+    let map = policy.action_map(&airframe, health).expect("action map");
+    let shaping = TargetShaping::DEFAULT;
+    let spread = tracking_spread(
+        &airframe,
+        health,
+        &map,
+        &shaping,
+        StepScenario::PAPER.step_ned_m,
+        6,
+        1001,
+        |obs| policy.act(obs),
+    )
+    .expect("spread");
+    assert_eq!((spread.runs, spread.survived), (6, 6), "{spread:?}");
+    for f in &spread.flights {
+        // One control period of motion lies between the hold and the first error.
+        assert!(
+            f.max_err_y_m >= 1.0 - f.along_step_at_step_m - 0.01,
+            "heading {}: max error {} with a hold of {} along the step",
+            f.heading_rad,
+            f.max_err_y_m,
+            f.along_step_at_step_m
+        );
+    }
+    let holds: Vec<f64> = spread.flights.iter().map(|f| f.along_step_at_step_m).collect();
+    assert!(
+        spread.along_step_at_step_m.max - spread.along_step_at_step_m.min > 0.01,
+        "the heading changed nothing: {holds:?}"
+    );
+    // A flight of the spread is the single flight from its heading.
+    let first = &spread.flights[0];
+    let single = tracking(
+        &airframe,
+        health,
+        &map,
+        &shaping,
+        &StepScenario {
+            heading_rad: first.heading_rad,
+            ..StepScenario::PAPER
+        },
+        |obs| policy.act(obs),
+        |_, _, _, _| {},
+    )
+    .expect("flight");
+    assert_eq!(single.max_err_y_m, first.max_err_y_m);
+    assert_eq!(single.along_step_at_step_m, first.along_step_at_step_m);
+}
