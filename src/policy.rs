@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use propguard_core::actuation::ActionMap;
+use propguard_core::control::AttitudeError;
 use propguard_core::motors::MotorHealth;
 use propguard_core::observation::{LAYOUT_V1_ID, LAYOUT_V1_LEN};
 use propguard_core::Airframe;
@@ -67,6 +68,8 @@ pub struct PolicyInfo {
     /// Command delay (control periods) the policy was trained with; the
     /// supervisor predicts ahead only for policies trained without one.
     pub action_delay_steps: u32,
+    /// The attitude error of the PD inner loop it was trained with.
+    pub attitude_error: AttitudeError,
     /// Airframe name it was trained on.
     pub airframe: String,
     /// Training commit, if recorded.
@@ -86,6 +89,7 @@ impl PolicyInfo {
                 }
             })?;
         map.action_delay_steps = self.action_delay_steps;
+        map.attitude_error = self.attitude_error;
         Ok(map)
     }
 }
@@ -236,6 +240,11 @@ impl OnnxPolicy {
                 .filter(|d| *d <= 10)
                 .ok_or_else(|| mismatch("action_delay_steps", v, "0..=10 control periods".into()))?,
         };
+        let attitude_error = match get("pd_attitude_error") {
+            None => AttitudeError::RotationVector,
+            Some(v) => AttitudeError::from_name(&v)
+                .ok_or_else(|| mismatch("pd_attitude_error", v, "rotation_vector or tilt".into()))?,
+        };
         let expected_base = airframe.weight_n() / motors as f64;
         if let Some(base) = get("base_thrust_n").and_then(|v| v.parse::<f64>().ok()) {
             if (base - expected_base).abs() > 1e-6 * expected_base.max(1.0) {
@@ -276,6 +285,7 @@ impl OnnxPolicy {
             canonical,
             action_scale_n,
             action_delay_steps,
+            attitude_error,
             airframe: airframe.name.clone(),
             commit,
         };

@@ -234,6 +234,7 @@ fn constant(canonical: MotorHealth) -> Box<dyn PolicyModel> {
         canonical,
         action_scale_n: 2.25,
         action_delay_steps: 0,
+        attitude_error: propguard_core::control::AttitudeError::RotationVector,
         airframe: "paper".into(),
         commit: None,
     }))

@@ -11,7 +11,9 @@
 use nalgebra::{Matrix3, Vector3};
 
 use crate::airframe::Airframe;
-use crate::control::{allot, compose_motor_commands, pd_torque_body_n_m, PdGains, TorqueAllocator};
+use crate::control::{
+    allot, compose_motor_commands, pd_torque_body_n_m, AttitudeError, PdGains, TorqueAllocator,
+};
 use crate::motors::{MotorHealth, MOTOR_COUNT};
 use crate::observation::{ObservationV1, LAYOUT_V1_LEN};
 use crate::symmetry::Symmetry;
@@ -73,6 +75,8 @@ pub struct ActionMap {
     /// Evaluations fly the same delay; a deployment with its own link delay
     /// should not predict ahead for a policy that already expects it.
     pub action_delay_steps: u32,
+    /// The attitude error of the PD inner loop the policy was trained with.
+    pub attitude_error: AttitudeError,
 }
 
 impl ActionMap {
@@ -104,6 +108,7 @@ impl ActionMap {
             base_thrust_n: airframe.weight_n() / health.working_count() as f64,
             action_scale_n,
             action_delay_steps: 0,
+            attitude_error: AttitudeError::RotationVector,
         }
     }
 
@@ -161,7 +166,7 @@ impl ActionMap {
         }
         let r = r_body_to_world;
         let omega_world = r * rate_body_rad_s;
-        let torque = pd_torque_body_n_m(r, &omega_world, &self.gains);
+        let torque = pd_torque_body_n_m(r, &omega_world, &self.gains, self.attitude_error);
         compose_motor_commands(&self.airframe, &base, &torque, &self.allocator)
             .map(|c| c.0)
             .unwrap_or([0.0; MOTOR_COUNT])

@@ -40,14 +40,81 @@ impl PdGains {
     }
 }
 
-/// The paper's PD torque in the body frame (N·m): `kp ⊙ Rᵀq + kd ⊙ Rᵀω`, with
-/// `q` the rotation vector of `R` and `ω` the world-frame angular velocity.
+/// The attitude error the PD inner loop acts on.
+///
+/// The paper's is the rotation vector `q` of `R`: the way back to level
+/// *and facing north*. Its roll/pitch part depends on the heading: a tilt
+/// of 0.1 rad about the body x axis reads (0.10, 0, ·) facing north,
+/// (0.08, 0.08, ·) facing east and (0.00, 0.16, ·) facing south, rotated by
+/// up to 90° and scaled by up to π/2, and it flips sign where the heading
+/// crosses 180°. A vehicle on three or two motors spins (12–32 rad/s), so it
+/// sweeps every heading several times a second and its tilt correction
+/// turns with it. [`AttitudeError::Tilt`] is the tilt alone — the smallest
+/// rotation that levels the body — the same at every heading.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AttitudeError {
+    /// The paper's: the rotation vector of `R` (towards level and north).
+    #[default]
+    RotationVector,
+    /// The tilt alone, no yaw part (for the roll/pitch-only PD of a
+    /// vehicle that has lost a rotor and spins).
+    Tilt,
+}
+
+impl AttitudeError {
+    /// The name in policy metadata and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            AttitudeError::RotationVector => "rotation_vector",
+            AttitudeError::Tilt => "tilt",
+        }
+    }
+
+    /// The error of `name` ([`Self::name`]), if it is one.
+    pub fn from_name(name: &str) -> Option<AttitudeError> {
+        [AttitudeError::RotationVector, AttitudeError::Tilt]
+            .into_iter()
+            .find(|e| e.name() == name)
+    }
+
+    /// This error of `r_body_to_world`, in the body frame (rad).
+    pub fn body_rad(self, r_body_to_world: &Matrix3<f64>) -> Vector3<f64> {
+        match self {
+            AttitudeError::RotationVector => {
+                r_body_to_world.transpose() * rotation_vector_rad(r_body_to_world)
+            }
+            AttitudeError::Tilt => tilt_vector_body_rad(r_body_to_world),
+        }
+    }
+}
+
+/// The smallest rotation taking world down onto the body's z axis, as a
+/// rotation vector in the body frame (rad): no yaw part, and the same at
+/// every heading. Upside down, about the body x axis.
+pub fn tilt_vector_body_rad(r_body_to_world: &Matrix3<f64>) -> Vector3<f64> {
+    let down = Vector3::z();
+    let body_z_world = r_body_to_world.column(2).into_owned();
+    let axis = down.cross(&body_z_world);
+    let angle = down.dot(&body_z_world).clamp(-1.0, 1.0).acos();
+    let axis_world = match axis.try_normalize(1e-12) {
+        Some(a) => a,
+        None if angle > 1.0 => r_body_to_world.column(0).into_owned(),
+        None => return Vector3::zeros(),
+    };
+    r_body_to_world.transpose() * (axis_world * angle)
+}
+
+/// The PD torque in the body frame (N·m): `kp ⊙ e + kd ⊙ Rᵀω`, with `e` the
+/// attitude error of `error` in the body frame (the paper's: `Rᵀq`, `q` the
+/// rotation vector of `R`) and `ω` the world-frame angular velocity.
 pub fn pd_torque_body_n_m(
     r_body_to_world: &Matrix3<f64>,
     omega_world_rad_s: &Vector3<f64>,
     gains: &PdGains,
+    error: AttitudeError,
 ) -> Vector3<f64> {
-    let q_body = r_body_to_world.transpose() * rotation_vector_rad(r_body_to_world);
+    let q_body = error.body_rad(r_body_to_world);
     let w_body = r_body_to_world.transpose() * omega_world_rad_s;
     Vector3::from_fn(|i, _| gains.kp[i] * q_body[i] + gains.kd[i] * w_body[i])
 }
@@ -181,15 +248,56 @@ mod tests {
     }
 
     #[test]
+    fn the_tilt_error_is_the_same_at_every_heading_and_the_rotation_vector_is_not() {
+        let tilt = UnitQuaternion::from_euler_angles(0.1, 0.0, 0.0);
+        let mut paper = Vec::new();
+        for deg in [0.0f64, 45.0, 90.0, 135.0, 170.0, -170.0] {
+            let yaw = UnitQuaternion::from_euler_angles(0.0, 0.0, deg.to_radians());
+            let r = *(yaw * tilt).to_rotation_matrix().matrix();
+            let e = AttitudeError::Tilt.body_rad(&r);
+            assert!((e - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-12, "{deg}°: {e}");
+            paper.push(AttitudeError::RotationVector.body_rad(&r));
+        }
+        // Facing north the two agree; facing south the paper's has turned by ≈ 90°.
+        assert!((paper[0] - Vector3::new(0.1, 0.0, 0.0)).norm() < 1e-12);
+        assert!(paper[4].x.abs() < 0.02 && paper[4].y > 0.14, "{}", paper[4]);
+        // and it flips across 180°.
+        assert!(paper[5].y < -0.14, "{}", paper[5]);
+        // Level is no error; upside down is π about a horizontal body axis.
+        assert_eq!(
+            AttitudeError::Tilt.body_rad(&Matrix3::identity()),
+            Vector3::zeros()
+        );
+        let flipped = *UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.7)
+            .to_rotation_matrix()
+            .matrix();
+        let e = AttitudeError::Tilt.body_rad(&flipped);
+        assert!(
+            (e.norm() - std::f64::consts::PI).abs() < 1e-9 && e.z.abs() < 1e-9,
+            "{e}"
+        );
+        for e in [AttitudeError::RotationVector, AttitudeError::Tilt] {
+            assert_eq!(AttitudeError::from_name(e.name()), Some(e));
+        }
+        assert_eq!(AttitudeError::from_name("quaternion"), None);
+    }
+
+    #[test]
     fn pd_pushes_back_towards_level() {
         let q = UnitQuaternion::from_euler_angles(0.2, 0.0, 0.0);
         let r = *q.to_rotation_matrix().matrix();
-        let t = pd_torque_body_n_m(&r, &Vector3::zeros(), &PdGains::PAPER);
+        let t = pd_torque_body_n_m(
+            &r,
+            &Vector3::zeros(),
+            &PdGains::PAPER,
+            AttitudeError::RotationVector,
+        );
         assert!(t.x < 0.0 && t.y.abs() < 1e-12);
         let t = pd_torque_body_n_m(
             &Matrix3::identity(),
             &Vector3::new(0.0, 1.0, 0.0),
             &PdGains::PAPER,
+            AttitudeError::RotationVector,
         );
         assert!(t.y < 0.0);
     }

@@ -72,6 +72,7 @@ fn info(canonical: MotorHealth) -> PolicyInfo {
         canonical,
         action_scale_n: 2.25,
         action_delay_steps: 0,
+        attitude_error: propguard_core::control::AttitudeError::RotationVector,
         airframe: "paper".into(),
         commit: None,
     }

@@ -310,6 +310,11 @@ impl RecoveryEnv {
         &self.map
     }
 
+    /// Fly the PD inner loop on `error`.
+    pub fn set_attitude_error(&mut self, error: propguard_core::control::AttitudeError) {
+        self.map.attitude_error = error;
+    }
+
     /// Episodes started so far.
     pub fn episodes(&self) -> u64 {
         self.episodes

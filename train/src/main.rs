@@ -355,6 +355,11 @@ struct PolicyArgs {
     /// level and at rest: a take-off, as `eval tracking` flies.
     #[arg(long, default_value_t = 0.0)]
     takeoff_starts: f64,
+    /// The attitude error of the PD inner loop: `rotation_vector` (the
+    /// paper's, towards level and north) or `tilt` (level only, the same
+    /// at every heading; see `core/src/control.rs`).
+    #[arg(long, default_value = "rotation_vector", value_parser = attitude_error)]
+    pd_attitude_error: propguard_core::control::AttitudeError,
     /// No progress bar (logs one line per update instead).
     #[arg(long)]
     quiet: bool,
@@ -367,6 +372,12 @@ fn episode_steps(seconds: f64) -> anyhow::Result<u32> {
         "--episode-s must be 0.1..=120 s, not {seconds}"
     );
     Ok((seconds * 100.0).round() as u32)
+}
+
+/// A `--pd-attitude-error` by name.
+fn attitude_error(name: &str) -> Result<propguard_core::control::AttitudeError, String> {
+    propguard_core::control::AttitudeError::from_name(name)
+        .ok_or_else(|| format!("`{name}` is not rotation_vector or tilt"))
 }
 
 /// A checked `--takeoff-starts`.
@@ -408,6 +419,7 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             action_delay_steps: args.action_delay,
             episode_steps: episode_steps(args.episode_s)?,
             takeoff_fraction: takeoff_fraction(args.takeoff_starts)?,
+            attitude_error: args.pd_attitude_error,
             reward,
             ..PpoConfig::default()
         };

@@ -348,6 +348,11 @@ impl PolicyFile {
                 .parse()
                 .map_err(|_| anyhow::anyhow!("policy metadata action_delay_steps = `{v}`"))?,
         };
+        map.attitude_error = match self.meta("pd_attitude_error") {
+            None => propguard_core::control::AttitudeError::RotationVector,
+            Some(v) => propguard_core::control::AttitudeError::from_name(v)
+                .ok_or_else(|| anyhow::anyhow!("policy metadata pd_attitude_error = `{v}`"))?,
+        };
         Ok(map)
     }
 
@@ -407,6 +412,9 @@ pub fn policy_metadata(
     }
     if agent.action_delay_steps > 0 {
         meta.push(("action_delay_steps".into(), agent.action_delay_steps.to_string()));
+    }
+    if agent.attitude_error != propguard_core::control::AttitudeError::RotationVector {
+        meta.push(("pd_attitude_error".into(), agent.attitude_error.name().into()));
     }
     meta
 }

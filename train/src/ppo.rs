@@ -83,6 +83,9 @@ pub struct PpoConfig {
     /// Share of episodes that start with a take-off from the ground, see [`RecoveryEnv`].
     #[serde(default)]
     pub takeoff_fraction: f64,
+    /// The attitude error of the PD inner loop (the paper's by default).
+    #[serde(default)]
+    pub attitude_error: propguard_core::control::AttitudeError,
 }
 
 fn default_action_scale_fraction() -> f64 {
@@ -115,6 +118,7 @@ impl Default for PpoConfig {
             extra_yaw_rate_rad_s: 0.0,
             action_delay_steps: 0,
             takeoff_fraction: 0.0,
+            attitude_error: propguard_core::control::AttitudeError::RotationVector,
         }
     }
 }
@@ -198,6 +202,10 @@ pub struct Agent {
     /// daemon's round trip); written to the model's metadata at export.
     #[serde(default)]
     pub action_delay_steps: u32,
+    /// The attitude error of the PD inner loop in training; written to the
+    /// model's metadata at export.
+    #[serde(default)]
+    pub attitude_error: propguard_core::control::AttitudeError,
 }
 
 /// Serializable network (sizes + flat parameters).
@@ -387,6 +395,7 @@ fn fresh_agent(airframe: &Airframe, health: MotorHealth, config: &PpoConfig, see
         norm: ObsNorm::new(LAYOUT_V1_LEN),
         action_scale_n: Some(config.action_scale_fraction * airframe.motor_max_thrust_n),
         action_delay_steps: config.action_delay_steps,
+        attitude_error: config.attitude_error,
     }
 }
 
@@ -420,7 +429,10 @@ impl Trainer {
             warm.mlp.sizes,
             [LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k]
         );
-        let action_scale_n = warm.action_map(airframe, health)?.action_scale_n;
+        let warm_map = warm.action_map(airframe, health)?;
+        let action_scale_n = warm_map.action_scale_n;
+        // It goes on flying the inner loop it was trained with.
+        config.attitude_error = warm_map.attitude_error;
         let fresh = fresh_agent(airframe, health, &config, seed);
         let agent = Agent {
             policy: Net::from(&warm.mlp),
@@ -476,6 +488,7 @@ impl Trainer {
         env.extra_yaw_rate_rad_s = config.extra_yaw_rate_rad_s;
         env.action_delay_steps = config.action_delay_steps;
         env.takeoff_fraction = config.takeoff_fraction;
+        env.set_attitude_error(agent.attitude_error);
         env.restart_keeping_clocks();
         let policy_adam = Adam::new(agent.policy.params.len() + agent.log_std.len(), config.lr);
         let value_adam = Adam::new(agent.value.params.len(), config.lr);

@@ -6,10 +6,11 @@
 
 use std::path::{Path, PathBuf};
 
+use propguard_core::control::AttitudeError;
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::Airframe;
 use propguard_train::onnx::{policy_metadata, policy_model, to_bytes, PolicyFile};
-use propguard_train::ppo::{PpoConfig, Trainer};
+use propguard_train::ppo::{Agent, PpoConfig, Trainer};
 use rand::{Rng, SeedableRng};
 
 fn check_dir() -> PathBuf {
@@ -76,6 +77,22 @@ fn exported_policy_equals_the_trainers_network() {
         .fold(0.0f32, f32::max);
     assert!(worst < 1e-5, "worst difference {worst}");
     write_reference(&dir, "smoke_policy_3", &path, &obs, &want, 3);
+
+    // The paper's inner loop is the default and is not written; another is,
+    // and the model flies it wherever it is loaded.
+    assert_eq!(file.meta("pd_attitude_error"), None);
+    let flown = |file: &PolicyFile| file.action_map(&airframe, health).unwrap().attitude_error;
+    assert_eq!(flown(&file), AttitudeError::RotationVector);
+    let tilt = Agent {
+        attitude_error: AttitudeError::Tilt,
+        ..agent.clone()
+    };
+    let meta = policy_metadata(&tilt, &airframe, health, "test", "test");
+    let tilt_path = dir.join("smoke_policy_3_tilt.onnx");
+    std::fs::write(&tilt_path, to_bytes(&policy_model(&tilt, &meta)).unwrap()).unwrap();
+    let tilt_file = PolicyFile::read(&tilt_path).unwrap();
+    assert_eq!(tilt_file.meta("pd_attitude_error"), Some("tilt"));
+    assert_eq!(flown(&tilt_file), AttitudeError::Tilt);
 }
 
 #[test]
