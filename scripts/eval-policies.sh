@@ -27,3 +27,13 @@ done
 for pair in 1,2 3,4; do
   $T eval tracking --motors 2 --failed "$pair" --seed 1002 --out "out/eval/tracking_2_m${pair/,/}.json" | tail -n 2 | head -n 1
 done
+# The same step flown from 64 take-off headings (the single flight above
+# faces north and has no random part, so it is the flight the shaping was
+# tuned on): the spread of the errors, and how many flights meet the target.
+$T eval tracking --motors 4 --runs 64 --seed 1002 --out out/eval/tracking_spread_4.json | tail -n 2 | head -n 1
+for m in 1 2 3 4; do
+  $T eval tracking --motors 3 --failed "$m" --runs 64 --seed 1002 --out "out/eval/tracking_spread_3_m$m.json" | tail -n 2 | head -n 1
+done
+for pair in 1,2 3,4; do
+  $T eval tracking --motors 2 --failed "$pair" --runs 64 --seed 1002 --out "out/eval/tracking_spread_2_m${pair/,/}.json" | tail -n 2 | head -n 1
+done
