@@ -383,12 +383,17 @@ pub fn tracking_target_m(motors: usize) -> Option<[f64; 3]> {
     }
 }
 
+/// The `q` quantile (0..=1) of sorted, non-empty `v` by nearest rank.
+pub fn nearest_rank(v: &[f64], q: f64) -> f64 {
+    v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1]
+}
+
 /// Smallest, median, 90th percentile and largest of a set of numbers.
 #[derive(Debug, Clone, Copy, Serialize, PartialEq)]
 pub struct Spread {
     /// Smallest.
     pub min: f64,
-    /// Median (the upper one of an even count).
+    /// Median (nearest rank: the lower one of an even count).
     pub median: f64,
     /// 90th percentile (nearest rank).
     pub p90: f64,
@@ -409,11 +414,10 @@ impl Spread {
             };
         }
         v.sort_by(f64::total_cmp);
-        let rank = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
         Spread {
             min: v[0],
-            median: v[v.len() / 2],
-            p90: rank(0.9),
+            median: nearest_rank(&v, 0.5),
+            p90: nearest_rank(&v, 0.9),
             max: v[v.len() - 1],
         }
     }
@@ -549,7 +553,7 @@ mod tests {
             s,
             Spread {
                 min: 1.0,
-                median: 6.0,
+                median: 5.0,
                 p90: 9.0,
                 max: 10.0
             }

@@ -350,10 +350,9 @@ impl Stats {
             };
         }
         v.sort_by(f64::total_cmp);
-        let rank = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
         Stats {
-            median: rank(0.5),
-            p95: rank(0.95),
+            median: crate::eval::nearest_rank(&v, 0.5),
+            p95: crate::eval::nearest_rank(&v, 0.95),
             max: v[v.len() - 1],
         }
     }
