@@ -28,6 +28,13 @@
 //! A horizontal integral on top (0.1–0.2 /s) took the 60 s error to
 //! 0.00–0.06 m but the worst step error to 1.08–1.18 m (0.4 /s: 1.45 m):
 //! not used.
+//!
+//! The numbers above are the previous model's (the paper's PD inner loop).
+//! Re-measured for the current one (tilt inner loop, seed 3001, lead 1 s,
+//! failure rates over 60 s M1+M2 / M3+M4): gain 2 → 10.0 / 8.2 %, gain 3
+//! (kept) → 12.2 / 9.4 %, gain 4 → 14.4 / 12.0 % with an oscillating
+//! hold, gain 5 → every flight crashed within 60 s: the loop has a margin
+//! of less than 2× in gain.
 
 use nalgebra::Vector3;
 
