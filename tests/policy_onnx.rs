@@ -8,6 +8,8 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use propguard::policy::{ModelError, OnnxPolicy, PolicyModel};
+use propguard_core::control::AttitudeError;
+use propguard_core::motors::MotorHealth;
 use propguard_core::Airframe;
 
 fn ort() -> bool {
@@ -51,6 +53,24 @@ fn onnx_runtime_matches_the_reference_forward_pass() {
         }
         eprintln!("policy_{motors}: max |ort − reference| = {worst:e}");
         assert!(worst <= 1e-5, "policy_{motors}: {worst}");
+        // The daemon flies the inner loop the policy was trained with.
+        let health = MotorHealth::from_mask(reference.meta("health_mask").unwrap().parse().unwrap()).unwrap();
+        let trained = reference
+            .action_map(&Airframe::paper(), health)
+            .unwrap()
+            .attitude_error;
+        let flown = policy
+            .info()
+            .action_map(&Airframe::paper(), health)
+            .unwrap()
+            .attitude_error;
+        assert_eq!(flown, trained, "policy_{motors}");
+        let want = if motors == 2 {
+            AttitudeError::Tilt
+        } else {
+            AttitudeError::RotationVector
+        };
+        assert_eq!(flown, want, "policy_{motors}");
     }
 }
 
