@@ -152,4 +152,12 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
         .with_failed(Motor::M1)
         .with_failed(Motor::M2);
     assert!(Trainer::warm_start(&airframe, two, PpoConfig::default(), 3, &warm).is_err());
+
+    // A warm start goes on flying the inner loop its model was trained with.
+    let warm_2 =
+        PolicyFile::read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/policy_2.onnx")).unwrap();
+    let t = Trainer::warm_start(&airframe, two, PpoConfig::default(), 3, &warm_2).unwrap();
+    assert_eq!(t.agent.attitude_error, AttitudeError::Tilt);
+    assert_eq!(t.config.attitude_error, AttitudeError::Tilt);
+    assert_eq!(trainer.agent.attitude_error, AttitudeError::RotationVector);
 }
