@@ -240,11 +240,14 @@ impl OnnxPolicy {
                 .filter(|d| *d <= 10)
                 .ok_or_else(|| mismatch("action_delay_steps", v, "0..=10 control periods".into()))?,
         };
-        let attitude_error = match get("pd_attitude_error") {
-            None => AttitudeError::RotationVector,
-            Some(v) => AttitudeError::from_name(&v)
-                .ok_or_else(|| mismatch("pd_attitude_error", v, "rotation_vector or tilt".into()))?,
-        };
+        let named = get(AttitudeError::METADATA_KEY);
+        let attitude_error = AttitudeError::from_metadata(named.as_deref()).ok_or_else(|| {
+            mismatch(
+                AttitudeError::METADATA_KEY,
+                named.unwrap_or_default(),
+                "rotation_vector or tilt".into(),
+            )
+        })?;
         let expected_base = airframe.weight_n() / motors as f64;
         if let Some(base) = get("base_thrust_n").and_then(|v| v.parse::<f64>().ok()) {
             if (base - expected_base).abs() > 1e-6 * expected_base.max(1.0) {

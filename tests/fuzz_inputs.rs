@@ -280,9 +280,10 @@ fn reference_policy(motors: usize) -> Box<dyn PolicyModel> {
         canonical: MotorHealth::from_mask(meta("health_mask").parse().unwrap()).unwrap(),
         action_scale_n: meta("action_scale_n").parse().unwrap(),
         action_delay_steps: file.meta("action_delay_steps").map_or(0, |v| v.parse().unwrap()),
-        attitude_error: file.meta("pd_attitude_error").map_or(Default::default(), |v| {
-            propguard_core::control::AttitudeError::from_name(v).unwrap()
-        }),
+        attitude_error: propguard_core::control::AttitudeError::from_metadata(
+            file.meta(propguard_core::control::AttitudeError::METADATA_KEY),
+        )
+        .unwrap(),
         airframe: meta("airframe").into(),
         commit: None,
     };

@@ -71,6 +71,16 @@ impl AttitudeError {
         }
     }
 
+    /// The policy-metadata key that names a model's error; written only
+    /// when it is not the paper's, so older models have none.
+    pub const METADATA_KEY: &'static str = "pd_attitude_error";
+
+    /// The error a model's metadata value under [`Self::METADATA_KEY`]
+    /// names: none is the paper's; a value that names none is `None`.
+    pub fn from_metadata(value: Option<&str>) -> Option<AttitudeError> {
+        value.map_or(Some(AttitudeError::RotationVector), AttitudeError::from_name)
+    }
+
     /// The error of `name` ([`Self::name`]), if it is one.
     pub fn from_name(name: &str) -> Option<AttitudeError> {
         [AttitudeError::RotationVector, AttitudeError::Tilt]
@@ -280,6 +290,15 @@ mod tests {
             assert_eq!(AttitudeError::from_name(e.name()), Some(e));
         }
         assert_eq!(AttitudeError::from_name("quaternion"), None);
+        assert_eq!(
+            AttitudeError::from_metadata(None),
+            Some(AttitudeError::RotationVector)
+        );
+        assert_eq!(
+            AttitudeError::from_metadata(Some("tilt")),
+            Some(AttitudeError::Tilt)
+        );
+        assert_eq!(AttitudeError::from_metadata(Some("quaternion")), None);
     }
 
     #[test]

@@ -348,11 +348,10 @@ impl PolicyFile {
                 .parse()
                 .map_err(|_| anyhow::anyhow!("policy metadata action_delay_steps = `{v}`"))?,
         };
-        map.attitude_error = match self.meta("pd_attitude_error") {
-            None => propguard_core::control::AttitudeError::RotationVector,
-            Some(v) => propguard_core::control::AttitudeError::from_name(v)
-                .ok_or_else(|| anyhow::anyhow!("policy metadata pd_attitude_error = `{v}`"))?,
-        };
+        let key = propguard_core::control::AttitudeError::METADATA_KEY;
+        let named = self.meta(key);
+        map.attitude_error = propguard_core::control::AttitudeError::from_metadata(named)
+            .ok_or_else(|| anyhow::anyhow!("policy metadata {key} = `{}`", named.unwrap_or_default()))?;
         Ok(map)
     }
 
@@ -414,7 +413,10 @@ pub fn policy_metadata(
         meta.push(("action_delay_steps".into(), agent.action_delay_steps.to_string()));
     }
     if agent.attitude_error != propguard_core::control::AttitudeError::RotationVector {
-        meta.push(("pd_attitude_error".into(), agent.attitude_error.name().into()));
+        meta.push((
+            propguard_core::control::AttitudeError::METADATA_KEY.into(),
+            agent.attitude_error.name().into(),
+        ));
     }
     meta
 }
