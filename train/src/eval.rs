@@ -305,7 +305,8 @@ pub fn tracking(
     sim.set_state(on_ground_below(&default_target(), scenario.heading_rad));
     let (step_s, end_s) = (10.0, 20.0);
     let mut target = default_target();
-    let mut along_step_at_step_m = f64::NAN;
+    let along_step = step_ned_m.try_normalize(0.0).unwrap_or_else(Vector3::zeros);
+    let mut along_step_at_step_m: Option<f64> = None;
     let (mut ex, mut ey, mut ez, mut yaw, mut final_sum, mut final_n) =
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0, 0);
     let mut airborne_once = false;
@@ -313,9 +314,8 @@ pub fn tracking(
     let mut survived = true;
     let mut shown = ShownTarget::new(shaping, health.working_count());
     while sim.time_s() < end_s {
-        if sim.time_s() >= step_s && along_step_at_step_m.is_nan() {
-            let along = step_ned_m.try_normalize(0.0).unwrap_or_else(Vector3::zeros);
-            along_step_at_step_m = (sim.state().position_ned_m - target).dot(&along);
+        if sim.time_s() >= step_s && along_step_at_step_m.is_none() {
+            along_step_at_step_m = Some((sim.state().position_ned_m - target).dot(&along_step));
             target = default_target() + step_ned_m;
         }
         let b = *sim.state();
@@ -369,7 +369,7 @@ pub fn tracking(
         } else {
             f64::NAN
         },
-        along_step_at_step_m,
+        along_step_at_step_m: along_step_at_step_m.unwrap_or(f64::NAN),
     })
 }
 

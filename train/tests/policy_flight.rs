@@ -6,21 +6,26 @@
 
 use std::path::Path;
 
+use propguard_core::actuation::ActionMap;
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::shown_target::TargetShaping;
 use propguard_core::Airframe;
 use propguard_train::eval::failure_rate;
 use propguard_train::onnx::PolicyFile;
 
-#[test]
-fn the_two_motor_policy_flies_a_minute_as_well_as_ten_seconds() {
+/// The committed two-motor policy on the paper airframe, flying with `a` and `b` lost.
+fn committed_two_motor(a: Motor, b: Motor) -> (PolicyFile, Airframe, MotorHealth, ActionMap) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/policy_2.onnx");
     let policy = PolicyFile::read(&path).expect("committed policy");
     let airframe = Airframe::paper();
-    let health = MotorHealth::ALL_WORKING
-        .with_failed(Motor::M1)
-        .with_failed(Motor::M2);
+    let health = MotorHealth::ALL_WORKING.with_failed(a).with_failed(b);
     let map = policy.action_map(&airframe, health).expect("action map");
+    (policy, airframe, health, map)
+}
+
+#[test]
+fn the_two_motor_policy_flies_a_minute_as_well_as_ten_seconds() {
+    let (policy, airframe, health, map) = committed_two_motor(Motor::M1, Motor::M2);
     let flown = |flight_s: f64| {
         failure_rate(
             &airframe,
@@ -56,13 +61,7 @@ fn the_two_motor_policy_flies_a_minute_as_well_as_ten_seconds() {
 fn the_step_error_starts_from_the_hold_and_every_heading_survives() {
     use propguard_train::eval::{tracking, tracking_spread, StepScenario};
 
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/policy_2.onnx");
-    let policy = PolicyFile::read(&path).expect("committed policy");
-    let airframe = Airframe::paper();
-    let health = MotorHealth::ALL_WORKING
-        .with_failed(Motor::M3)
-        .with_failed(Motor::M4);
-    let map = policy.action_map(&airframe, health).expect("action map");
+    let (policy, airframe, health, map) = committed_two_motor(Motor::M3, Motor::M4);
     let shaping = TargetShaping::DEFAULT;
     let spread = tracking_spread(
         &airframe,
