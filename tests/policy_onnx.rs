@@ -65,10 +65,12 @@ fn onnx_runtime_matches_the_reference_forward_pass() {
             .unwrap()
             .attitude_error;
         assert_eq!(flown, trained, "policy_{motors}");
-        let want = if motors == 2 {
-            AttitudeError::Tilt
-        } else {
+        // The two- and four-motor policies were trained on the tilt alone; the
+        // three-motor one on the paper's rotation vector (the cards say why).
+        let want = if motors == 3 {
             AttitudeError::RotationVector
+        } else {
+            AttitudeError::Tilt
         };
         assert_eq!(flown, want, "policy_{motors}");
     }
