@@ -34,7 +34,9 @@
 //! failure rates over 60 s M1+M2 / M3+M4): gain 2 → 10.0 / 8.2 %, gain 3
 //! (kept) → 12.2 / 9.4 %, gain 4 → 14.4 / 12.0 % with an oscillating
 //! hold, gain 5 → every flight crashed within 60 s: the loop has a margin
-//! of less than 2× in gain.
+//! of less than 2× in gain. A horizontal integral on top now makes the
+//! long hold oscillate: at 0.3 /s the survivors' median error at 60 s is
+//! 0.41 m instead of 0.06 m (M1+M2, seed 3001), so it stays off.
 
 use nalgebra::Vector3;
 
