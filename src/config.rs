@@ -133,7 +133,9 @@ pub struct LinkConfig {
     /// autopilot answering only its last peer (PX4 udp server mode, the SITL)
     /// streams to us again.
     pub reclaim_after_ms: u64,
-    /// Telemetry rate requested with MAV_CMD_SET_MESSAGE_INTERVAL (Hz).
+    /// Telemetry rate requested with MAV_CMD_SET_MESSAGE_INTERVAL (Hz). The
+    /// daemon ticks once per attitude sample, so every policy and LSTM
+    /// detector it loads must have been trained at this rate (their `dt_s`).
     pub stream_hz: f64,
     /// Which autopilot: `auto` (from its HEARTBEAT), `px4` or `ardupilot`.
     pub autopilot: AutopilotKind,

@@ -54,6 +54,23 @@ pub enum RunError {
     Io(#[from] std::io::Error),
 }
 
+/// A model trained on one row (or one control step) per `dt_s` must be
+/// flown at that rate: the daemon ticks once per attitude sample, so its
+/// period is the stream's.
+fn check_stream_period(path: &std::path::Path, dt_s: f64, stream_hz: f64) -> Result<(), RunError> {
+    let period_s = 1.0 / stream_hz;
+    if (period_s - dt_s).abs() > 1e-6 {
+        return Err(policy::mismatch(
+            path,
+            "dt_s",
+            format!("{dt_s} s"),
+            format!("{period_s} s, one tick per sample at link.stream_hz = {stream_hz}"),
+        )
+        .into());
+    }
+    Ok(())
+}
+
 /// Build the decision core of `config`: loads and checks every model.
 pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
     let policies = match config.supervisor.engage {
@@ -61,6 +78,13 @@ pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
         config::EngageMode::Never => policy::Policies::default(),
         e => policy::Policies::load(&config.models, &config.airframe, e == config::EngageMode::Always)?,
     };
+    for policy in [&policies.four, &policies.three, &policies.two]
+        .into_iter()
+        .flatten()
+    {
+        let info = policy.info();
+        check_stream_period(&info.path, info.dt_s, config.link.stream_hz)?;
+    }
     let s = &config.supervisor;
     let residual = || {
         let r = core::detector::Residual::new(
@@ -144,16 +168,7 @@ fn load_lstm(
         let path = config.models.detector_path(stage);
         let model = detector_model::OnnxDetector::load(&path, stage, &config.airframe)?;
         let info = model.info().clone();
-        // The daemon ticks once per attitude sample: its rows come at the stream rate.
-        let stream_period_s = 1.0 / config.link.stream_hz;
-        if (stream_period_s - info.dt_s).abs() > 1e-6 {
-            return Err(RunError::Detector(format!(
-                "{}: trained on rows every {} s, but link.stream_hz = {} gives one every {stream_period_s} s",
-                path.display(),
-                info.dt_s,
-                config.link.stream_hz
-            )));
-        }
+        check_stream_period(&path, info.dt_s, config.link.stream_hz)?;
         tracing::info!(path = %path.display(), stage, steps = info.steps, layout = info.layout.id(),
             threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
         WindowDetector::new(model, info.layout, info.steps, info.dt_s, watch, info.debounce)

@@ -70,6 +70,8 @@ pub struct PolicyInfo {
     pub action_delay_steps: u32,
     /// The attitude error of the PD inner loop it was trained with.
     pub attitude_error: AttitudeError,
+    /// The control period it was trained at (s): it must be flown at that rate.
+    pub dt_s: f64,
     /// Airframe name it was trained on.
     pub airframe: String,
     /// Training commit, if recorded.
@@ -240,6 +242,16 @@ impl OnnxPolicy {
                 .filter(|d| *d <= 10)
                 .ok_or_else(|| mismatch("action_delay_steps", v, "0..=10 control periods".into()))?,
         };
+        let dt_s = get("dt_s")
+            .and_then(|v| v.parse::<f64>().ok())
+            .filter(|v| v.is_finite() && *v > 0.0)
+            .ok_or_else(|| {
+                mismatch(
+                    "dt_s",
+                    get("dt_s").unwrap_or_else(|| "missing".into()),
+                    "the control period in seconds".into(),
+                )
+            })?;
         let named = get(AttitudeError::METADATA_KEY);
         let attitude_error = AttitudeError::from_metadata(named.as_deref()).ok_or_else(|| {
             mismatch(
@@ -289,6 +301,7 @@ impl OnnxPolicy {
             action_scale_n,
             action_delay_steps,
             attitude_error,
+            dt_s,
             airframe: airframe.name.clone(),
             commit,
         };

@@ -247,13 +247,19 @@ fn the_daemon_refuses_a_telemetry_rate_its_detectors_were_not_trained_at() {
     let mut config = propguard::config::Config::for_airframe("paper").expect("config");
     config.models.dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx");
     config.supervisor.detector = propguard::config::DetectorKind::Lstm;
+    // Detect-only: no policy is loaded, so the detector's own check speaks
+    // (tests/policy_onnx.rs has the policies').
+    config.supervisor.engage = propguard::config::EngageMode::Never;
     // One window row per attitude sample: at 50 Hz a 100-row window would span 2 s, not 1.
     config.link.stream_hz = 50.0;
     let Err(err) = propguard::build_core(&config) else {
         panic!("a 50 Hz stream was accepted")
     };
     let err = err.to_string();
-    assert!(err.contains("link.stream_hz") && err.contains("0.01 s"), "{err}");
+    assert!(
+        err.contains("detector_4to3.onnx") && err.contains("link.stream_hz") && err.contains("0.01 s"),
+        "{err}"
+    );
     config.link.stream_hz = 100.0;
     assert!(propguard::build_core(&config).is_ok());
 }

@@ -284,6 +284,7 @@ fn reference_policy(motors: usize) -> Box<dyn PolicyModel> {
             file.meta(propguard_core::control::AttitudeError::METADATA_KEY),
         )
         .unwrap(),
+        dt_s: meta("dt_s").parse().unwrap(),
         airframe: meta("airframe").into(),
         commit: None,
     };

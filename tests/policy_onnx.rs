@@ -77,6 +77,36 @@ fn onnx_runtime_matches_the_reference_forward_pass() {
 }
 
 #[test]
+fn the_daemon_refuses_a_telemetry_rate_its_policies_were_not_trained_at() {
+    if !ort() {
+        return;
+    }
+    let mut config = propguard::config::Config::for_airframe("paper").expect("config");
+    config.models.dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx");
+    // The daemon runs a policy once per attitude sample: at 50 Hz a policy
+    // trained at 100 Hz would fly its PD inner loop and its own feedback at
+    // half the rate it learned.
+    config.link.stream_hz = 50.0;
+    let Err(err) = propguard::build_core(&config) else {
+        panic!("a 50 Hz stream was accepted")
+    };
+    // Every policy present is loaded; the first checked is named.
+    let err = err.to_string();
+    assert!(
+        err.contains("policy_4.onnx")
+            && err.contains("`dt_s` is 0.01 s")
+            && err.contains("link.stream_hz = 50"),
+        "{err}"
+    );
+    // Detect-only loads no policy, and the residual detector takes any rate.
+    config.supervisor.engage = propguard::config::EngageMode::Never;
+    assert!(propguard::build_core(&config).is_ok());
+    config.supervisor.engage = propguard::config::EngageMode::OnFault;
+    config.link.stream_hz = 100.0;
+    assert!(propguard::build_core(&config).is_ok());
+}
+
+#[test]
 fn models_that_do_not_fit_are_refused_naming_the_field() {
     if !ort() {
         return;

@@ -73,6 +73,7 @@ fn info(canonical: MotorHealth) -> PolicyInfo {
         action_scale_n: 2.25,
         action_delay_steps: 0,
         attitude_error: propguard_core::control::AttitudeError::RotationVector,
+        dt_s: 0.01,
         airframe: "paper".into(),
         commit: None,
     }
