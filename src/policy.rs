@@ -5,7 +5,9 @@
 //! `obs [N,18]` (layout v1, physical units; normalization is in the graph),
 //! output `action [N,k]`, metadata `kind = policy`, `observation_layout = v1`,
 //! `motors = k`, `health_mask` (the canonical failure it was trained for),
-//! `airframe`, `action_scale_n`, `base_thrust_n`. [`OnnxPolicy::load`]
+//! `airframe`, `action_scale_n`, `base_thrust_n`, `dt_s` (the control period;
+//! the daemon checks it against `link.stream_hz`), and optionally
+//! `action_delay_steps` and `pd_attitude_error`. [`OnnxPolicy::load`]
 //! refuses a file whose shapes or metadata disagree with what the daemon
 //! expects, with an error naming the field — before any MAVLink traffic.
 
@@ -224,16 +226,14 @@ impl OnnxPolicy {
                     format!("a mask with {motors} working motors"),
                 )
             })?;
-        let action_scale_n = get("action_scale_n")
-            .and_then(|v| v.parse::<f64>().ok())
-            .filter(|v| v.is_finite() && *v > 0.0)
-            .ok_or_else(|| {
-                mismatch(
-                    "action_scale_n",
-                    get("action_scale_n").unwrap_or_else(|| "missing".into()),
-                    "a positive number".into(),
-                )
-            })?;
+        let positive = |key: &str, what: &str| {
+            get(key)
+                .and_then(|v| v.parse::<f64>().ok())
+                .filter(|v| v.is_finite() && *v > 0.0)
+                .ok_or_else(|| mismatch(key, get(key).unwrap_or_else(|| "missing".into()), what.into()))
+        };
+        let action_scale_n = positive("action_scale_n", "a positive number")?;
+        let dt_s = positive("dt_s", "the control period in seconds")?;
         let action_delay_steps = match get("action_delay_steps") {
             None => 0,
             Some(v) => v
@@ -242,16 +242,6 @@ impl OnnxPolicy {
                 .filter(|d| *d <= 10)
                 .ok_or_else(|| mismatch("action_delay_steps", v, "0..=10 control periods".into()))?,
         };
-        let dt_s = get("dt_s")
-            .and_then(|v| v.parse::<f64>().ok())
-            .filter(|v| v.is_finite() && *v > 0.0)
-            .ok_or_else(|| {
-                mismatch(
-                    "dt_s",
-                    get("dt_s").unwrap_or_else(|| "missing".into()),
-                    "the control period in seconds".into(),
-                )
-            })?;
         let named = get(AttitudeError::METADATA_KEY);
         let attitude_error = AttitudeError::from_metadata(named.as_deref()).ok_or_else(|| {
             mismatch(

@@ -128,4 +128,38 @@ fn models_that_do_not_fit_are_refused_naming_the_field() {
     let err = OnnxPolicy::load(&garbage, 3, &Airframe::paper()).unwrap_err();
     let _ = std::fs::remove_file(&garbage);
     assert!(matches!(err, ModelError::File { .. }), "{err}");
+
+    // The control period is required: the committed policy_3, its `dt_s`
+    // removed or not a period, is refused naming it.
+    use propguard_train::onnx::{policy_metadata, policy_model, to_bytes, PolicyFile};
+    use propguard_train::ppo::{PpoConfig, Trainer};
+    let health = MotorHealth::ALL_WORKING.with_failed(propguard_core::motors::Motor::M1);
+    let warm = PolicyFile::read(&model(3)).unwrap();
+    let agent = Trainer::warm_start(&Airframe::paper(), health, PpoConfig::default(), 1, &warm)
+        .unwrap()
+        .agent;
+    let meta = policy_metadata(&agent, &Airframe::paper(), health, "test", "test");
+    assert!(meta.iter().any(|(k, v)| k == "dt_s" && v == "0.01"), "{meta:?}");
+    let edited = std::env::temp_dir().join(format!("propguard-dt-{}.onnx", std::process::id()));
+    for dt in [None, Some("0"), Some("fast")] {
+        let meta: Vec<(String, String)> = meta
+            .iter()
+            .filter_map(|(k, v)| match (k.as_str(), dt) {
+                ("dt_s", None) => None,
+                ("dt_s", Some(d)) => Some((k.clone(), d.to_string())),
+                _ => Some((k.clone(), v.clone())),
+            })
+            .collect();
+        std::fs::write(&edited, to_bytes(&policy_model(&agent, &meta)).unwrap()).unwrap();
+        let err = OnnxPolicy::load(&edited, 3, &Airframe::paper()).unwrap_err();
+        assert!(
+            matches!(&err, ModelError::Mismatch { field, .. } if field == "dt_s"),
+            "{dt:?}: {err}"
+        );
+    }
+    // Unedited, the same file loads.
+    std::fs::write(&edited, to_bytes(&policy_model(&agent, &meta)).unwrap()).unwrap();
+    let loaded = OnnxPolicy::load(&edited, 3, &Airframe::paper());
+    let _ = std::fs::remove_file(&edited);
+    assert_eq!(loaded.expect("the unedited file").info().dt_s, 0.01);
 }
