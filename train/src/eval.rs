@@ -534,17 +534,29 @@ pub fn tracking_spread(
     })
 }
 
+/// The median by nearest rank (the lower one of an even count, as
+/// [`Spread`]'s), NaN when empty.
 fn median(v: &mut [f64]) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
     v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+    nearest_rank(v, 0.5)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_failure_rate_median_is_the_spread_median() {
+        assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), 2.0);
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert!(median(&mut []).is_nan());
+        let mut v = [0.3, 0.1, 0.4, 0.2, 0.9, 0.5];
+        let m = median(&mut v);
+        assert_eq!(m, Spread::of(v).median);
+    }
 
     #[test]
     fn a_spread_is_min_median_p90_max_and_nan_when_empty() {
