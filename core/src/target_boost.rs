@@ -34,9 +34,19 @@
 //! failure rates over 60 s M1+M2 / M3+M4): gain 2 → 10.0 / 8.2 %, gain 3
 //! (kept) → 12.2 / 9.4 %, gain 4 → 14.4 / 12.0 % with an oscillating
 //! hold, gain 5 → every flight crashed within 60 s: the loop has a margin
-//! of less than 2× in gain. A horizontal integral on top now makes the
+//! of less than 2× in gain. With that lead, a horizontal integral on top makes the
 //! long hold oscillate: at 0.3 /s the survivors' median error at 60 s is
 //! 0.41 m instead of 0.06 m (M1+M2, seed 3001), so it stays off.
+//!
+//! The lead is 1.5 s since the same model flew a slow orbit with 1 s: from
+//! ≈ 70 s on, ≈ 0.25 m across and ≈ 160 s a turn, so the survivors' median
+//! error over the paper's starts was 0.05 m at 60 s and 0.24 m at 120 s.
+//! Without the outer loop there is no orbit (a steady 0.12 m offset), so it
+//! is the loop's; more lead damps it (seed 3001, M1+M2 / M3+M4, failed of
+//! 500 at 10 s and the error at 120 s, then the worst Y of 32 step
+//! headings): lead 1 → 61 / 46, 0.24 / 0.22 m, 0.96 / 1.12 m; **1.5 → 61 /
+//! 47, 0.04 / 0.04 m, 0.93 / 1.11 m**; 2 → 61 / 47, 0.04 / 0.04 m, 0.93 /
+//! 1.10 m; gain 2.5 with lead 1 → 53 / 46, 0.05 / 0.05 m, 0.90 / 1.13 m.
 
 use nalgebra::Vector3;
 
@@ -52,8 +62,8 @@ pub struct TargetBoost {
 impl TargetBoost {
     /// The gain the two-motor policy is evaluated and flown with.
     pub const DEFAULT_GAIN: f64 = 3.0;
-    /// The velocity lead it is evaluated and flown with (s).
-    pub const DEFAULT_VELOCITY_LEAD_S: f64 = 1.0;
+    /// The velocity lead it is evaluated and flown with (s; see the module doc).
+    pub const DEFAULT_VELOCITY_LEAD_S: f64 = 1.5;
     /// The part of the error that is boosted, per axis (m).
     pub const ERROR_LIMIT_M: f64 = 0.3;
     /// The largest shift the velocity lead makes, per axis (m).
