@@ -98,7 +98,8 @@ fn the_daemon_refuses_a_telemetry_rate_its_policies_were_not_trained_at() {
             && err.contains("link.stream_hz = 50"),
         "{err}"
     );
-    // Detect-only loads no policy, and the residual detector takes any rate.
+    // Detect-only loads no policy, and the residual detector records no
+    // trained rate to check.
     config.supervisor.engage = propguard::config::EngageMode::Never;
     assert!(propguard::build_core(&config).is_ok());
     config.supervisor.engage = propguard::config::EngageMode::OnFault;
