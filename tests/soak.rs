@@ -26,10 +26,11 @@ use propguard::RunReport;
 use propguard_core::motors::Motor;
 use propguard_sitl::server::Summary;
 use propguard_sitl::Failure;
-// Vehicle seconds of the first position setpoint and between two: the
-// trainer's `--setpoints soak` flies the same timing.
+// Vehicle seconds of the first position setpoint and between two, and the
+// box they are drawn from: the trainer's `--setpoints soak` flies the same.
 use propguard_train::detection::flights::{
-    SOAK_FIRST_SETPOINT_S as FIRST_MANOEUVRE_S, SOAK_SETPOINT_EVERY_S as MANOEUVRE_EVERY_S,
+    GCS_SETPOINT_BOX_NED_M, SOAK_FIRST_SETPOINT_S as FIRST_MANOEUVRE_S,
+    SOAK_SETPOINT_EVERY_S as MANOEUVRE_EVERY_S,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -100,11 +101,9 @@ fn fly(seed: u64, duration_s: f64, failures: Vec<Failure>, detector: DetectorKin
             }
             // Manoeuvres only while the flight controller flies (the daemon holds its own target).
             if t >= next_manoeuvre_s && t + 1.0 < first_failure_s {
-                let (x, y, z) = (
-                    rng.gen_range(-3.0..3.0f32),
-                    rng.gen_range(-3.0..3.0f32),
-                    rng.gen_range(-7.0..-3.0f32),
-                );
+                // Drawn in f32, as the setpoint message carries them.
+                let [n, e, d] = GCS_SETPOINT_BOX_NED_M.map(|(lo, hi)| lo as f32..hi as f32);
+                let (x, y, z) = (rng.gen_range(n), rng.gen_range(e), rng.gen_range(d));
                 for _ in 0..3 {
                     gcs.send(&setpoint(x, y, z)).await.expect("setpoint");
                 }

@@ -118,6 +118,10 @@ pub struct Scenario {
 pub const SOAK_FIRST_SETPOINT_S: f64 = 15.0;
 /// … and between two (s).
 pub const SOAK_SETPOINT_EVERY_S: f64 = 20.0;
+/// [`Setpoints::Gcs`], [`Setpoints::Soak`] and tests/soak.rs: the box a
+/// ground station's setpoints are drawn from, uniformly per axis (north,
+/// east, down; m).
+pub const GCS_SETPOINT_BOX_NED_M: [(f64, f64); 3] = [(-3.0, 3.0), (-3.0, 3.0), (-7.0, -3.0)];
 
 /// The manoeuvres of an FC flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
@@ -460,10 +464,11 @@ impl Scenario {
                             target.y += 1.0;
                             next_s = f64::INFINITY;
                         } else if self.setpoints != Setpoints::Steps {
+                            let [n, e, d] = GCS_SETPOINT_BOX_NED_M;
                             target = Vector3::new(
-                                rng.gen_range(-3.0..3.0),
-                                rng.gen_range(-3.0..3.0),
-                                rng.gen_range(-7.0..-3.0),
+                                rng.gen_range(n.0..n.1),
+                                rng.gen_range(e.0..e.1),
+                                rng.gen_range(d.0..d.1),
                             );
                         } else {
                             manoeuvre(&mut rng, &mut target, &mut yaw);
