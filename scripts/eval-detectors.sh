@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The detectors' evaluation campaign behind README's detector table (not part
+# The detectors' evaluation campaign behind docs/results.md's detector tables (not part
 # of the test run; ≈ 4 h on the 2-core machine, the 3→2 LSTM's 10 h alone
 # ≈ 80 min): the LSTM detectors of onnx/ and the residual detector side by
 # side over the same held-out flights (seeds 2001–2003; the detectors were
