@@ -32,7 +32,7 @@ use mavlink::MessageData;
 use propguard_core::detect::VehicleTime;
 use propguard_core::motors::MOTOR_COUNT;
 
-use crate::core::state::Telemetry;
+use propguard_core::state::Telemetry;
 
 /// A reported PWM this far below the PWM minimum is a stopped motor (µs).
 pub const STOPPED_BELOW_MIN_US: f64 = 25.0;

@@ -16,7 +16,7 @@ use clap::Args;
 use propguard_core::detect::VehicleTime;
 
 use crate::config::{DetectorKind, EngageMode, FileConfig};
-use crate::core::state::Telemetry;
+use propguard_core::state::Telemetry;
 
 /// Flags of `propguard bench`.
 #[derive(Debug, Clone, Args)]
@@ -135,7 +135,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
     file.supervisor.detector = args.detector;
     file.identify.enabled = !args.no_identify;
     let config = file.validate()?;
-    let mut core = crate::build_core(&config)?;
+    let mut core = crate::build_supervisor(&config)?;
     core.push(&Telemetry::Status {
         armed: Some(true),
         in_air: Some(true),
@@ -172,7 +172,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
         }
     }
     anyhow::ensure!(
-        matches!(core.mode(), crate::core::supervisor::Mode::Engaged { .. }),
+        matches!(core.mode(), propguard_core::supervisor::Mode::Engaged { .. }),
         "bench: the policy never engaged (mode {})",
         core.mode().name()
     );

@@ -47,10 +47,10 @@ pub struct RunArgs {
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
     /// When to take the motors (overrides supervisor.engage).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = named::<EngageMode>(EngageMode::NAMES))]
     pub engage: Option<EngageMode>,
     /// What to fly after a fault (overrides supervisor.after_fault).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = named::<AfterFault>(AfterFault::NAMES))]
     pub after_fault: Option<AfterFault>,
     /// Folder of the ONNX policies (overrides models.dir).
     #[arg(long, value_name = "DIR")]
@@ -162,4 +162,14 @@ pub fn shutdown_on_signals() -> CancellationToken {
         t.cancel();
     });
     token
+}
+
+/// A flag whose values are the core's names of `T` (listed in `--help`).
+fn named<T>(names: &'static [&'static str]) -> impl clap::builder::TypedValueParser<Value = T>
+where
+    T: std::str::FromStr + Clone + Send + Sync + 'static,
+    T::Err: std::error::Error + Send + Sync + 'static,
+{
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(names).try_map(|s| s.parse::<T>())
 }

@@ -6,24 +6,14 @@
 use std::path::{Path, PathBuf};
 
 use propguard_core::shown_target::TargetShaping;
+use propguard_core::supervisor::SupervisorParams;
 use propguard_core::target_boost::TargetBoost;
 use propguard_core::Airframe;
 use serde::Deserialize;
 
 use crate::link::{Endpoint, SigningKey};
 
-/// When the daemon takes the motors.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum EngageMode {
-    /// The flight controller flies until a fault is confirmed (default).
-    OnFault,
-    /// The paper's mode: the 4-motor policy flies from take-off.
-    Always,
-    /// Detect and alert only; never command the motors and load no policy
-    /// (PX4 ≥ 1.14 takes no motor override over MAVLink).
-    Never,
-}
+pub use propguard_core::supervisor::{AfterFault, EngageMode};
 
 /// Which autopilot the daemon talks to (`[link] autopilot`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default, clap::ValueEnum)]
@@ -47,18 +37,6 @@ impl AutopilotKind {
             AutopilotKind::Ardupilot => Some(crate::autopilot::Flavour::ArduPilot),
         }
     }
-}
-
-/// What the daemon flies towards once it has the motors after a fault.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum AfterFault {
-    /// Hold the autopilot's last position target (or the position at takeover).
-    Hold,
-    /// Descend at `supervisor.land_speed_m_s` and cut the motors on the ground.
-    Land,
-    /// Keep following the autopilot's position target as it changes.
-    Follow,
 }
 
 /// Which fault detector the supervisor listens to.
@@ -280,6 +258,19 @@ pub struct SupervisorConfig {
 }
 
 impl SupervisorConfig {
+    /// What the decision core's supervisor is told.
+    pub fn params(&self) -> SupervisorParams {
+        SupervisorParams {
+            engage: self.engage,
+            after_fault: self.after_fault,
+            stale_after_ms: self.stale_after_ms,
+            always_engage_height_m: self.always_engage_height_m,
+            land_speed_m_s: self.land_speed_m_s,
+            predict_ms: self.predict_ms,
+            shaping: self.target_shaping(),
+        }
+    }
+
     /// How a policy's target is shaped.
     pub fn target_shaping(&self) -> TargetShaping {
         TargetShaping {
@@ -297,20 +288,21 @@ impl SupervisorConfig {
 
 impl Default for SupervisorConfig {
     fn default() -> Self {
+        let p = SupervisorParams::default();
         SupervisorConfig {
-            engage: EngageMode::OnFault,
-            after_fault: AfterFault::Hold,
-            stale_after_ms: 50,
-            always_engage_height_m: 1.0,
-            land_speed_m_s: 0.5,
+            engage: p.engage,
+            after_fault: p.after_fault,
+            stale_after_ms: p.stale_after_ms,
+            always_engage_height_m: p.always_engage_height_m,
+            land_speed_m_s: p.land_speed_m_s,
             detector: DetectorKind::Residual,
             fused_residual_agree: 12.0,
             fused_lstm_agree: 3.0,
-            fused_agree_ticks: crate::core::detector::DEFAULT_AGREE_TICKS,
+            fused_agree_ticks: propguard_core::detector::DEFAULT_AGREE_TICKS,
             residual_threshold: 40.0,
             residual_ticks: 3,
             gyro_noise_rad_s: 0.02,
-            predict_ms: 10,
+            predict_ms: p.predict_ms,
             trim_gain_per_s: TargetShaping::DEFAULT.vertical_trim_gain_per_s,
             horizontal_trim_gain_per_s: TargetShaping::DEFAULT.horizontal_trim_gain_per_s,
             two_motor_horizontal_trim_gain_per_s: TargetShaping::DEFAULT.two_motor_horizontal_trim_gain_per_s,
@@ -321,7 +313,7 @@ impl Default for SupervisorConfig {
     }
 }
 
-/// `[identify]`: the residual model learnt in flight (`core::identification`).
+/// `[identify]`: the residual model learnt in flight (`propguard_core::identification`).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IdentifyConfig {

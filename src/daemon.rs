@@ -48,10 +48,10 @@ use tokio_util::sync::CancellationToken;
 
 use crate::actuator::{ActuatorBackend, ArduPilotBridge};
 use crate::autopilot::{self, Flavour, MotorCurve, OutputDecoder, OutputUnits};
-use crate::core::supervisor::{Core, Event, Mode};
 use crate::link::{self, LinkCounts, MavLink, Transport};
 use crate::model_file::ModelFile;
 use crate::notify::Notifier;
+use propguard_core::supervisor::{Event, Mode, Supervisor};
 
 /// What a run did (for tests and the exit summary).
 #[derive(Debug, Clone, Default)]
@@ -107,7 +107,7 @@ pub struct LoopConfig {
 /// Run the loop until `shutdown`.
 pub async fn run_loop<T: Transport>(
     link: MavLink<T>,
-    mut core: Core,
+    mut core: Supervisor,
     actuator: Box<dyn ActuatorBackend>,
     config: LoopConfig,
     record: Record,
@@ -286,7 +286,7 @@ pub async fn run_loop<T: Transport>(
             _ => {}
         }
         // A new attitude closes the previous tick's set of samples.
-        if let crate::core::state::Telemetry::Attitude { t, .. } = sample {
+        if let propguard_core::state::Telemetry::Attitude { t, .. } = sample {
             if let Some(prev) = untick.take() {
                 if prev < t {
                     tick(&mut core, &mut io, prev).await;
@@ -319,7 +319,7 @@ pub async fn run_loop<T: Transport>(
             io.report.last_t = t;
         }
         // Motor outputs come last in a step: tick at once when they match the attitude.
-        if let crate::core::state::Telemetry::MotorOutputs { t, .. } = sample {
+        if let propguard_core::state::Telemetry::MotorOutputs { t, .. } = sample {
             if untick == Some(t) {
                 untick = None;
                 tick(&mut core, &mut io, t).await;
@@ -371,7 +371,7 @@ impl<T: Transport> Io<T> {
 }
 
 /// One tick of the core at `now`, and what it decided sent out.
-async fn tick<T: Transport>(core: &mut Core, io: &mut Io<T>, now: VehicleTime) {
+async fn tick<T: Transport>(core: &mut Supervisor, io: &mut Io<T>, now: VehicleTime) {
     let mut out = core.tick(now);
     if let Some(identified) = out.identified.take() {
         let nominal_rms = identified.nominal_rms_rad_s2;

@@ -17,7 +17,9 @@ use propguard_core::detect::{DebounceConfig, FeatureLayout, Stage, WindowClassif
 use propguard_core::motors::Motor;
 use propguard_core::Airframe;
 
-use crate::policy::{describe, dims_of, file_error, mismatch, open_session, require, ModelError};
+use crate::policy::{
+    describe, dims_of, file_error, mismatch, open_session, require, InferenceError, ModelError,
+};
 
 /// What a detector file declares.
 #[derive(Debug, Clone, PartialEq)]
@@ -155,23 +157,23 @@ impl WindowClassifier for OnnxDetector {
     }
 
     fn logits(&mut self, window: &[f32], logits: &mut [f32]) -> Result<(), ModelError> {
-        let err = |e: ort::Error| ModelError::Inference(e.to_string());
+        let err = |e: ort::Error| ModelError::Inference(InferenceError(e.to_string()));
         let shape = [1usize, self.info.steps, self.info.layout.width()];
         if window.len() != shape[1] * shape[2] || logits.len() != self.info.classes {
-            return Err(ModelError::Inference(format!(
+            return Err(ModelError::Inference(InferenceError(format!(
                 "window of {} numbers for a [{}×{}] model",
                 window.len(),
                 shape[1],
                 shape[2]
-            )));
+            ))));
         }
         let input = ort::value::TensorRef::from_array_view((shape, window)).map_err(err)?;
         let outputs = self.session.run(ort::inputs!["window" => input]).map_err(err)?;
         let (_, values) = outputs["logits"].try_extract_tensor::<f32>().map_err(err)?;
         if values.len() != logits.len() || values.iter().any(|v| !v.is_finite()) {
-            return Err(ModelError::Inference(
+            return Err(ModelError::Inference(InferenceError(
                 "logits of the wrong size or not finite".into(),
-            ));
+            )));
         }
         logits.copy_from_slice(values);
         Ok(())

@@ -12,7 +12,6 @@ pub mod autopilot;
 pub mod bench;
 pub mod cli;
 pub mod config;
-pub mod core;
 pub mod daemon;
 pub mod detector_model;
 pub mod link;
@@ -24,6 +23,8 @@ use std::time::Duration;
 
 pub use config::{Config, ConfigError};
 pub use daemon::RunReport;
+use propguard_core::detector;
+use propguard_core::supervisor::Supervisor;
 use tokio_util::sync::CancellationToken;
 
 /// Why the daemon could not start (or stopped on an I/O error).
@@ -33,8 +34,16 @@ pub enum RunError {
     #[error(transparent)]
     Model(#[from] policy::ModelError),
     /// The residual detector could not be built for the airframe.
-    #[error("detector: {0}")]
-    Detector(String),
+    #[error("residual detector: {0}")]
+    Residual(#[from] propguard_core::detector::ResidualSetupError),
+    /// A learned detector's window could not be built.
+    #[error("detector {}: {source}", path.display())]
+    Window {
+        /// The model file.
+        path: std::path::PathBuf,
+        /// Why.
+        source: propguard_core::detect::window::WindowDetectorError,
+    },
     /// The link could not be opened.
     #[error(transparent)]
     Link(#[from] link::LinkError),
@@ -72,28 +81,25 @@ fn check_stream_period(path: &std::path::Path, dt_s: f64, stream_hz: f64) -> Res
 }
 
 /// Build the decision core of `config`: loads and checks every model.
-pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
+pub fn build_supervisor(config: &Config) -> Result<Supervisor, RunError> {
     let policies = match config.supervisor.engage {
         // Detect-only: the motors are never commanded, no policy is needed.
         config::EngageMode::Never => policy::Policies::default(),
-        e => policy::Policies::load(&config.models, &config.airframe, e == config::EngageMode::Always)?,
+        e => policy::load_policies(&config.models, &config.airframe, e == config::EngageMode::Always)?,
     };
-    for policy in [&policies.four, &policies.three, &policies.two]
-        .into_iter()
-        .flatten()
-    {
+    for policy in policies.iter() {
         let info = policy.info();
         check_stream_period(&info.path, info.dt_s, config.link.stream_hz)?;
     }
     let s = &config.supervisor;
-    let residual = || {
-        let r = core::detector::Residual::new(
+    let residual = || -> Result<detector::Residual, RunError> {
+        let r = detector::Residual::new(
             &config.airframe,
             s.gyro_noise_rad_s,
             s.residual_threshold,
             s.residual_ticks,
         )
-        .map_err(|e| RunError::Detector(e.to_string()))?;
+        .map_err(propguard_core::detector::ResidualSetupError::from)?;
         if !config.identify.enabled {
             return Ok(r);
         }
@@ -110,28 +116,28 @@ pub fn build_core(config: &Config) -> Result<core::supervisor::Core, RunError> {
             }
             _ => None,
         };
-        let schedule = core::identification::IdentifySchedule {
+        let schedule = propguard_core::identification::IdentifySchedule {
             solve_every_s: config.identify.solve_every_s,
             until_s: config.identify.until_s,
         };
-        r.with_identification(schedule, saved).map_err(RunError::Detector)
+        Ok(r.with_identification(schedule, saved)?)
     };
-    let detector: Box<dyn core::detector::FaultDetector> = match s.detector {
+    let detector: Box<dyn detector::FaultDetector> = match s.detector {
         config::DetectorKind::Residual => Box::new(residual()?),
         config::DetectorKind::Lstm => Box::new(load_lstm(config, true)?),
-        config::DetectorKind::Fused => Box::new(core::detector::Fused::with_rule(
+        config::DetectorKind::Fused => Box::new(detector::Fused::with_rule(
             residual()?,
             load_lstm(config, false)?,
-            core::detector::AgreementRule {
+            detector::AgreementRule {
                 residual_agree: s.fused_residual_agree,
                 lstm_agree: s.fused_lstm_agree,
                 ticks: s.fused_agree_ticks,
             },
         )),
     };
-    Ok(core::supervisor::Core::new(
+    Ok(Supervisor::new(
         config.airframe.clone(),
-        s.clone(),
+        s.params(),
         detector,
         policies,
     ))
@@ -143,7 +149,7 @@ pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
     Some(model_file::ModelFile {
         path,
         airframe: config.airframe.name.clone(),
-        nominal: core::detector::nominal_model(&config.airframe, config.supervisor.gyro_noise_rad_s),
+        nominal: detector::nominal_model(&config.airframe, config.supervisor.gyro_noise_rad_s),
     })
 }
 
@@ -162,7 +168,7 @@ pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
 fn load_lstm(
     config: &Config,
     three_to_two: bool,
-) -> Result<core::detector::Lstm<detector_model::OnnxDetector>, RunError> {
+) -> Result<detector::Lstm<detector_model::OnnxDetector>, RunError> {
     use propguard_core::detect::{Stage, WindowDetector};
     let window = |stage: &str, watch: Stage| -> Result<_, RunError> {
         let path = config.models.detector_path(stage);
@@ -172,7 +178,7 @@ fn load_lstm(
         tracing::info!(path = %path.display(), stage, steps = info.steps, layout = info.layout.id(),
             threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
         WindowDetector::new(model, info.layout, info.steps, info.dt_s, watch, info.debounce)
-            .map_err(|e| RunError::Detector(format!("{}: {e}", path.display())))
+            .map_err(|source| RunError::Window { path, source })
     };
     let four = window("4to3", Stage::FourToThree)?;
     // Config validation has checked that `lstm` has its 3→2 model.
@@ -185,7 +191,7 @@ fn load_lstm(
     } else {
         None
     };
-    Ok(core::detector::Lstm::new(four, three))
+    Ok(detector::Lstm::new(four, three))
 }
 
 /// The effective user id (from /proc; `None` where there is no /proc).
@@ -205,7 +211,7 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<RunRepor
              (systemd/propguard.service does: User=propguard, no capabilities)"
         );
     }
-    let core = build_core(&config)?;
+    let core = build_supervisor(&config)?;
     let notifier = notify::Notifier::from_env()?;
     match &config.connect {
         link::Endpoint::Udp(address) => {
@@ -227,7 +233,7 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<RunRepor
 /// The loop of [`run`] over an open transport.
 async fn serve<T: link::Transport>(
     config: &Config,
-    core: core::supervisor::Core,
+    core: Supervisor,
     transport: T,
     notifier: Option<notify::Notifier>,
     shutdown: CancellationToken,

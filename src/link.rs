@@ -31,7 +31,7 @@ use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::{MAVLinkMessageRaw, MavHeader, MavlinkReader, MavlinkVersion, Message};
 use propguard_core::detect::VehicleTime;
 
-use crate::core::state::Telemetry;
+use propguard_core::state::Telemetry;
 
 /// The signature link id of the daemon's packets (the SITL signs as 0, its ground stations as 1).
 pub const SIGNING_LINK_ID: u8 = 2;

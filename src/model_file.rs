@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use propguard_core::detect::{Identified, ResidualModel};
 
-use crate::core::identification::{SavedModel, SavedModelError, SAVED_MODEL_FORMAT};
+use propguard_core::identification::{SavedModel, SavedModelError, SAVED_MODEL_FORMAT};
 
 /// Where one vehicle's identified model lives.
 #[derive(Debug, Clone, PartialEq)]

@@ -14,10 +14,10 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-use propguard_core::actuation::ActionMap;
 use propguard_core::control::AttitudeError;
 use propguard_core::motors::MotorHealth;
 use propguard_core::observation::{LAYOUT_V1_ID, LAYOUT_V1_LEN};
+pub use propguard_core::policy::{CaseError, InferenceError, Policies, PolicyInfo, PolicyModel};
 use propguard_core::Airframe;
 
 /// A model that cannot be used.
@@ -51,62 +51,26 @@ pub enum ModelError {
         /// What the daemon needs.
         expected: String,
     },
+    /// The policy's canonical case does not map onto the airframe's cases.
+    #[error(transparent)]
+    Case(#[from] CaseError),
     /// Inference failed or produced non-finite numbers.
-    #[error("inference: {0}")]
-    Inference(String),
+    #[error(transparent)]
+    Inference(#[from] InferenceError),
 }
 
-/// What a policy is, from its metadata.
-#[derive(Debug, Clone)]
-pub struct PolicyInfo {
-    /// The file it came from.
-    pub path: PathBuf,
-    /// Working motors it flies.
-    pub motors: usize,
-    /// The failure it was trained for.
-    pub canonical: MotorHealth,
-    /// Thrust per unit action (N).
-    pub action_scale_n: f64,
-    /// Command delay (control periods) the policy was trained with; the
-    /// supervisor predicts ahead only for policies trained without one.
-    pub action_delay_steps: u32,
-    /// The attitude error of the PD inner loop it was trained with.
-    pub attitude_error: AttitudeError,
-    /// The control period it was trained at (s): it must be flown at that rate.
-    pub dt_s: f64,
-    /// Airframe name it was trained on.
-    pub airframe: String,
-    /// Training commit, if recorded.
-    pub commit: Option<String>,
-}
+static RUNTIME: OnceLock<Result<ort::environment::Environment, RuntimeError>> = OnceLock::new();
 
-impl PolicyInfo {
-    /// The control map of this policy flying the real motor health `health`.
-    pub fn action_map(&self, airframe: &Airframe, health: MotorHealth) -> Result<ActionMap, ModelError> {
-        let mut map =
-            ActionMap::for_case(airframe, health, self.canonical, self.action_scale_n).map_err(|e| {
-                ModelError::Mismatch {
-                    path: self.path.clone(),
-                    field: "health_mask".into(),
-                    found: format!("{}", self.canonical),
-                    expected: format!("a case symmetric to {health} ({e})"),
-                }
-            })?;
-        map.action_delay_steps = self.action_delay_steps;
-        map.attitude_error = self.attitude_error;
-        Ok(map)
-    }
+/// Why ONNX Runtime could not be loaded (kept once per process).
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum RuntimeError {
+    /// The library file is not there.
+    #[error("{0} does not exist")]
+    Missing(PathBuf),
+    /// ONNX Runtime refused it.
+    #[error("{0}")]
+    Ort(String),
 }
-
-/// A policy the decision core can evaluate once per tick.
-pub trait PolicyModel: Send + std::fmt::Debug {
-    /// Its metadata.
-    fn info(&self) -> &PolicyInfo;
-    /// Mean action for one observation (as the policy sees it); `out.len()` = motors.
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError>;
-}
-
-static RUNTIME: OnceLock<Result<ort::environment::Environment, String>> = OnceLock::new();
 
 /// Load ONNX Runtime once per process from `lib`, or `ORT_DYLIB_PATH`.
 pub fn init_runtime(lib: Option<&Path>) -> Result<ort::environment::Environment, ModelError> {
@@ -122,17 +86,20 @@ pub fn init_runtime(lib: Option<&Path>) -> Result<ort::environment::Environment,
         })?;
     let result = RUNTIME.get_or_init(|| {
         if !path.is_file() {
-            return Err(format!("{} does not exist", path.display()));
+            return Err(RuntimeError::Missing(path.clone()));
         }
-        let builder = ort::init_from(&path).map_err(|e| e.to_string())?;
-        builder.with_name("propguard").build().map_err(|e| e.to_string())
+        let builder = ort::init_from(&path).map_err(|e| RuntimeError::Ort(e.to_string()))?;
+        builder
+            .with_name("propguard")
+            .build()
+            .map_err(|e| RuntimeError::Ort(e.to_string()))
     });
-    result
-        .clone()
-        .map_err(|reason| ModelError::Runtime { path, reason })
+    result.clone().map_err(|e| ModelError::Runtime {
+        path,
+        reason: e.to_string(),
+    })
 }
 
-/// A policy in ONNX Runtime (one intra-op thread: batch 1 is latency-bound).
 /// `path` as an ONNX Runtime session on one thread.
 pub(crate) fn open_session(path: &Path) -> Result<ort::session::Session, ModelError> {
     if !path.is_file() {
@@ -181,6 +148,7 @@ pub(crate) fn require(
     }
 }
 
+/// A policy in ONNX Runtime (one intra-op thread: batch 1 is latency-bound).
 #[derive(Debug)]
 pub struct OnnxPolicy {
     session: ort::session::Session,
@@ -306,69 +274,46 @@ impl PolicyModel for OnnxPolicy {
         &self.info
     }
 
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
-        let err = |e: ort::Error| ModelError::Inference(e.to_string());
+    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
+        let err = |e: ort::Error| InferenceError(e.to_string());
         let input =
             ort::value::TensorRef::from_array_view(([1usize, LAYOUT_V1_LEN], &obs[..])).map_err(err)?;
         let outputs = self.session.run(ort::inputs!["obs" => input]).map_err(err)?;
         let (_, values) = outputs["action"].try_extract_tensor::<f32>().map_err(err)?;
         if values.len() != out.len() {
-            return Err(ModelError::Inference(format!(
+            return Err(InferenceError(format!(
                 "{} outputs, expected {}",
                 values.len(),
                 out.len()
             )));
         }
         if values.iter().any(|v| !v.is_finite()) {
-            return Err(ModelError::Inference("non-finite action".into()));
+            return Err(InferenceError("non-finite action".into()));
         }
         out.copy_from_slice(values);
         Ok(())
     }
 }
 
-/// The policies the daemon flies: one per motor count.
-#[derive(Debug, Default)]
-pub struct Policies {
-    /// 4-motor policy (needed for `always` mode).
-    pub four: Option<Box<dyn PolicyModel>>,
-    /// 3-motor policy (serves any single failure).
-    pub three: Option<Box<dyn PolicyModel>>,
-    /// 2-motor policy (serves either opposing pair).
-    pub two: Option<Box<dyn PolicyModel>>,
-}
-
-impl Policies {
-    /// The policy for `motors` working motors.
-    pub fn get_mut(&mut self, motors: usize) -> Option<&mut Box<dyn PolicyModel>> {
-        match motors {
-            4 => self.four.as_mut(),
-            3 => self.three.as_mut(),
-            2 => self.two.as_mut(),
-            _ => None,
+/// Load the policies of `models`: the 3-motor one is required, the 4-motor
+/// one when `need_four` (engage `always`), the 2-motor one if present.
+pub fn load_policies(
+    models: &crate::config::ModelsConfig,
+    airframe: &Airframe,
+    need_four: bool,
+) -> Result<Policies, ModelError> {
+    init_runtime(models.ort_lib.as_deref())?;
+    let load = |motors: usize, required: bool| -> Result<Option<Box<dyn PolicyModel>>, ModelError> {
+        let path = models.policy_path(motors);
+        if !required && !path.exists() {
+            tracing::warn!(path = %path.display(), motors, "no policy file: this case is not served");
+            return Ok(None);
         }
-    }
-
-    /// Load the policies of `models`: the 3-motor one is required, the 4-motor
-    /// one when `need_four` (engage `always`), the 2-motor one if present.
-    pub fn load(
-        models: &crate::config::ModelsConfig,
-        airframe: &Airframe,
-        need_four: bool,
-    ) -> Result<Policies, ModelError> {
-        init_runtime(models.ort_lib.as_deref())?;
-        let load = |motors: usize, required: bool| -> Result<Option<Box<dyn PolicyModel>>, ModelError> {
-            let path = models.policy_path(motors);
-            if !required && !path.exists() {
-                tracing::warn!(path = %path.display(), motors, "no policy file: this case is not served");
-                return Ok(None);
-            }
-            Ok(Some(Box::new(OnnxPolicy::load(&path, motors, airframe)?)))
-        };
-        Ok(Policies {
-            four: load(4, need_four)?,
-            three: load(3, true)?,
-            two: load(2, false)?,
-        })
-    }
+        Ok(Some(Box::new(OnnxPolicy::load(&path, motors, airframe)?)))
+    };
+    Ok(Policies {
+        four: load(4, need_four)?,
+        three: load(3, true)?,
+        two: load(2, false)?,
+    })
 }

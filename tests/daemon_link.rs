@@ -16,13 +16,13 @@ use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::{MavHeader, MavlinkReader, MavlinkVersion, MessageData};
 use propguard::autopilot::Flavour;
 use propguard::config::{EngageMode, SupervisorConfig};
-use propguard::core::supervisor::{Core, Event};
 use propguard::daemon::{run_loop, LoopConfig, RunReport};
 use propguard::link::{self, MavLink, SerialTransport, SigningKey, UdpTransport};
 use propguard::notify::Notifier;
-use propguard::policy::{ModelError, Policies, PolicyInfo, PolicyModel};
+use propguard::policy::{Policies, PolicyInfo, PolicyModel};
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::observation::LAYOUT_V1_LEN;
+use propguard_core::supervisor::{Event, Supervisor};
 use propguard_core::Airframe;
 use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
@@ -221,7 +221,11 @@ impl PolicyModel for Constant {
     fn info(&self) -> &PolicyInfo {
         &self.0
     }
-    fn act(&mut self, _obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
+    fn act(
+        &mut self,
+        _obs: &[f32; LAYOUT_V1_LEN],
+        out: &mut [f32],
+    ) -> Result<(), propguard::policy::InferenceError> {
         out.fill(0.0);
         Ok(())
     }
@@ -242,13 +246,13 @@ fn constant(canonical: MotorHealth) -> Box<dyn PolicyModel> {
 }
 
 /// A decision core with the real residual detector and constant policies.
-fn stand_in_core(engage: EngageMode) -> Core {
+fn stand_in_core(engage: EngageMode) -> Supervisor {
     let airframe = Airframe::paper();
     let config = SupervisorConfig {
         engage,
         ..SupervisorConfig::default()
     };
-    let detector = propguard::core::detector::Residual::new(
+    let detector = propguard_core::detector::Residual::new(
         &airframe,
         config.gyro_noise_rad_s,
         config.residual_threshold,
@@ -261,7 +265,7 @@ fn stand_in_core(engage: EngageMode) -> Core {
         three: Some(constant(m1)),
         two: Some(constant(m1.with_failed(Motor::M2))),
     };
-    Core::new(airframe, config, Box::new(detector), policies)
+    Supervisor::new(airframe, config.params(), Box::new(detector), policies)
 }
 
 fn loop_config() -> LoopConfig {
@@ -278,7 +282,7 @@ fn loop_config() -> LoopConfig {
 /// Start the loop over UDP to `autopilot`; returns its stop token and result.
 fn spawn_loop(
     autopilot: SocketAddr,
-    core: Core,
+    core: Supervisor,
     key: Option<SigningKey>,
     notifier: Option<Notifier>,
 ) -> (CancellationToken, tokio::task::JoinHandle<RunReport>) {
@@ -288,7 +292,7 @@ fn spawn_loop(
 /// [`spawn_loop`] with its loop settings.
 fn spawn_loop_with(
     autopilot: SocketAddr,
-    core: Core,
+    core: Supervisor,
     key: Option<SigningKey>,
     notifier: Option<Notifier>,
     config: LoopConfig,

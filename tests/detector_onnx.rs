@@ -252,7 +252,7 @@ fn the_daemon_refuses_a_telemetry_rate_its_detectors_were_not_trained_at() {
     config.supervisor.engage = propguard::config::EngageMode::Never;
     // One window row per attitude sample: at 50 Hz a 100-row window would span 2 s, not 1.
     config.link.stream_hz = 50.0;
-    let Err(err) = propguard::build_core(&config) else {
+    let Err(err) = propguard::build_supervisor(&config) else {
         panic!("a 50 Hz stream was accepted")
     };
     let err = err.to_string();
@@ -261,5 +261,5 @@ fn the_daemon_refuses_a_telemetry_rate_its_detectors_were_not_trained_at() {
         "{err}"
     );
     config.link.stream_hz = 100.0;
-    assert!(propguard::build_core(&config).is_ok());
+    assert!(propguard::build_supervisor(&config).is_ok());
 }

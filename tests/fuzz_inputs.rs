@@ -48,15 +48,15 @@ use mavlink::{MavHeader, MavlinkReader, MavlinkVersion, Message, MessageData};
 use propguard::actuator::{ActuatorBackend, SetActuatorControlTarget};
 use propguard::autopilot::{Flavour, OutputDecoder};
 use propguard::config::{AfterFault, Config, DetectorKind, EngageMode, SupervisorConfig};
-use propguard::core::detector::Residual;
-use propguard::core::state::Telemetry;
-use propguard::core::supervisor::{Core, Event};
 use propguard::daemon::{run_loop, LoopConfig};
 use propguard::link::{self, Framing, MavLink, SigningKey, Transport};
 use propguard::policy::{ModelError, Policies, PolicyInfo, PolicyModel};
 use propguard_core::detect::VehicleTime;
+use propguard_core::detector::Residual;
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::LAYOUT_V1_LEN;
+use propguard_core::state::Telemetry;
+use propguard_core::supervisor::{Event, Supervisor};
 use propguard_core::Airframe;
 use proptest::prelude::*;
 use proptest::test_runner::{
@@ -250,10 +250,14 @@ impl PolicyModel for ReferencePolicy {
         &self.info
     }
 
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
+    fn act(
+        &mut self,
+        obs: &[f32; LAYOUT_V1_LEN],
+        out: &mut [f32],
+    ) -> Result<(), propguard::policy::InferenceError> {
         let a = self.file.act(obs);
         if a.len() != out.len() {
-            return Err(ModelError::Inference(format!("{} actions", a.len())));
+            return Err(propguard::policy::InferenceError(format!("{} actions", a.len())));
         }
         out.copy_from_slice(&a);
         Ok(())
@@ -322,7 +326,7 @@ fn core_choice() -> impl Strategy<Value = CoreChoice> {
 
 /// A core as the daemon builds it (`build_core` from a config) when ONNX
 /// Runtime is there; else the residual detector and the reference policies.
-fn make_core(c: CoreChoice, onnx: bool) -> Core {
+fn make_core(c: CoreChoice, onnx: bool) -> Supervisor {
     let supervisor = SupervisorConfig {
         engage: c.engage,
         after_fault: c.after_fault,
@@ -334,7 +338,7 @@ fn make_core(c: CoreChoice, onnx: bool) -> Core {
         let mut config = Config::for_airframe("paper").expect("config");
         config.models.dir = onnx_dir();
         config.supervisor = supervisor;
-        return propguard::build_core(&config).expect("build_core");
+        return propguard::build_supervisor(&config).expect("build_core");
     }
     let airframe = Airframe::paper();
     let detector = Residual::new(
@@ -349,7 +353,7 @@ fn make_core(c: CoreChoice, onnx: bool) -> Core {
         three: Some(reference_policy(3)),
         two: Some(reference_policy(2)),
     };
-    Core::new(airframe, supervisor, Box::new(detector), policies)
+    Supervisor::new(airframe, supervisor.params(), Box::new(detector), policies)
 }
 
 fn command_ok(c: &[f32; MOTOR_COUNT]) -> bool {
@@ -396,7 +400,7 @@ impl Coverage {
 }
 
 /// One tick through the core and the real backend; the invariants of a command.
-fn tick_checked(core: &mut Core, t: VehicleTime, cov: &Coverage) -> Result<(), TestCaseError> {
+fn tick_checked(core: &mut Supervisor, t: VehicleTime, cov: &Coverage) -> Result<(), TestCaseError> {
     let out = core.tick(t);
     cov.ticks.fetch_add(1, Ordering::Relaxed);
     cov.events(&out.events);
@@ -1369,7 +1373,7 @@ fn target_core_telemetry(cases: u32, random: bool) -> Outcome {
                 // The daemon ticks only at times the assembler took (≤ MAX_TIME_US).
                 CoreInput::Tick(w) => {
                     let t = advance(w);
-                    if t.as_us() <= propguard::core::state::MAX_TIME_US {
+                    if t.as_us() <= propguard_core::state::MAX_TIME_US {
                         tick_checked(&mut core, t, &cov)?;
                     }
                 }
@@ -1844,7 +1848,7 @@ fn load_checked(path: &Path, kind: Kind, input: &[f32]) -> Result<bool, TestCase
                 let mut out = vec![0.0f32; motors];
                 match p.act(&obs, &mut out) {
                     Ok(()) => prop_assert!(out.iter().all(|v| v.is_finite()), "act gave {out:?}"),
-                    Err(e) => prop_assert!(matches!(e, ModelError::Inference(_)), "{e:?}"),
+                    Err(e) => prop_assert!(!e.0.is_empty(), "{e:?}"),
                 }
                 Ok(true)
             }
@@ -1991,7 +1995,7 @@ fn a_time_beyond_i64_is_dropped_not_an_overflow() {
             armed: Some(true),
             in_air: Some(true),
         });
-        let t_max = VehicleTime::from_us(propguard::core::state::MAX_TIME_US);
+        let t_max = VehicleTime::from_us(propguard_core::state::MAX_TIME_US);
         core.push(&Telemetry::Position {
             t: t_max,
             position_ned_m: [0.0, 0.0, -2.0],

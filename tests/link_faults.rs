@@ -29,9 +29,9 @@ use std::time::Duration;
 
 use flight::{daemon, faults, sitl, take_off, vehicle_time};
 use propguard::config::DetectorKind;
-use propguard::core::supervisor::Event;
 use propguard::RunReport;
 use propguard_core::motors::Motor;
+use propguard_core::supervisor::Event;
 use propguard_sitl::server::Summary;
 use propguard_sitl::Failure;
 use proxy::{Impairment, Proxy};

@@ -87,7 +87,7 @@ fn the_daemon_refuses_a_telemetry_rate_its_policies_were_not_trained_at() {
     // trained at 100 Hz would fly its PD inner loop and its own feedback at
     // half the rate it learned.
     config.link.stream_hz = 50.0;
-    let Err(err) = propguard::build_core(&config) else {
+    let Err(err) = propguard::build_supervisor(&config) else {
         panic!("a 50 Hz stream was accepted")
     };
     // Every policy present is loaded; the first checked is named.
@@ -101,10 +101,10 @@ fn the_daemon_refuses_a_telemetry_rate_its_policies_were_not_trained_at() {
     // Detect-only loads no policy, and the residual detector records no
     // trained rate to check.
     config.supervisor.engage = propguard::config::EngageMode::Never;
-    assert!(propguard::build_core(&config).is_ok());
+    assert!(propguard::build_supervisor(&config).is_ok());
     config.supervisor.engage = propguard::config::EngageMode::OnFault;
     config.link.stream_hz = 100.0;
-    assert!(propguard::build_core(&config).is_ok());
+    assert!(propguard::build_supervisor(&config).is_ok());
 }
 
 #[test]

@@ -21,9 +21,9 @@ use std::time::{Duration, Instant};
 
 use flight::{daemon, faults, rss_mb, setpoint, sitl, take_off, vehicle_time};
 use propguard::config::DetectorKind;
-use propguard::core::supervisor::Event;
 use propguard::RunReport;
 use propguard_core::motors::Motor;
+use propguard_core::supervisor::Event;
 use propguard_sitl::server::Summary;
 use propguard_sitl::Failure;
 // Vehicle seconds of the first position setpoint and between two, and the

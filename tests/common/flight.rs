@@ -9,9 +9,9 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavCmd, MavMessage, MavResult};
 use propguard::config::{DetectorKind, EngageMode};
-use propguard::core::supervisor::Event;
 use propguard::RunReport;
 use propguard_core::motors::Motor;
+use propguard_core::supervisor::Event;
 use propguard_core::Airframe;
 use propguard_sitl::disturbance::{SensorNoise, WindConfig};
 use propguard_sitl::server::client::GroundStation;

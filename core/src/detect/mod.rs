@@ -33,6 +33,7 @@
 //! identified from healthy flight (lag and command delay chosen by fit,
 //! inertia and coupling by regularized least squares, all bounded).
 
+pub mod agreement;
 pub mod align;
 pub mod debounce;
 pub mod identify;

@@ -372,11 +372,11 @@ mod tests {
     }
 
     impl WindowClassifier for Probe {
-        type Error = String;
+        type Error = std::convert::Infallible;
         fn classes(&self) -> usize {
             5
         }
-        fn logits(&mut self, window: &[f32], logits: &mut [f32]) -> Result<(), String> {
+        fn logits(&mut self, window: &[f32], logits: &mut [f32]) -> Result<(), std::convert::Infallible> {
             self.seen.push(window.to_vec());
             let newest = &window[window.len() - FeatureLayout::V1.width()..];
             logits.copy_from_slice(&[0.0; 5]);

@@ -1,8 +1,8 @@
 //! `eval detection --detector fused`: the residual and LSTM detectors over the
 //! same flights, and their fusion (issue 8).
 //!
-//! Fusion rule (the daemon's `Fused`; one implementation, `src/core/fusion_rule.rs`,
-//! compiled into both crates): a motor is confirmed lost at the first tick at which
+//! Fusion rule (the daemon's `Fused`; one implementation,
+//! `propguard_core::detect::agreement`): a motor is confirmed lost at the first tick at which
 //! 1. the residual detector confirms it alone (its own debounce, calibrated
 //!    for zero false alarms), or
 //! 2. (not in the rule: the LSTM detector confirming alone — it false-alarmed
@@ -53,9 +53,7 @@ use propguard_core::motors::Motor;
 use rayon::prelude::*;
 use serde::Serialize;
 
-#[path = "../../../src/core/fusion_rule.rs"]
-mod fusion_rule;
-pub use fusion_rule::{Agreement, AgreementRule};
+pub use propguard_core::detect::agreement::{Agreement, AgreementRule};
 
 use super::campaign::{self, Scored, Stats};
 use super::dataset;

@@ -7,7 +7,7 @@
 //!      └────────────► Engaged(4)         any: model error ──► Released(reason)
 //! ```
 //! Synchronous and deterministic: time is the vehicle time passed to
-//! [`Core::tick`]. Promises: stale state never feeds the detector or a
+//! [`Supervisor::tick`]. Promises: stale state never feeds the detector or a
 //! policy, and produces no command (the autopilot's override timeout then
 //! takes the motors back); every command is finite and in [0, 1] (else the
 //! core releases the motors and says why); each transition is one [`Event`].
@@ -21,17 +21,115 @@
 //! the 3-motor policy flies on: the autopilot could not fly that vehicle.
 
 use nalgebra::Vector3;
-use propguard_core::actuation::ActionMap;
-use propguard_core::detect::{CommandSample, GyroSample, Identified, ResidualInput, VehicleTime, Verdict};
-use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
-use propguard_core::observation::ObservationV1;
-use propguard_core::shown_target::ShownTarget;
-use propguard_core::Airframe;
 
-use super::detector::{DetectorInput, FaultDetector};
-use super::state::{Staleness, StateAssembler, Telemetry, VehicleState};
-use crate::config::{AfterFault, EngageMode, SupervisorConfig};
-use crate::policy::Policies;
+use crate::actuation::ActionMap;
+use crate::detect::{CommandSample, GyroSample, Identified, ResidualInput, VehicleTime, Verdict};
+use crate::detector::{DetectorInput, FaultDetector};
+use crate::motors::{Motor, MotorHealth, MOTOR_COUNT};
+use crate::observation::ObservationV1;
+use crate::policy::{self, Policies, StepError};
+use crate::shown_target::{ShownTarget, TargetShaping};
+use crate::state::{Staleness, StateAssembler, Telemetry, VehicleState};
+use crate::Airframe;
+
+#[cfg(test)]
+mod tests;
+
+/// When the supervisor takes the motors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EngageMode {
+    /// The flight controller flies until a fault is confirmed (default).
+    OnFault,
+    /// The paper's mode: the 4-motor policy flies from take-off.
+    Always,
+    /// Detect and alert only; never command the motors and load no policy
+    /// (PX4 ≥ 1.14 takes no motor override over MAVLink).
+    Never,
+}
+
+/// What the supervisor flies towards once it has the motors after a fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum AfterFault {
+    /// Hold the autopilot's last position target (or the position at takeover).
+    Hold,
+    /// Descend at the landing speed and cut the motors on the ground.
+    Land,
+    /// Keep following the autopilot's position target as it changes.
+    Follow,
+}
+
+/// A name that is none of an enum's values.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("`{found}` is not one of {expected:?}")]
+pub struct UnknownName {
+    /// What was given.
+    pub found: String,
+    /// The names there are.
+    pub expected: &'static [&'static str],
+}
+
+macro_rules! named {
+    ($t:ty { $($v:ident = $n:literal),+ $(,)? }) => {
+        impl $t {
+            /// Every value's name, as in the TOML config and on the command line.
+            pub const NAMES: &'static [&'static str] = &[$($n),+];
+            /// The value's name.
+            pub fn name(self) -> &'static str {
+                match self { $(Self::$v => $n),+ }
+            }
+        }
+        impl std::str::FromStr for $t {
+            type Err = UnknownName;
+            fn from_str(s: &str) -> Result<Self, UnknownName> {
+                match s {
+                    $($n => Ok(Self::$v),)+
+                    _ => Err(UnknownName { found: s.into(), expected: Self::NAMES }),
+                }
+            }
+        }
+    };
+}
+named!(EngageMode { OnFault = "on-fault", Always = "always", Never = "never" });
+named!(AfterFault { Hold = "hold", Land = "land", Follow = "follow" });
+
+/// What the supervisor is told at start (the daemon's `[supervisor]`
+/// section converts into this; evaluations build it directly).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SupervisorParams {
+    /// When to take the motors.
+    pub engage: EngageMode,
+    /// What to fly towards after a fault.
+    pub after_fault: AfterFault,
+    /// A state older than this (vehicle ms) is stale and never used.
+    pub stale_after_ms: u64,
+    /// `always` mode takes over above this height (m).
+    pub always_engage_height_m: f64,
+    /// Landing descent speed (m/s).
+    pub land_speed_m_s: f64,
+    /// Latency compensation (vehicle ms): a command computed from the state
+    /// at `t` reaches the motors one control period later, so the policy is
+    /// shown the state predicted this far ahead. 0 disables it.
+    pub predict_ms: u64,
+    /// How a policy's target is shaped (ramp, trim, two-motor boost).
+    pub shaping: TargetShaping,
+}
+
+impl Default for SupervisorParams {
+    /// The daemon's defaults.
+    fn default() -> Self {
+        SupervisorParams {
+            engage: EngageMode::OnFault,
+            after_fault: AfterFault::Hold,
+            stale_after_ms: 50,
+            always_engage_height_m: 1.0,
+            land_speed_m_s: 0.5,
+            predict_ms: 10,
+            shaping: TargetShaping::DEFAULT,
+        }
+    }
+}
 
 /// Consecutive motor-output reports of a stopped motor that confirm its loss.
 pub const STOPPED_REPORTS: u32 = 2;
@@ -180,12 +278,12 @@ pub struct TickOutput {
     pub identified: Option<Identified>,
 }
 
-/// The decision core.
+/// The decision core: the one object the daemon and every evaluation step.
 #[derive(Debug)]
-pub struct Core {
+pub struct Supervisor {
     airframe: Airframe,
-    config: SupervisorConfig,
-    /// The state assembler (fed by [`Core::push`]).
+    config: SupervisorParams,
+    /// The state assembler (fed by [`Supervisor::push`]).
     pub assembler: StateAssembler,
     detector: Box<dyn FaultDetector>,
     policies: Policies,
@@ -199,6 +297,8 @@ pub struct Core {
     stale_reported: bool,
     /// `after_fault = land`: the motors were cut on the ground (they stay off).
     landed: bool,
+    /// [`Supervisor::assume_lost`]: engage at the next fresh tick.
+    engage_pending: bool,
     /// Confirmed faults so far.
     pub faults: Vec<Event>,
     /// Ticks run.
@@ -207,18 +307,18 @@ pub struct Core {
     pub stale_ticks: u64,
 }
 
-impl Core {
+impl Supervisor {
     /// A core in Monitoring.
     pub fn new(
         airframe: Airframe,
-        config: SupervisorConfig,
+        config: SupervisorParams,
         detector: Box<dyn FaultDetector>,
         policies: Policies,
-    ) -> Core {
-        Core {
+    ) -> Supervisor {
+        Supervisor {
             airframe,
             assembler: StateAssembler::new(config.stale_after_ms),
-            shown: (ShownTarget::new(&config.target_shaping(), MOTOR_COUNT), None),
+            shown: (ShownTarget::new(&config.shaping, MOTOR_COUNT), None),
             config,
             detector,
             policies,
@@ -228,6 +328,7 @@ impl Core {
             target: None,
             stale_reported: false,
             landed: false,
+            engage_pending: false,
             faults: Vec::new(),
             ticks: 0,
             stale_ticks: 0,
@@ -246,12 +347,27 @@ impl Core {
 
     /// Forget the `motors`-motor policy (tests: a case no policy serves).
     #[cfg(test)]
-    pub(crate) fn drop_policy(&mut self, motors: usize) {
+    fn drop_policy(&mut self, motors: usize) {
         match motors {
             4 => self.policies.four = None,
             3 => self.policies.three = None,
             _ => self.policies.two = None,
         }
+    }
+
+    /// Start with the failed motors of `health` known lost, as if their
+    /// verdicts had come: the next fresh tick engages (unless `engage =
+    /// never`). For evaluations that fly a vehicle from a failure it already
+    /// has (the paper's failure-rate and step scenarios), where no detector
+    /// is part of the protocol.
+    pub fn assume_lost(&mut self, health: MotorHealth) {
+        if let Some(first) = health.failed().next() {
+            if self.health == MotorHealth::ALL_WORKING {
+                self.detector.enter_three_to_two(first);
+            }
+        }
+        self.health = health;
+        self.engage_pending = true;
     }
 
     /// Take one telemetry sample; returns the vehicle time of a new attitude (time to tick).
@@ -328,6 +444,10 @@ impl Core {
                 &mut out.events,
             );
         }
+        if self.engage_pending && self.mode == Mode::Monitoring && self.config.engage != EngageMode::Never {
+            self.engage_pending = false;
+            self.engage(self.health, &state, &mut out.events);
+        }
         if self.mode == Mode::Monitoring
             && self.config.engage == EngageMode::Always
             && airborne
@@ -338,7 +458,7 @@ impl Core {
         if let Mode::Engaged { .. } = self.mode {
             match self.command(&state) {
                 Ok(c) => out.command = Some(c),
-                Err(reason) => out.events.extend(self.release(now, &reason)),
+                Err(reason) => out.events.extend(self.release(now, &reason.to_string())),
             }
         }
         self.faults.extend(
@@ -419,7 +539,7 @@ impl Core {
                 self.target = Some((target, state.t));
                 // A new policy: a new sag to trim, and its target as it is.
                 self.shown = (
-                    ShownTarget::new(&self.config.target_shaping(), health.working_count()),
+                    ShownTarget::new(&self.config.shaping, health.working_count()),
                     None,
                 );
                 self.map = Some(map);
@@ -492,11 +612,11 @@ impl Core {
         }
     }
 
-    fn command(&mut self, state: &VehicleState) -> Result<[f32; MOTOR_COUNT], String> {
+    fn command(&mut self, state: &VehicleState) -> Result<[f32; MOTOR_COUNT], CommandError> {
         let mut target = self.choose_target(state, false);
-        let Some(map) = self.map.as_ref() else {
-            return Err("no control map".into());
-        };
+        if self.map.is_none() {
+            return Err(CommandError::NoControlMap);
+        }
         // Landing after a fault: the descent ends at the floor; near the
         // ground the motors are cut once the vehicle is level enough, or at
         // contact whatever its attitude (on the ground there is nothing to fly).
@@ -533,38 +653,24 @@ impl Core {
             target = shown.update(&state.position_ned_m, &state.velocity_ned_m_s, &target, dt);
             *last = Some(state.t);
         }
-        // The command computed now acts from the next control step: fly the
-        // state predicted `predict_ms` ahead (constant body rate and velocity).
-        // A policy trained with the delay already expects it: no prediction then.
-        let dt = if map.action_delay_steps > 0 {
-            0.0
-        } else {
-            self.config.predict_ms as f64 * 1e-3
-        };
-        let r = state.r_body_to_world * *nalgebra::Rotation3::new(state.rate_body_rad_s * dt).matrix();
-        let p = state.position_ned_m + state.velocity_ned_m_s * dt;
-        let obs = ObservationV1::new(&r, &p, &target, &state.velocity_ned_m_s, &state.rate_body_rad_s);
-        if !obs.is_finite() {
-            return Err("non-finite observation".into());
-        }
-        let x = map.policy_input(&obs);
+        let map = self.map.as_ref().ok_or(CommandError::NoControlMap)?;
         let k = map.health().working_count();
-        let policy = self
-            .policies
-            .get_mut(k)
-            .ok_or_else(|| format!("no {k}-motor policy"))?;
-        let mut action = [0.0f32; MOTOR_COUNT];
-        policy
-            .act(&x, &mut action[..k])
-            .map_err(|e| format!("policy: {e}"))?;
-        // ActionMap turns a non-finite action into "motors off": refuse it here instead.
-        if action[..k].iter().any(|a| !a.is_finite()) {
-            return Err(format!("non-finite policy action {:?}", &action[..k]));
-        }
-        let c = map.commands(&r, &state.rate_body_rad_s, &action[..k]);
-        if c.iter().any(|v| !v.is_finite() || !(0.0..=1.0).contains(v)) {
-            return Err(format!("command out of range {c:?}"));
-        }
-        Ok(c.map(|v| v as f32))
+        let policy = self.policies.get_mut(k).ok_or(CommandError::NoPolicy(k))?;
+        let predict_s = self.config.predict_ms as f64 * 1e-3;
+        Ok(policy::step(map, policy.as_mut(), state, &target, predict_s)?)
     }
+}
+
+/// Why an engaged supervisor could not command the motors (it then releases them).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CommandError {
+    /// Engaged without a control map (a bug).
+    #[error("no control map")]
+    NoControlMap,
+    /// No policy for this many working motors.
+    #[error("no {0}-motor policy")]
+    NoPolicy(usize),
+    /// The policy step failed.
+    #[error(transparent)]
+    Step(#[from] StepError),
 }

@@ -3,16 +3,16 @@
 //! policies fly in tests/daemon_sitl.rs), so that each transition, guard
 //! and staleness rule is checked exactly.
 
-use propguard_core::detect::{Fault, Stage, VehicleTime, Verdict};
-use propguard_core::motors::{Motor, MotorHealth};
-use propguard_core::observation::LAYOUT_V1_LEN;
-use propguard_core::Airframe;
+use crate::detect::{Fault, Stage, VehicleTime, Verdict};
+use crate::motors::{Motor, MotorHealth};
+use crate::observation::LAYOUT_V1_LEN;
+use crate::Airframe;
 
-use super::detector::{DetectorInput, FaultDetector};
-use super::state::Telemetry;
-use super::supervisor::{Core, Event, Mode};
-use crate::config::{EngageMode, SupervisorConfig};
-use crate::policy::{ModelError, Policies, PolicyInfo, PolicyModel};
+use super::{AfterFault, EngageMode, Event, Mode, Supervisor, SupervisorParams};
+use crate::detector::{DetectorInput, FaultDetector};
+use crate::policy::{InferenceError, Policies, PolicyInfo, PolicyModel};
+use crate::shown_target::TargetShaping;
+use crate::state::Telemetry;
 
 /// Confirms `fault` from vehicle time `at` on; counts the inputs it saw.
 #[derive(Debug)]
@@ -58,7 +58,7 @@ impl PolicyModel for Constant {
     fn info(&self) -> &PolicyInfo {
         &self.info
     }
-    fn act(&mut self, _obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
+    fn act(&mut self, _obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
         out.fill(self.value);
         Ok(())
     }
@@ -72,7 +72,7 @@ fn info(canonical: MotorHealth) -> PolicyInfo {
         canonical,
         action_scale_n: 2.25,
         action_delay_steps: 0,
-        attitude_error: propguard_core::control::AttitudeError::RotationVector,
+        attitude_error: crate::control::AttitudeError::RotationVector,
         dt_s: 0.01,
         airframe: "paper".into(),
         commit: None,
@@ -94,19 +94,19 @@ fn core(
     engage: EngageMode,
     script: Vec<(VehicleTime, Fault)>,
     value: f32,
-) -> (Core, std::sync::Arc<std::sync::atomic::AtomicU64>) {
-    let config = SupervisorConfig {
+) -> (Supervisor, std::sync::Arc<std::sync::atomic::AtomicU64>) {
+    let config = SupervisorParams {
         engage,
-        ..SupervisorConfig::default()
+        ..SupervisorParams::default()
     };
     core_with(config, script, value)
 }
 
 fn core_with(
-    config: SupervisorConfig,
+    config: SupervisorParams,
     script: Vec<(VehicleTime, Fault)>,
     value: f32,
-) -> (Core, std::sync::Arc<std::sync::atomic::AtomicU64>) {
+) -> (Supervisor, std::sync::Arc<std::sync::atomic::AtomicU64>) {
     let policies = Policies {
         four: Some(policy(MotorHealth::ALL_WORKING, value)),
         three: Some(policy(m1(), value)),
@@ -116,17 +116,17 @@ fn core_with(
 }
 
 fn core_with_policies(
-    config: SupervisorConfig,
+    config: SupervisorParams,
     script: Vec<(VehicleTime, Fault)>,
     policies: Policies,
-) -> (Core, std::sync::Arc<std::sync::atomic::AtomicU64>) {
+) -> (Supervisor, std::sync::Arc<std::sync::atomic::AtomicU64>) {
     let seen = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
     let detector = Scripted {
         script,
         stage: Stage::FourToThree,
         seen: seen.clone(),
     };
-    let mut c = Core::new(Airframe::paper(), config, Box::new(detector), policies);
+    let mut c = Supervisor::new(Airframe::paper(), config, Box::new(detector), policies);
     c.push(&Telemetry::Status {
         armed: Some(true),
         in_air: Some(true),
@@ -135,7 +135,7 @@ fn core_with_policies(
 }
 
 /// Hover telemetry at `ms`.
-fn feed(c: &mut Core, ms: u64, with_position: bool) -> Option<VehicleTime> {
+fn feed(c: &mut Supervisor, ms: u64, with_position: bool) -> Option<VehicleTime> {
     let t = VehicleTime::from_ms(ms);
     let tick = c.push(&Telemetry::Attitude {
         t,
@@ -295,7 +295,7 @@ fn non_finite_telemetry_never_becomes_state() {
 /// A state at `ms`: `height_m` up, tilted `tilt_rad` about x (and tilting at
 /// `roll_rate` rad/s), moving at `speed_m_s` (north).
 fn feed_at(
-    c: &mut Core,
+    c: &mut Supervisor,
     ms: u64,
     height_m: f64,
     (tilt_rad, roll_rate): (f64, f64),
@@ -323,9 +323,9 @@ fn feed_at(
 
 #[test]
 fn landing_cuts_the_motors_only_low_level_and_slow_and_for_good() {
-    let config = SupervisorConfig {
-        after_fault: crate::config::AfterFault::Land,
-        ..SupervisorConfig::default()
+    let config = SupervisorParams {
+        after_fault: AfterFault::Land,
+        ..SupervisorParams::default()
     };
     let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
     let (mut c, _) = core_with(config, script, 0.0);
@@ -335,7 +335,7 @@ fn landing_cuts_the_motors_only_low_level_and_slow_and_for_good() {
     }
     assert!(matches!(c.mode(), Mode::Engaged { .. }));
     let mut ms = 200;
-    let mut step = |c: &mut Core, h: f64, tilt: (f64, f64), v: f64| {
+    let mut step = |c: &mut Supervisor, h: f64, tilt: (f64, f64), v: f64| {
         ms += 10;
         let t = feed_at(c, ms, h, tilt, v);
         c.tick(t).command.expect("engaged: a command every tick")
@@ -366,7 +366,7 @@ fn landing_cuts_the_motors_only_low_level_and_slow_and_for_good() {
 }
 
 /// Hover telemetry at `ms` whose motor outputs report `stopped`.
-fn feed_stopped(c: &mut Core, ms: u64, stopped: [bool; 4]) -> VehicleTime {
+fn feed_stopped(c: &mut Supervisor, ms: u64, stopped: [bool; 4]) -> VehicleTime {
     let t = VehicleTime::from_ms(ms);
     let tick = c.push(&Telemetry::Attitude {
         t,
@@ -454,9 +454,9 @@ fn engage_never_reports_both_faults_and_never_commands() {
         (VehicleTime::from_ms(1100), Fault::MotorLost(Motor::M1)),
         (VehicleTime::from_ms(1300), Fault::OppositeLost(Motor::M2)),
     ];
-    let config = SupervisorConfig {
+    let config = SupervisorParams {
         engage: EngageMode::Never,
-        ..SupervisorConfig::default()
+        ..SupervisorParams::default()
     };
     let (mut c, _) = core_with(config, script, 0.0);
     let mut events = Vec::new();
@@ -513,8 +513,8 @@ impl PolicyModel for Recording {
     fn info(&self) -> &PolicyInfo {
         &self.info
     }
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), ModelError> {
-        let i = propguard_core::observation::V1_POSITION_ERROR;
+    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
+        let i = crate::observation::V1_POSITION_ERROR;
         if let Ok(mut v) = self.errors_m.lock() {
             v.push([obs[i], obs[i + 1], obs[i + 2]]);
         }
@@ -526,7 +526,7 @@ impl PolicyModel for Recording {
 /// The position errors the 3-motor policy is shown over 3.1 s of a hover
 /// at 5 m after M1 is lost at 0.1 s, the autopilot's target given by
 /// `target_at(ms)`.
-fn shown_errors(config: SupervisorConfig, target_at: impl Fn(u64) -> [f64; 3]) -> Vec<[f32; 3]> {
+fn shown_errors(config: SupervisorParams, target_at: impl Fn(u64) -> [f64; 3]) -> Vec<[f32; 3]> {
     let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
     let errors_m = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
     let policies = Policies {
@@ -552,9 +552,12 @@ fn shown_errors(config: SupervisorConfig, target_at: impl Fn(u64) -> [f64; 3]) -
 /// The height errors the 3-motor policy is shown over 3 s of a hover 0.5 m
 /// below the engaging target, with the trim gain `gain_per_s`.
 fn shown_height_errors(gain_per_s: f64) -> Vec<f32> {
-    let config = SupervisorConfig {
-        trim_gain_per_s: gain_per_s,
-        ..SupervisorConfig::default()
+    let config = SupervisorParams {
+        shaping: TargetShaping {
+            vertical_trim_gain_per_s: gain_per_s,
+            ..TargetShaping::DEFAULT
+        },
+        ..SupervisorParams::default()
     };
     shown_errors(config, |_| [0.0, 0.0, -5.5])
         .iter()
@@ -566,9 +569,9 @@ fn shown_height_errors(gain_per_s: f64) -> Vec<f32> {
 fn a_jump_of_the_followed_target_is_shown_to_the_policy_as_a_ramp() {
     // The autopilot's target jumps 1 m east 1 s after the takeover.
     let target_at = |ms: u64| [0.0, if ms >= 1100 { 1.0 } else { 0.0 }, -5.0];
-    let follow = SupervisorConfig {
-        after_fault: crate::config::AfterFault::Follow,
-        ..SupervisorConfig::default()
+    let follow = SupervisorParams {
+        after_fault: AfterFault::Follow,
+        ..SupervisorParams::default()
     };
     let ramped: Vec<f32> = shown_errors(follow.clone(), target_at)
         .iter()
@@ -580,7 +583,7 @@ fn a_jump_of_the_followed_target_is_shown_to_the_policy_as_a_ramp() {
         "{:?}",
         &ramped[..3]
     );
-    let speed = follow.target_speed_m_s as f32;
+    let speed = follow.shaping.target_speed_m_s as f32;
     assert!(
         ramped
             .windows(2)
@@ -591,8 +594,11 @@ fn a_jump_of_the_followed_target_is_shown_to_the_policy_as_a_ramp() {
     assert!((ramped[300].abs() - 0.5).abs() < 0.01, "{}", ramped[300]);
 
     let unramped: Vec<f32> = shown_errors(
-        SupervisorConfig {
-            target_speed_m_s: 0.0,
+        SupervisorParams {
+            shaping: TargetShaping {
+                target_speed_m_s: 0.0,
+                ..follow.shaping
+            },
             ..follow
         },
         target_at,

@@ -2,16 +2,16 @@
 //! supervisor can hold the residual detector today and the LSTM detectors
 //! (or a fusion) later without knowing which.
 
-use propguard_core::detect::residual::ResidualError;
-use propguard_core::detect::{
+use crate::detect::residual::ResidualError;
+use crate::detect::{
     Detector, Identified, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel, Stage, VehicleTime,
     Verdict, WindowClassifier, WindowDetector, WindowInput,
 };
 
-use super::identification::{IdentifySchedule, InFlightIdentification};
-use propguard_core::motors::{Motor, MOTOR_COUNT};
-use propguard_core::observation::ObservationV1;
-use propguard_core::Airframe;
+use crate::identification::{IdentifySchedule, InFlightIdentification};
+use crate::motors::{Motor, MOTOR_COUNT};
+use crate::observation::ObservationV1;
+use crate::Airframe;
 
 /// What every detector may read in one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -50,7 +50,18 @@ pub fn nominal_model(airframe: &Airframe, gyro_noise_rad_s: f64) -> ResidualMode
     ResidualModel::from_airframe(airframe, gyro_noise_rad_s, 0.01)
 }
 
-/// The physics-residual detector of `propguard_core::detect`, optionally
+/// The residual detector could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum ResidualSetupError {
+    /// The model (nominal or saved) is not usable.
+    #[error(transparent)]
+    Model(#[from] ResidualError),
+    /// The in-flight identification could not start.
+    #[error("identification: {0}")]
+    Identify(#[from] crate::detect::IdentifyError),
+}
+
+/// The physics-residual detector of `crate::detect`, optionally
 /// with its model identified in flight ([`InFlightIdentification`]).
 #[derive(Debug)]
 pub struct Residual {
@@ -85,14 +96,12 @@ impl Residual {
         mut self,
         schedule: IdentifySchedule,
         saved: Option<Identified>,
-    ) -> Result<Residual, String> {
+    ) -> Result<Residual, ResidualSetupError> {
         let nominal = self.detector.model().clone();
         if let Some(s) = &saved {
-            self.detector
-                .set_model(s.model.clone())
-                .map_err(|e| e.to_string())?;
+            self.detector.set_model(s.model.clone())?;
         }
-        let id = InFlightIdentification::new(nominal, schedule, saved.as_ref()).map_err(|e| e.to_string())?;
+        let id = InFlightIdentification::new(nominal, schedule, saved.as_ref())?;
         self.identification = Some(id);
         Ok(self)
     }
@@ -222,9 +231,7 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Lstm<C> {
     }
 }
 
-#[path = "fusion_rule.rs"]
-mod fusion_rule;
-pub use fusion_rule::{Agreement, AgreementRule};
+pub use crate::detect::agreement::{Agreement, AgreementRule};
 
 /// Consecutive ticks of agreement that confirm a motor when the config does
 /// not say (`supervisor.fused_agree_ticks`' default). `eval detection --detector fused` (seed 2001 calibration grid,
@@ -233,7 +240,7 @@ pub use fusion_rule::{Agreement, AgreementRule};
 /// coincidences through out of sample; under model mismatch it chose 2 ticks.
 pub const DEFAULT_AGREE_TICKS: u32 = 2;
 
-/// Residual and LSTM detectors fused ([`fusion_rule`], the same code
+/// Residual and LSTM detectors fused ([`crate::detect::agreement`], the same code
 /// `propguard_train::detection::fused` measures): a motor is confirmed when
 /// both lead it with scores at or above the agreement thresholds (lower
 /// than each detector's own) for `ticks` consecutive ticks, or when the
@@ -324,8 +331,8 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
 
 #[cfg(test)]
 mod tests {
-    use propguard_core::detect::{CommandSample, DebounceConfig, Fault, FeatureLayout};
-    use propguard_core::observation::LAYOUT_V1_LEN;
+    use crate::detect::{CommandSample, DebounceConfig, Fault, FeatureLayout};
+    use crate::observation::LAYOUT_V1_LEN;
 
     use super::*;
 
@@ -334,11 +341,11 @@ mod tests {
     struct CommandProbe(usize);
 
     impl WindowClassifier for CommandProbe {
-        type Error = String;
+        type Error = std::convert::Infallible;
         fn classes(&self) -> usize {
             self.0
         }
-        fn logits(&mut self, window: &[f32], logits: &mut [f32]) -> Result<(), String> {
+        fn logits(&mut self, window: &[f32], logits: &mut [f32]) -> Result<(), std::convert::Infallible> {
             let newest = &window[window.len() - 22..];
             logits.iter_mut().for_each(|l| *l = 0.0);
             logits[if newest[18] == 0.0 { 1 } else { 0 }] = 10.0;
@@ -425,119 +432,5 @@ mod tests {
         // 100 ms without a row (10 periods): the window starts over.
         assert_eq!(evaluated(&mut d, &[140, 150, 160]), [false, false, true]);
         assert_eq!(d.window_restarts(), 1);
-    }
-
-    /// The daemon's `Fused`, fed a simulated flight tick by tick, confirms
-    /// the same motor at the same tick as the trainer's replay of the rule
-    /// (`propguard_train::detection::fused`, what `eval detection --detector
-    /// fused` measures), on flights where agreement, not the residual alone,
-    /// decides. Model mismatch (inertia +15 %, motor lag 45 ms against the
-    /// nominal model) slows the residual alone, so agreement matters.
-    #[test]
-    fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does() {
-        use propguard_train::detection::flights::{Pilot, Scenario, StageKind};
-        use propguard_train::detection::fused;
-        use propguard_train::detection::learned::default_scenario;
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx/detector_4to3.onnx");
-        let file = propguard_train::onnx::DetectorFile::read(&path).unwrap();
-        let airframe = Airframe::resolve("paper").unwrap();
-        let scenario = Scenario {
-            inertia_scale: 1.15,
-            true_lag_s: Some(0.045),
-            ..default_scenario(airframe.clone(), StageKind::FourToThree, Pilot::Fc)
-        };
-        let (threshold, ticks) = (400.0, 2);
-        let rule = AgreementRule {
-            residual_agree: 40.0,
-            lstm_agree: 0.5,
-            ticks: 2,
-        };
-        let model = ResidualModel::from_airframe(&airframe, 0.02, 0.01);
-        let config = ResidualConfig {
-            debounce: DebounceConfig { threshold, ticks },
-            ..ResidualConfig::default()
-        };
-        let lstm_debounce = DebounceConfig {
-            threshold: 9.6,
-            ticks: 1,
-        };
-        let side = fused::LstmSide {
-            net: &file.net,
-            steps: file.steps,
-            debounce: lstm_debounce,
-        };
-        // The same rule in the trainer's copy of the type.
-        let trainer_rule = fused::AgreementRule {
-            residual_agree: rule.residual_agree,
-            lstm_agree: rule.lstm_agree,
-            ticks: rule.ticks,
-        };
-        let mut by_agreement = 0;
-        for spec in scenario.specs(77, 3, 0.0) {
-            let fault = spec.fault.unwrap();
-            // The trainer: record, replay; its first confirmation (a false alarm or the detection).
-            let recorded = fused::fly(&scenario, &model, config, &side, &spec).unwrap();
-            let (s, alarms) = fused::score_events(
-                &recorded,
-                Some(fault),
-                lstm_debounce,
-                Some(&trainer_rule),
-                true,
-                false,
-            );
-            let trainer = match alarms.first() {
-                Some(a) => Some((Motor::from_number(a.motor).unwrap(), a.t_s)),
-                None => s.failure.unwrap().1.map(|(m, l)| (m, fault.0 + l)),
-            };
-            let alone = fused::score(&recorded, Some(fault), lstm_debounce, None, true, false);
-            // The daemon, tick by tick.
-            let four = WindowDetector::new(
-                propguard_train::lstm::OnlineClassifier::new(file.net.clone(), file.steps),
-                FeatureLayout::V1Commands,
-                file.steps,
-                0.01,
-                Stage::FourToThree,
-                lstm_debounce,
-            )
-            .unwrap();
-            let residual = Residual::new(&airframe, 0.02, threshold, ticks).unwrap();
-            let mut d = Fused::with_rule(residual, Lstm::new(four, None), rule);
-            let mut daemon = None;
-            scenario
-                .fly(&spec, &scenario.pilot, |tick| {
-                    let input = DetectorInput {
-                        residual: tick.input,
-                        observation: Some(tick.observation),
-                    };
-                    let v = d.update(&input, tick.t);
-                    if let (Some(m), None) = (v.fault.motor(), daemon) {
-                        daemon = Some((m, tick.t.as_secs_f64()));
-                    }
-                    daemon.is_none()
-                })
-                .unwrap();
-            let (tm, tt) = trainer.expect("the trainer's replay confirmed");
-            let (dm, dt) = daemon.expect("the daemon confirmed");
-            assert_eq!(dm, tm, "seed {}", spec.seed);
-            assert!(
-                (dt - tt).abs() < 1e-6,
-                "seed {}: daemon {dt} s, trainer {tt} s",
-                spec.seed
-            );
-            eprintln!(
-                "seed {}: {fault:?}, fused {tm:?} at {tt:.2} s, residual alone {:?}",
-                spec.seed,
-                alone.failure.unwrap().1
-            );
-            if alone
-                .failure
-                .unwrap()
-                .1
-                .is_none_or(|(_, l)| fault.0 + l > tt + 1e-6)
-            {
-                by_agreement += 1;
-            }
-        }
-        assert!(by_agreement > 0, "no flight was decided by agreement");
     }
 }

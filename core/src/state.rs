@@ -11,9 +11,9 @@
 //! SIH, and one failure was named 676 ms late; non-finite samples, and samples stamped later than
 //! [`MAX_TIME_US`], are dropped at the door.
 
+use crate::detect::VehicleTime;
+use crate::motors::MOTOR_COUNT;
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
-use propguard_core::detect::VehicleTime;
-use propguard_core::motors::MOTOR_COUNT;
 
 /// The latest vehicle time a sample may carry (µs, ≈ 146 000 years): the
 /// core computes with signed 64-bit microseconds, and a later stamp

@@ -1,9 +1,7 @@
-//! The agreement rule that fuses the residual and LSTM detectors (issue 8):
-//! one implementation for the daemon (`Fused` in `src/core/detector.rs`) and
-//! for `propguard-train eval detection --detector fused`
-//! (`train/src/detection/fused.rs`), which measures it and chooses its
-//! parameters. Both crates compile this file (the trainer by path), so the
-//! rule flown and the rule measured cannot drift apart.
+//! The agreement rule that fuses the residual and LSTM detectors: one
+//! implementation, flown by the daemon (`crate::detector::Fused`) and
+//! measured by `propguard-train eval detection --detector fused`, which
+//! chooses its parameters.
 //!
 //! Rule: at each tick, the two detectors *agree* on motor `m` when this
 //! tick's evaluation of each leads `m`, the residual's score is at least
@@ -13,7 +11,7 @@
 //! agreement threshold ends the run. (The residual alone still confirms at
 //! its own threshold and debounce; the LSTM alone confirms nothing.)
 
-use propguard_core::motors::Motor;
+use crate::motors::Motor;
 
 /// The parameters of the agreement rule.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
