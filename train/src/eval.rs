@@ -3,11 +3,16 @@
 //! rate uniform in [−1, 1] around a target 5 m above the ground; a run fails
 //! when the vehicle touches the ground within the flight time. The built-in
 //! flight controller flies the same initial states as the baseline.
+//!
+//! The policies are flown by the daemon's decision core ([`crate::fly`]):
+//! its supervisor, target shaping, latency prediction and policy step, fed
+//! the SITL's telemetry and answered one control period later, as over
+//! MAVLink. `policy` makes one policy instance per flight.
 
 use nalgebra::Vector3;
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
-use propguard_core::observation::ObservationV1;
-use propguard_core::shown_target::{ShownTarget, TargetShaping};
+use propguard_core::policy::PolicyModel;
+use propguard_core::supervisor::{AfterFault, SupervisorParams};
 use propguard_core::Airframe;
 use propguard_sitl::fc::{Autopilot, PositionSetpoint};
 use propguard_sitl::{BatchSim, BodyState, Contact, Failure, SimConfig};
@@ -16,6 +21,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::env::{default_target, initial_state, on_ground_below, touched_down, ActionMap, InitialStates};
+use crate::fly::{telemetry_at, CoreFlight};
+
+/// Makes one policy instance (one per flight: a policy may keep state).
+pub type PolicySource<'a> = dyn Fn() -> Box<dyn PolicyModel> + Sync + 'a;
 
 /// The result of `eval failure-rate` (DESIGN.md's keys).
 #[derive(Debug, Clone, Serialize)]
@@ -81,80 +90,50 @@ pub fn fly_batch(
     Ok((0..starts.len()).map(|i| (batch.body(i), touched[i])).collect())
 }
 
-/// Observations `[n][18]` of a batch against each vehicle's shown target,
-/// as `map`'s policy sees them.
-pub fn batch_observations(batch: &BatchSim, map: &ActionMap, shown: &[Vector3<f64>]) -> Vec<f32> {
-    let mut out = Vec::with_capacity(batch.len() * 18);
-    for (i, target) in shown.iter().enumerate().take(batch.len()) {
-        let b = batch.body(i);
-        let o = ObservationV1::new(
-            &b.rotation(),
-            &b.position_ned_m,
-            target,
-            &b.velocity_ned_m_s,
-            &b.rate_body_rad_s,
-        );
-        out.extend(map.policy_input(&o));
-    }
-    out
-}
-
-/// Failure rate of a policy (`act`: raw observations → actions), its
-/// target shaped by `shaping` (one shaping state per vehicle), and of the
-/// FC baseline.
+/// Failure rate of `policy` flown by the decision core with `params`
+/// (the daemon's supervisor, holding the target), and of the FC baseline.
 #[allow(clippy::too_many_arguments)]
 pub fn failure_rate(
     airframe: &Airframe,
     health: MotorHealth,
-    map: &ActionMap,
-    shaping: &TargetShaping,
+    params: &SupervisorParams,
     runs: usize,
     seed: u64,
     flight_s: f64,
-    act: impl Fn(&[f32]) -> Vec<f32>,
+    policy: &PolicySource<'_>,
 ) -> anyhow::Result<FailureRate> {
+    use rayon::prelude::*;
     let starts = initial_states(airframe, health, runs, seed);
     let steps = (flight_s * 100.0).round() as usize;
     let k = health.working_count();
-    let mut pending: Option<Vec<[f64; MOTOR_COUNT]>> = None;
-    let mut shapes = vec![ShownTarget::new(shaping, k); runs];
     let target = default_target();
-    let policy = fly_batch(airframe, health, &starts, steps, |batch| {
-        let shown: Vec<Vector3<f64>> = shapes
-            .iter_mut()
-            .enumerate()
-            .map(|(i, s)| {
-                s.update(
-                    &batch.position_ned_m[i],
-                    &batch.velocity_ned_m_s[i],
-                    &target,
-                    0.01,
-                )
-            })
-            .collect();
-        let actions = act(&batch_observations(batch, map, &shown));
-        let now: Vec<[f64; MOTOR_COUNT]> = (0..batch.len())
-            .map(|i| {
-                let b = batch.body(i);
-                map.commands(&b.rotation(), &b.rate_body_rad_s, &actions[i * k..(i + 1) * k])
-            })
-            .collect();
-        if map.action_delay_steps == 0 {
-            return now;
-        }
-        // One period of delay, starting from the hover command (zero action).
-        if pending.is_none() {
-            let zero = vec![0.0; k];
-            let hover = (0..batch.len())
-                .map(|i| {
-                    let b = batch.body(i);
-                    map.commands(&b.rotation(), &b.rate_body_rad_s, &zero)
-                })
-                .collect();
-            pending = Some(hover);
-        }
-        pending.replace(now).unwrap_or_default()
-    })?;
+    let params = SupervisorParams {
+        after_fault: AfterFault::Hold,
+        ..params.clone()
+    };
+    let policy_flights = starts
+        .par_iter()
+        .map(|start| {
+            let config = SimConfig {
+                failures: Failure::lost_from_start(health),
+                ..SimConfig::new(airframe.clone())
+            };
+            let mut sim = propguard_sitl::Sim::new(config)?;
+            sim.set_state(*start);
+            let mut flight = CoreFlight::with_lost(airframe, params.clone(), policy(), health);
+            let mut touched = false;
+            let mut command = [0.0; MOTOR_COUNT];
+            for _ in 0..steps {
+                let m = sim.measure();
+                let airborne = sim.contact() == Contact::Airborne;
+                let (acting, _) = flight.step(&telemetry_at(&m, true, airborne, &target));
+                command = acting.unwrap_or(command);
+                sim.step(&command);
+                touched |= sim.contact() != Contact::Airborne;
+            }
+            Ok((*sim.state(), touched))
+        })
+        .collect::<anyhow::Result<Vec<(BodyState, bool)>>>()?;
     let mut fcs: Vec<Autopilot> = starts
         .iter()
         .map(|_| {
@@ -181,6 +160,7 @@ pub fn failure_rate(
             })
             .collect()
     })?;
+    let policy = &policy_flights;
     let failures = policy.iter().filter(|(_, t)| *t).count();
     let fc_failures = baseline.iter().filter(|(_, t)| *t).count();
     let mut errors: Vec<f64> = policy
@@ -194,7 +174,7 @@ pub fn failure_rate(
         .map(|(b, _)| b.rate_body_rad_s.z.abs())
         .collect();
     let mut bins = [(0usize, 0usize, 0usize); 6];
-    for ((s, (_, p)), (_, f)) in starts.iter().zip(&policy).zip(&baseline) {
+    for ((s, (_, p)), (_, f)) in starts.iter().zip(policy).zip(&baseline) {
         let bin = ((propguard_core::frame::tilt_rad(&s.rotation()).to_degrees() / 30.0) as usize).min(5);
         bins[bin].0 += 1;
         bins[bin].1 += usize::from(*p);
@@ -283,15 +263,16 @@ pub const PAPER_STEP_NED_M: Vector3<f64> = Vector3::new(0.0, 1.0, 0.0);
 /// The paper's step scenario: take off from the ground to 5 m, at t = 10 s
 /// the target steps by `step_ned_m` (the paper's: +1 m in Y,
 /// [`PAPER_STEP_NED_M`]); errors are measured from the step to t = 20 s
-/// against the new target. The policy is shown the target shaped by
-/// `shaping` (ramped, trimmed). `trace` receives (t, position, target, yaw rate) each tick.
+/// against the new target. The decision core flies `policy` with `params`,
+/// following the autopilot's target (`after_fault = follow`), so the policy
+/// is shown it shaped (ramped, trimmed) as the daemon shows it. `trace`
+/// receives (t, position, target, yaw rate) each tick.
 pub fn tracking(
     airframe: &Airframe,
     health: MotorHealth,
-    map: &ActionMap,
-    shaping: &TargetShaping,
+    params: &SupervisorParams,
     scenario: &StepScenario,
-    act: impl Fn(&[f32]) -> Vec<f32>,
+    policy: Box<dyn PolicyModel>,
     mut trace: impl FnMut(f64, &Vector3<f64>, &Vector3<f64>, f64),
 ) -> anyhow::Result<Tracking> {
     let step_ned_m = scenario.step_ned_m;
@@ -310,31 +291,22 @@ pub fn tracking(
     let (mut ex, mut ey, mut ez, mut yaw, mut final_sum, mut final_n) =
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0, 0);
     let mut airborne_once = false;
-    let mut held: Option<[f64; MOTOR_COUNT]> = None;
     let mut survived = true;
-    let mut shown = ShownTarget::new(shaping, health.working_count());
+    let params = SupervisorParams {
+        after_fault: AfterFault::Follow,
+        ..params.clone()
+    };
+    let mut flight = CoreFlight::with_lost(airframe, params, policy, health);
+    let mut command = [0.0; MOTOR_COUNT];
     while sim.time_s() < end_s {
         if sim.time_s() >= step_s && along_step_at_step_m.is_none() {
             along_step_at_step_m = Some((sim.state().position_ned_m - target).dot(&along_step));
             target = default_target() + step_ned_m;
         }
-        let b = *sim.state();
-        let o = ObservationV1::new(
-            &b.rotation(),
-            &b.position_ned_m,
-            &shown.update(&b.position_ned_m, &b.velocity_ned_m_s, &target, 0.01),
-            &b.velocity_ned_m_s,
-            &b.rate_body_rad_s,
-        );
-        let action = act(&map.policy_input(&o));
-        let command = map.commands(&b.rotation(), &b.rate_body_rad_s, &action);
-        let command = if map.action_delay_steps == 0 {
-            command
-        } else {
-            let zero = vec![0.0; health.working_count()];
-            held.replace(command)
-                .unwrap_or_else(|| map.commands(&b.rotation(), &b.rate_body_rad_s, &zero))
-        };
+        let m = sim.measure();
+        let airborne = sim.contact() == Contact::Airborne;
+        let (acting, _) = flight.step(&telemetry_at(&m, true, airborne, &target));
+        command = acting.unwrap_or(command);
         sim.step(&command);
         let s = sim.state();
         trace(sim.time_s(), &s.position_ned_m, &target, s.rate_body_rad_s.z);
@@ -485,12 +457,11 @@ pub fn stratified_headings_rad(runs: usize, seed: u64) -> Vec<f64> {
 pub fn tracking_spread(
     airframe: &Airframe,
     health: MotorHealth,
-    map: &ActionMap,
-    shaping: &TargetShaping,
+    params: &SupervisorParams,
     step_ned_m: Vector3<f64>,
     runs: usize,
     seed: u64,
-    act: impl Fn(&[f32]) -> Vec<f32> + Sync,
+    policy: &PolicySource<'_>,
 ) -> anyhow::Result<TrackingSpread> {
     use rayon::prelude::*;
     if runs == 0 {
@@ -504,7 +475,7 @@ pub fn tracking_spread(
                 heading_rad,
                 seed,
             };
-            tracking(airframe, health, map, shaping, &scenario, &act, |_, _, _, _| {})
+            tracking(airframe, health, params, &scenario, policy(), |_, _, _, _| {})
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let alive: Vec<&Tracking> = flights.iter().filter(|f| f.survived).collect();

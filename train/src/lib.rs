@@ -25,6 +25,7 @@ pub mod detection;
 pub mod env;
 pub mod eval;
 pub mod flight_plot;
+pub mod fly;
 pub mod lstm;
 pub mod nn;
 pub mod onnx;

@@ -7,7 +7,6 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use propguard_core::actuation::ActionMap;
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::shown_target::TargetShaping;
 use propguard_core::target_boost::TargetBoost;
@@ -152,9 +151,23 @@ struct EvalCase {
     /// the daemon's `supervisor.two_motor_velocity_lead_s`).
     #[arg(long, default_value_t = TargetShaping::DEFAULT.two_motor_boost.velocity_lead_s)]
     two_motor_velocity_lead: f64,
+    /// Latency compensation (ms; 0 = none; default: the daemon's
+    /// `supervisor.predict_ms`): the policy is shown the state this far ahead.
+    #[arg(long, default_value_t = propguard_core::supervisor::SupervisorParams::default().predict_ms)]
+    predict_ms: u64,
 }
 
 impl EvalCase {
+    /// What the decision core is told (the daemon's defaults unless a flag says otherwise).
+    fn params(&self) -> anyhow::Result<propguard_core::supervisor::SupervisorParams> {
+        anyhow::ensure!(self.predict_ms <= 100, "--predict-ms takes 0..=100 ms, not {}", self.predict_ms);
+        Ok(propguard_core::supervisor::SupervisorParams {
+            shaping: self.shaping()?,
+            predict_ms: self.predict_ms,
+            ..Default::default()
+        })
+    }
+
     /// How the policy's target is shaped.
     fn shaping(&self) -> anyhow::Result<TargetShaping> {
         for (flag, v) in [
@@ -189,20 +202,19 @@ impl EvalCase {
         })
     }
 
-    /// The airframe, the real motor health, the policy and its control map.
-    fn resolve(
-        &self,
-    ) -> anyhow::Result<(
-        Airframe,
-        MotorHealth,
-        propguard_train::onnx::PolicyFile,
-        ActionMap,
-    )> {
+    /// The airframe, the real motor health and the policy (checked against
+    /// the case: its control map must exist for `health`).
+    fn resolve(&self) -> anyhow::Result<(Airframe, MotorHealth, propguard_train::fly::TrainedPolicy)> {
         let airframe = Airframe::resolve(&self.airframe)?;
         let health = health_from(self.motors, &self.failed)?;
-        let policy = load_policy(self.policy.as_ref(), self.motors, health)?;
-        let map = policy.action_map(&airframe, health)?;
-        Ok((airframe, health, policy, map))
+        let path = self
+            .policy
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("onnx/policy_{}.onnx", self.motors)));
+        let file = load_policy(Some(&path), self.motors, health)?;
+        file.action_map(&airframe, health)?;
+        let policy = propguard_train::fly::TrainedPolicy::new(std::sync::Arc::new(file), &path)?;
+        Ok((airframe, health, policy))
     }
 }
 
@@ -533,16 +545,15 @@ fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
         args.flight_s.is_finite() && args.flight_s > 0.0,
         "--flight-s must be > 0"
     );
-    let (airframe, health, policy, map) = args.case.resolve()?;
+    let (airframe, health, policy) = args.case.resolve()?;
     let r = propguard_train::eval::failure_rate(
         &airframe,
         health,
-        &map,
-        &args.case.shaping()?,
+        &args.case.params()?,
         args.runs,
         args.seed,
         args.flight_s,
-        |obs| policy.act(obs),
+        &|| Box::new(policy.clone()),
     )?;
     println!(
         "failure rate {:.1} % ({}/{}) with {} motors (failed {:?}); built-in FC alone {:.1} %; survivors' median error {:.2} m, yaw rate {:.1} rad/s",
@@ -606,16 +617,15 @@ fn load_policy(
 
 /// `eval tracking --runs N`: the spread over take-off headings, JSON + PNG.
 fn eval_tracking_spread(args: &TrackingArgs) -> anyhow::Result<()> {
-    let (airframe, health, policy, map) = args.case.resolve()?;
+    let (airframe, health, policy) = args.case.resolve()?;
     let r = propguard_train::eval::tracking_spread(
         &airframe,
         health,
-        &map,
-        &args.case.shaping()?,
+        &args.case.params()?,
         step_ned_m(&args.step_ne_m)?,
         args.runs as usize,
         args.seed,
-        |o| policy.act(o),
+        &|| Box::new(policy.clone()),
     )?;
     let within = match (r.within_target, r.target_m) {
         (Some(n), Some(t)) => format!(
@@ -695,7 +705,7 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
     if args.runs > 1 {
         return eval_tracking_spread(args);
     }
-    let (airframe, health, policy, map) = args.case.resolve()?;
+    let (airframe, health, policy) = args.case.resolve()?;
     let mut csv = String::from("t_s,x_m,y_m,z_m,target_x_m,target_y_m,target_z_m,yaw_rate_rad_s\n");
     let scenario = propguard_train::eval::StepScenario {
         step_ned_m: step_ned_m(&args.step_ne_m)?,
@@ -705,10 +715,9 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
     let r = propguard_train::eval::tracking(
         &airframe,
         health,
-        &map,
-        &args.case.shaping()?,
+        &args.case.params()?,
         &scenario,
-        |o| policy.act(o),
+        Box::new(policy),
         |t, p, g, w| {
             let _ = writeln!(csv, "{t:.2},{},{},{},{},{},{},{w}", p.x, p.y, p.z, g.x, g.y, g.z);
         },

@@ -320,29 +320,24 @@ impl PolicyFile {
         Self::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
     }
 
-    /// The control map of this policy flying the real motor health `health`
-    /// (through the symmetry onto the failure it was trained for).
-    pub fn action_map(
-        &self,
-        airframe: &propguard_core::Airframe,
-        health: propguard_core::motors::MotorHealth,
-    ) -> anyhow::Result<crate::env::ActionMap> {
-        let scale: f64 = self
-            .meta("action_scale_n")
-            .ok_or_else(|| anyhow::anyhow!("policy metadata has no action_scale_n"))?
-            .parse()
-            .map_err(|_| anyhow::anyhow!("policy metadata action_scale_n is not a number"))?;
-        anyhow::ensure!(
-            scale.is_finite() && scale > 0.0,
-            "policy metadata action_scale_n = {scale}"
-        );
+    /// What the metadata says of this policy, as the decision core reads it
+    /// (the daemon's loader reads the same keys).
+    pub fn info(&self, path: &std::path::Path) -> anyhow::Result<propguard_core::policy::PolicyInfo> {
+        let positive = |key: &str| -> anyhow::Result<f64> {
+            let v = self
+                .meta(key)
+                .ok_or_else(|| anyhow::anyhow!("policy metadata has no {key}"))?;
+            v.parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite() && *x > 0.0)
+                .ok_or_else(|| anyhow::anyhow!("policy metadata {key} = `{v}`: not a positive number"))
+        };
         let canonical = self
             .meta("health_mask")
             .and_then(|m| m.parse::<u8>().ok())
             .and_then(propguard_core::motors::MotorHealth::from_mask)
             .ok_or_else(|| anyhow::anyhow!("policy metadata has no valid health_mask"))?;
-        let mut map = crate::env::ActionMap::for_case(airframe, health, canonical, scale)?;
-        map.action_delay_steps = match self.meta("action_delay_steps") {
+        let action_delay_steps = match self.meta("action_delay_steps") {
             None => 0,
             Some(v) => v
                 .parse()
@@ -350,9 +345,29 @@ impl PolicyFile {
         };
         let key = propguard_core::control::AttitudeError::METADATA_KEY;
         let named = self.meta(key);
-        map.attitude_error = propguard_core::control::AttitudeError::from_metadata(named)
+        let attitude_error = propguard_core::control::AttitudeError::from_metadata(named)
             .ok_or_else(|| anyhow::anyhow!("policy metadata {key} = `{}`", named.unwrap_or_default()))?;
-        Ok(map)
+        Ok(propguard_core::policy::PolicyInfo {
+            path: path.to_path_buf(),
+            motors: self.mlp.outputs(),
+            canonical,
+            action_scale_n: positive("action_scale_n")?,
+            action_delay_steps,
+            attitude_error,
+            dt_s: positive("dt_s")?,
+            airframe: self.meta("airframe").unwrap_or_default().to_string(),
+            commit: self.meta("commit").map(str::to_string),
+        })
+    }
+
+    /// The control map of this policy flying the real motor health `health`
+    /// (through the symmetry onto the failure it was trained for).
+    pub fn action_map(
+        &self,
+        airframe: &propguard_core::Airframe,
+        health: propguard_core::motors::MotorHealth,
+    ) -> anyhow::Result<crate::env::ActionMap> {
+        Ok(self.info(std::path::Path::new(""))?.action_map(airframe, health)?)
     }
 
     /// A metadata value.

@@ -6,36 +6,35 @@
 
 use std::path::Path;
 
-use propguard_core::actuation::ActionMap;
 use propguard_core::motors::{Motor, MotorHealth};
-use propguard_core::shown_target::TargetShaping;
+use propguard_core::supervisor::SupervisorParams;
 use propguard_core::Airframe;
 use propguard_train::eval::failure_rate;
+use propguard_train::fly::TrainedPolicy;
 use propguard_train::onnx::PolicyFile;
 
 /// The committed two-motor policy on the paper airframe, flying with `a` and `b` lost.
-fn committed_two_motor(a: Motor, b: Motor) -> (PolicyFile, Airframe, MotorHealth, ActionMap) {
+fn committed_two_motor(a: Motor, b: Motor) -> (TrainedPolicy, Airframe, MotorHealth) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/policy_2.onnx");
-    let policy = PolicyFile::read(&path).expect("committed policy");
+    let file = PolicyFile::read(&path).expect("committed policy");
+    let policy = TrainedPolicy::new(std::sync::Arc::new(file), &path).expect("policy metadata");
     let airframe = Airframe::paper();
     let health = MotorHealth::ALL_WORKING.with_failed(a).with_failed(b);
-    let map = policy.action_map(&airframe, health).expect("action map");
-    (policy, airframe, health, map)
+    (policy, airframe, health)
 }
 
 #[test]
 fn the_two_motor_policy_flies_a_minute_as_well_as_ten_seconds() {
-    let (policy, airframe, health, map) = committed_two_motor(Motor::M1, Motor::M2);
+    let (policy, airframe, health) = committed_two_motor(Motor::M1, Motor::M2);
     let flown = |flight_s: f64| {
         failure_rate(
             &airframe,
             health,
-            &map,
-            &TargetShaping::DEFAULT,
+            &SupervisorParams::default(),
             40,
             1001,
             flight_s,
-            |obs| policy.act(obs),
+            &|| Box::new(policy.clone()),
         )
         .expect("campaign")
     };
@@ -61,17 +60,16 @@ fn the_two_motor_policy_flies_a_minute_as_well_as_ten_seconds() {
 fn the_step_error_starts_from_the_hold_and_every_heading_survives() {
     use propguard_train::eval::{tracking, tracking_spread, StepScenario};
 
-    let (policy, airframe, health, map) = committed_two_motor(Motor::M3, Motor::M4);
-    let shaping = TargetShaping::DEFAULT;
+    let (policy, airframe, health) = committed_two_motor(Motor::M3, Motor::M4);
+    let params = SupervisorParams::default();
     let spread = tracking_spread(
         &airframe,
         health,
-        &map,
-        &shaping,
+        &params,
         StepScenario::PAPER.step_ned_m,
         6,
         1001,
-        |obs| policy.act(obs),
+        &|| Box::new(policy.clone()),
     )
     .expect("spread");
     assert_eq!((spread.runs, spread.survived), (6, 6), "{spread:?}");
@@ -95,13 +93,12 @@ fn the_step_error_starts_from_the_hold_and_every_heading_survives() {
     let single = tracking(
         &airframe,
         health,
-        &map,
-        &shaping,
+        &params,
         &StepScenario {
             heading_rad: first.heading_rad,
             ..StepScenario::PAPER
         },
-        |obs| policy.act(obs),
+        Box::new(policy.clone()),
         |_, _, _, _| {},
     )
     .expect("flight");
