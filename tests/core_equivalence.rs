@@ -1,0 +1,192 @@
+//! What was measured is what flies: the daemon, over MAVLink against the
+//! SITL, and the trainer's evaluation path (`propguard_train::fly`, what
+//! `eval failure-rate` and `eval tracking` fly), replayed on the same
+//! flight, command the same motors tick for tick.
+//!
+//! One flight: the SITL (no noise, no wind, lock-step) takes off to 5 m
+//! under its own flight controller, loses M3 at t = 8 s, and the daemon (its
+//! defaults, the committed models through ONNX Runtime) names the loss and
+//! flies three motors. Its decision record gives every tick's command; the
+//! SITL's truth log gives the state at every tick. The evaluation path is
+//! fed that state as `fly::telemetry_at` turns it into telemetry, told the
+//! loss at the tick the daemon engaged, and must answer each tick with the
+//! daemon's command within 1e-6 N of thrust (the two sides run the same
+//! weights, in ONNX Runtime and in the trainer's MLP). The truth log also
+//! shows the plant model of the evaluation: each answer acts from the next
+//! control period on.
+
+mod common;
+#[path = "common/flight.rs"]
+mod flight;
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use flight::{arm_and_take_off, daemon_with};
+use propguard::config::DetectorKind;
+use propguard_core::motors::{Motor, MotorHealth};
+use propguard_core::supervisor::Event;
+use propguard_core::Airframe;
+use propguard_sitl::server::client::GroundStation;
+use propguard_sitl::server::{LinkAddress, ServerConfig, ServerThread, Speed};
+use propguard_sitl::sim::Measurement;
+use propguard_sitl::{Failure, SimConfig};
+use propguard_train::fly::{telemetry_at, CoreFlight, NoDetector, TrainedPolicy};
+
+const FAIL_AT_S: f64 = 8.0;
+const END_S: f64 = 14.0;
+
+/// The truth log's rows at control ticks: (tick ms, measurement, command, source).
+fn truth_ticks(path: &std::path::Path) -> BTreeMap<u64, (Measurement, [f64; 4], String)> {
+    let text = std::fs::read_to_string(path).expect("truth log");
+    let mut out = BTreeMap::new();
+    for line in text.lines().skip(1) {
+        let f: Vec<&str> = line.split(',').collect();
+        let n = |i: usize| f[i].parse::<f64>().expect("number");
+        let t_us = (n(0) * 1e6).round() as u64;
+        let row = (
+            Measurement {
+                t_s: t_us as f64 * 1e-6,
+                attitude: nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(n(7), n(8), n(9), n(10))),
+                rate_body_rad_s: nalgebra::Vector3::new(n(11), n(12), n(13)),
+                position_ned_m: nalgebra::Vector3::new(n(1), n(2), n(3)),
+                velocity_ned_m_s: nalgebra::Vector3::new(n(4), n(5), n(6)),
+            },
+            [n(18), n(19), n(20), n(21)],
+            f[23].to_string(),
+        );
+        // Rows at whole control ticks are the state the tick measures; the
+        // row after one is the first substep the tick's command flew.
+        out.insert(t_us, row);
+    }
+    out
+}
+
+#[test]
+fn the_evaluation_path_commands_what_the_daemon_commands_tick_for_tick() {
+    if !common::ort_dylib_set() {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("propguard-equivalence-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (truth_path, record_path) = (dir.join("truth.csv"), dir.join("record.jsonl"));
+    let airframe = Airframe::paper();
+    let mut sim = SimConfig::new(airframe.clone());
+    sim.failures.push(Failure {
+        t_s: FAIL_AT_S,
+        motor: Motor::M3,
+        thrust_scale: 0.0,
+    });
+    let mut config = ServerConfig::new(LinkAddress::Listen(([127, 0, 0, 1], 0).into()), sim);
+    config.speed = Speed::Factor(4.0);
+    config.lockstep = Some(Duration::from_millis(500));
+    config.truth_log = Some(truth_path.clone());
+    config.duration_s = Some(END_S);
+    config.exit_on_crash = true;
+    config
+        .extra_links
+        .push(LinkAddress::Listen(([127, 0, 0, 1], 0).into()));
+    let server = ServerThread::spawn(config).expect("sitl");
+    let gcs_addr = *server.local_addrs().last().unwrap();
+    let record = record_path.clone();
+    let (token, handle) = daemon_with(server.local_addr(), DetectorKind::Residual, move |f| {
+        f.log.record = Some(record);
+    });
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap()
+        .block_on(async {
+            let mut gcs = GroundStation::connect(gcs_addr).await.expect("gcs");
+            arm_and_take_off(&mut gcs).await;
+        });
+    let summary = server.join_timeout(Duration::from_secs(120)).expect("sitl summary");
+    token.cancel();
+    let report = handle.join().expect("daemon");
+    assert!(summary.vehicle.crash.is_none(), "{summary:?}");
+
+    // The daemon's one takeover, and its command at every tick.
+    let engaged: Vec<(f64, MotorHealth, [f64; 3])> = report
+        .events
+        .iter()
+        .filter_map(|e| match e {
+            &Event::Engaged {
+                t,
+                health,
+                target_ned_m,
+            } => Some((t.as_secs_f64(), health, target_ned_m)),
+            _ => None,
+        })
+        .collect();
+    let want = MotorHealth::ALL_WORKING.with_failed(Motor::M3);
+    assert_eq!(engaged.len(), 1, "one takeover: {:?}", report.events);
+    let (engaged_s, health, target) = engaged[0];
+    assert_eq!(health, want);
+    let mut daemon: BTreeMap<u64, Option<[f32; 4]>> = BTreeMap::new();
+    for line in std::fs::read_to_string(&record_path).unwrap().lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let Some(t_s) = v["t_s"].as_f64() else { continue };
+        let cmd = serde_json::from_value::<Option<[f32; 4]>>(v["cmd"].clone()).unwrap();
+        daemon.insert((t_s * 1e6).round() as u64, cmd);
+    }
+    let truth = truth_ticks(&truth_path);
+    let _ = std::fs::remove_dir_all(&dir);
+
+    // The evaluation path, fed the same states.
+    let policy = |motors: usize| {
+        let path = flight::models_dir().join(format!("policy_{motors}.onnx"));
+        let file = propguard_train::onnx::PolicyFile::read(&path).unwrap();
+        Box::new(TrainedPolicy::new(std::sync::Arc::new(file), &path).unwrap())
+            as Box<dyn propguard_core::policy::PolicyModel>
+    };
+    let policies = propguard_core::policy::Policies {
+        four: None,
+        three: Some(policy(3)),
+        two: Some(policy(2)),
+    };
+    let params = propguard::Config::for_airframe("paper").unwrap().supervisor.params();
+    let mut eval = CoreFlight::new(&airframe, params, Box::<NoDetector>::default(), policies);
+    let engaged_us = (engaged_s * 1e6).round() as u64;
+    let target = nalgebra::Vector3::from(target);
+    let max_thrust_n = airframe.motor_max_thrust_n;
+    let (mut compared, mut worst_n) = (0, 0.0f64);
+    let mut answers: BTreeMap<u64, [f32; 4]> = BTreeMap::new();
+    let mut delayed = 0;
+    for (&t_us, (m, applied, source)) in truth.range(engaged_us - 200_000..) {
+        // The first substep after a tick flies that tick's acting command:
+        // the answer to the tick before.
+        if let Some(c) = t_us.checked_sub(12_500).and_then(|k| answers.get(&k)) {
+            if source == "override" {
+                let acting: [f64; 4] = c.map(f64::from);
+                assert_eq!(*applied, acting, "t = {} s: the SITL flew another command", t_us as f64 * 1e-6);
+                delayed += 1;
+            }
+        }
+        if t_us % 10_000 != 0 {
+            continue;
+        }
+        if t_us == engaged_us {
+            eval.supervisor.assume_lost(want);
+        }
+        let (_, out) = eval.step(&telemetry_at(m, true, true, &target));
+        if t_us < engaged_us {
+            assert_eq!(out.command, None, "t = {} s: commanded before the takeover", t_us as f64 * 1e-6);
+            continue;
+        }
+        let Some(&theirs) = daemon.get(&t_us) else { continue };
+        let theirs = theirs.unwrap_or_else(|| panic!("t = {} s: the daemon sent nothing", t_us as f64 * 1e-6));
+        let ours = out.command.expect("the evaluation path commanded");
+        for (a, b) in ours.iter().zip(&theirs) {
+            worst_n = worst_n.max(f64::from((a - b).abs()) * max_thrust_n);
+        }
+        compared += 1;
+        answers.insert(t_us, theirs);
+    }
+    eprintln!(
+        "engaged at {engaged_s:.2} s; {compared} ticks compared, largest difference {worst_n:.2e} N; \
+         {delayed} periods flew the previous tick's answer"
+    );
+    assert!(compared > 400, "only {compared} ticks compared");
+    assert!(delayed > 400, "only {delayed} delayed periods checked");
+    assert!(worst_n <= 1e-6, "the two paths differ by {worst_n} N");
+}
