@@ -8,12 +8,12 @@ use std::path::{Path, PathBuf};
 use propguard_core::shown_target::TargetShaping;
 use propguard_core::target_boost::TargetBoost;
 use propguard_core::Airframe;
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::link::{Endpoint, SigningKey};
 
 /// When the daemon takes the motors.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum EngageMode {
     /// The flight controller flies until a fault is confirmed (default).
@@ -26,7 +26,7 @@ pub enum EngageMode {
 }
 
 /// Which autopilot the daemon talks to (`[link] autopilot`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum AutopilotKind {
     /// From its HEARTBEAT (MAV_AUTOPILOT_PX4 or GENERIC: px4; ARDUPILOTMEGA: ardupilot).
@@ -50,7 +50,7 @@ impl AutopilotKind {
 }
 
 /// What the daemon flies towards once it has the motors after a fault.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum AfterFault {
     /// Hold the autopilot's last position target (or the position at takeover).
@@ -62,7 +62,7 @@ pub enum AfterFault {
 }
 
 /// Which fault detector the supervisor listens to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum DetectorKind {
     /// The physics residual on motor commands and gyro (default; no model file).
@@ -74,7 +74,7 @@ pub enum DetectorKind {
 }
 
 /// Log output format.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum LogFormat {
     /// One JSON object per line.
@@ -104,7 +104,7 @@ impl ConfigError {
 }
 
 /// `[link]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinkConfig {
     /// Autopilot address, `udp:HOST:PORT` (the daemon sends to it first) or
@@ -173,7 +173,7 @@ impl Default for LinkConfig {
 }
 
 /// `[models]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelsConfig {
     /// Folder with `policy_4.onnx`, `policy_3.onnx`, `policy_2.onnx`.
@@ -222,7 +222,7 @@ impl ModelsConfig {
 }
 
 /// `[supervisor]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SupervisorConfig {
     /// When to take the motors.
@@ -322,7 +322,7 @@ impl Default for SupervisorConfig {
 }
 
 /// `[identify]`: the residual model learnt in flight (`core::identification`).
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IdentifyConfig {
     /// Identify the vehicle's residual model from its healthy flight.
@@ -347,7 +347,7 @@ impl Default for IdentifyConfig {
 }
 
 /// `[log]`.
-#[derive(Debug, Clone, Deserialize)]
+#[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LogConfig {
     /// Output format.
@@ -366,7 +366,7 @@ impl Default for LogConfig {
 }
 
 /// The TOML file as written.
-#[derive(Debug, Clone, Default, Deserialize)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct FileConfig {
     /// Airframe preset or TOML file.
@@ -620,6 +620,32 @@ impl FileConfig {
     }
 }
 
+/// Every key of the config file as a dotted path (`airframe`,
+/// `link.connect`, …), sorted: [`FileConfig::default`] serialized and its
+/// tables walked, so that a list of fields (the fuzzing's, a tool's)
+/// follows the types instead of drifting from them. Through JSON, not
+/// TOML, because TOML drops the `None` of optional keys (`link.signing_key`).
+pub fn known_fields() -> Vec<String> {
+    fn walk(prefix: &str, value: &serde_json::Value, out: &mut Vec<String>) {
+        let serde_json::Value::Object(table) = value else {
+            out.push(prefix.to_string());
+            return;
+        };
+        for (key, value) in table {
+            let path = match prefix {
+                "" => key.clone(),
+                p => format!("{p}.{key}"),
+            };
+            walk(&path, value, out);
+        }
+    }
+    let defaults = serde_json::to_value(FileConfig::default()).expect("the defaults serialize");
+    let mut out = Vec::new();
+    walk("", &defaults, &mut out);
+    out.sort();
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -708,5 +734,43 @@ mod tests {
         .unwrap();
         assert_eq!(c.supervisor.engage, EngageMode::Always);
         assert_eq!(c.supervisor.after_fault, AfterFault::Land);
+    }
+
+    #[test]
+    fn known_fields_are_the_keys_the_file_takes() {
+        let fields = known_fields();
+        for f in [
+            "airframe",
+            "link.connect",
+            "link.signing_key",
+            "models.ort_lib",
+            "supervisor.two_motor_error_gain",
+            "identify.file",
+            "log.record",
+        ] {
+            assert!(fields.iter().any(|k| k == f), "{f} missing from {fields:?}");
+        }
+        // Each is a key the parser takes (a wrong type, not an unknown field).
+        for f in &fields {
+            let text = match f.split_once('.') {
+                Some((section, key)) => format!("[{section}]\n{key} = []\n"),
+                None => format!("{f} = []\n"),
+            };
+            let e = FileConfig::parse(&text).unwrap_err();
+            assert!(!e.reason.contains("unknown field"), "{f}: {e}");
+        }
+        // And the example config names none but these.
+        let text =
+            std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/propguard.toml")).unwrap();
+        let example: toml::Table = toml::from_str(&text).unwrap();
+        for (key, value) in &example {
+            let keys: Vec<String> = match value.as_table() {
+                Some(t) => t.keys().map(|k| format!("{key}.{k}")).collect(),
+                None => vec![key.clone()],
+            };
+            for k in keys {
+                assert!(fields.contains(&k), "the example's {k} is not a known field");
+            }
+        }
     }
 }
