@@ -15,7 +15,11 @@ mkdir -p "$out"
 export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$(scripts/ort-path.sh)}
 cargo build --release -p propguard --tests >&2
 echo "fuzzing (long budget) …" >&2
-cargo test -q --release -p propguard --test fuzz_inputs -- --ignored --nocapture fuzz_long_budget \
+# Every fuzz target's file (tests/fuzz_*.rs), so that a new one is run too;
+# --no-fail-fast: a finding in one target does not skip the others.
+fuzz_tests=()
+for f in tests/fuzz_*.rs; do fuzz_tests+=(--test "$(basename "$f" .rs)"); done
+cargo test -q --release -p propguard --no-fail-fast "${fuzz_tests[@]}" -- --ignored --nocapture fuzz_long_budget \
   > "$out/fuzz.log" 2>&1 || echo "fuzzing found something: $out/fuzz.log" >&2
 echo "faulty link and process faults …" >&2
 cargo test --release -p propguard --test link_faults --test process_faults -- --test-threads 1 --nocapture \
