@@ -2,7 +2,10 @@
 //! random, structured and mutated TOML → `Config::from_toml_str`.
 //! Invariants: no panic, no hang, and either a config whose values are in
 //! range or a `ConfigError` naming a field the file has (or a byte of the
-//! text).
+//! text). The structured cases are built from `config::known_fields`, the
+//! config type's own keys, so a field added to the config is fuzzed and
+//! may be named by an error without this file being told (a hand-written
+//! list here once missed `supervisor.two_motor_error_gain`).
 //!
 //! Budget and regressions: see `tests/common/fuzz/mod.rs`; crashes found
 //! so far are plain regression tests at the end of this file.
@@ -13,6 +16,7 @@ mod fuzz;
 
 use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::OnceLock;
 
 use fuzz::{budget, fuzz, long_budget, wild_f64, Outcome};
 use propguard::config::Config;
@@ -25,50 +29,27 @@ const CONFIG: (u32, u32) = (1024, 200_000);
 
 // ================================================================ target: the TOML config loader
 
-/// Every key of the config file, by section ("" is the top level).
-const CONFIG_KEYS: [(&str, &[&str]); 6] = [
-    ("", &["airframe"]),
-    (
-        "link",
-        &[
-            "connect",
-            "signing_key",
-            "autopilot_system_id",
-            "autopilot_component_id",
-            "system_id",
-            "component_id",
-            "recv_timeout_ms",
-            "link_timeout_ms",
-            "reclaim_after_ms",
-            "stream_hz",
-            "autopilot",
-            "pwm_min_us",
-            "pwm_max_us",
-            "max_inbound_per_s",
-            "require_signing",
-        ],
-    ),
-    ("models", &["dir", "policy_4", "policy_3", "policy_2", "ort_lib"]),
-    (
-        "supervisor",
-        &[
-            "engage",
-            "after_fault",
-            "stale_after_ms",
-            "always_engage_height_m",
-            "land_speed_m_s",
-            "detector",
-            "fused_residual_agree",
-            "fused_lstm_agree",
-            "residual_threshold",
-            "residual_ticks",
-            "gyro_noise_rad_s",
-            "predict_ms",
-        ],
-    ),
-    ("identify", &["enabled", "file", "solve_every_s", "until_s"]),
-    ("log", &["format", "record"]),
-];
+/// Every key of the config file as a dotted path, from the config type.
+fn known_fields() -> &'static [String] {
+    static FIELDS: OnceLock<Vec<String>> = OnceLock::new();
+    FIELDS.get_or_init(propguard::config::known_fields)
+}
+
+/// Every key of the config file, by section ("" is the top level, first).
+fn config_keys() -> &'static [(String, Vec<String>)] {
+    static KEYS: OnceLock<Vec<(String, Vec<String>)>> = OnceLock::new();
+    KEYS.get_or_init(|| {
+        let mut keys = vec![(String::new(), Vec::new())];
+        for field in known_fields() {
+            let (section, key) = field.split_once('.').unwrap_or(("", field));
+            match keys.iter_mut().find(|(s, _)| s == section) {
+                Some((_, k)) => k.push(key.to_string()),
+                None => keys.push((section.to_string(), vec![key.to_string()])),
+            }
+        }
+        keys
+    })
+}
 
 /// Strings that mean something to some field (no file here is endless: see
 /// the regression tests for /dev/zero).
@@ -143,14 +124,14 @@ struct Entry {
 
 fn entry() -> impl Strategy<Value = Entry> {
     (
-        0usize..CONFIG_KEYS.len(),
+        0usize..config_keys().len(),
         any::<prop::sample::Index>(),
         prop::bool::weighted(0.05),
         "[a-z_]{1,8}",
         toml_value(),
     )
         .prop_map(|(section, key, unknown, junk, value)| {
-            let keys = CONFIG_KEYS[section].1;
+            let keys = &config_keys()[section].1;
             let key = if unknown {
                 junk
             } else {
@@ -166,9 +147,9 @@ fn render(entries: &[Entry], models_dir: bool) -> String {
     for e in entries.iter().filter(|e| e.section == 0) {
         text += &format!("{} = {}\n", e.key, e.value);
     }
-    for (s, (name, _)) in CONFIG_KEYS.iter().enumerate().skip(1) {
+    for (s, (name, _)) in config_keys().iter().enumerate().skip(1) {
         text += &format!("[{name}]\n");
-        if s == 2 && models_dir && !entries.iter().any(|e| e.section == 2 && e.key == "dir") {
+        if name == "models" && models_dir && !entries.iter().any(|e| e.section == s && e.key == "dir") {
             text += "dir = \"onnx\"\n";
         }
         for e in entries.iter().filter(|e| e.section == s) {
@@ -252,19 +233,7 @@ fn example_config() -> String {
 
 /// Every field an error may name.
 fn known_field(field: &str) -> bool {
-    CONFIG_KEYS
-        .iter()
-        .flat_map(|(s, keys)| {
-            keys.iter().map(move |k| {
-                if s.is_empty() {
-                    k.to_string()
-                } else {
-                    format!("{s}.{k}")
-                }
-            })
-        })
-        .any(|f| f == field)
-        || field == "file"
+    known_fields().iter().any(|f| f == field) || field == "file"
 }
 
 fn check_config(text: &str) -> Result<bool, TestCaseError> {
@@ -391,4 +360,26 @@ fn an_endless_file_is_refused_not_read() {
     let e = Config::from_toml_str("airframe = \"/dev/zero\"\n").unwrap_err();
     assert_eq!(e.field, "airframe", "{e}");
     assert!(e.reason.contains("not a regular file"), "{e}");
+}
+
+/// The keys added to `[supervisor]` after this file's hand-written list of
+/// keys (`two_motor_error_gain`, the trim gains, …) were "unclear fields"
+/// when an error named them (found by `config`'s long budget). The keys
+/// now come from the config type.
+#[test]
+fn an_error_may_name_any_field_of_the_config() {
+    for key in [
+        "fused_agree_ticks",
+        "trim_gain_per_s",
+        "horizontal_trim_gain_per_s",
+        "two_motor_horizontal_trim_gain_per_s",
+        "target_speed_m_s",
+        "two_motor_error_gain",
+        "two_motor_velocity_lead_s",
+    ] {
+        let text = format!("[supervisor]\n{key} = 1000\n[models]\ndir = \"onnx\"\n");
+        let e = Config::from_toml_str(&text).unwrap_err();
+        assert_eq!(e.field, format!("supervisor.{key}"), "{e}");
+        check_config(&text).unwrap();
+    }
 }
