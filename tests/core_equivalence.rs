@@ -47,7 +47,12 @@ fn truth_ticks(path: &std::path::Path) -> BTreeMap<u64, (Measurement, [f64; 4], 
         let row = (
             Measurement {
                 t_s: t_us as f64 * 1e-6,
-                attitude: nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(n(7), n(8), n(9), n(10))),
+                attitude: nalgebra::UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(
+                    n(7),
+                    n(8),
+                    n(9),
+                    n(10),
+                )),
                 rate_body_rad_s: nalgebra::Vector3::new(n(11), n(12), n(13)),
                 position_ned_m: nalgebra::Vector3::new(n(1), n(2), n(3)),
                 velocity_ned_m_s: nalgebra::Vector3::new(n(4), n(5), n(6)),
@@ -100,7 +105,9 @@ fn the_evaluation_path_commands_what_the_daemon_commands_tick_for_tick() {
             let mut gcs = GroundStation::connect(gcs_addr).await.expect("gcs");
             arm_and_take_off(&mut gcs).await;
         });
-    let summary = server.join_timeout(Duration::from_secs(120)).expect("sitl summary");
+    let summary = server
+        .join_timeout(Duration::from_secs(120))
+        .expect("sitl summary");
     token.cancel();
     let report = handle.join().expect("daemon");
     assert!(summary.vehicle.crash.is_none(), "{summary:?}");
@@ -144,7 +151,10 @@ fn the_evaluation_path_commands_what_the_daemon_commands_tick_for_tick() {
         three: Some(policy(3)),
         two: Some(policy(2)),
     };
-    let params = propguard::Config::for_airframe("paper").unwrap().supervisor.params();
+    let params = propguard::Config::for_airframe("paper")
+        .unwrap()
+        .supervisor
+        .params();
     let mut eval = CoreFlight::new(&airframe, params, Box::<NoDetector>::default(), policies);
     let engaged_us = (engaged_s * 1e6).round() as u64;
     let target = nalgebra::Vector3::from(target);
@@ -158,7 +168,12 @@ fn the_evaluation_path_commands_what_the_daemon_commands_tick_for_tick() {
         if let Some(c) = t_us.checked_sub(12_500).and_then(|k| answers.get(&k)) {
             if source == "override" {
                 let acting: [f64; 4] = c.map(f64::from);
-                assert_eq!(*applied, acting, "t = {} s: the SITL flew another command", t_us as f64 * 1e-6);
+                assert_eq!(
+                    *applied,
+                    acting,
+                    "t = {} s: the SITL flew another command",
+                    t_us as f64 * 1e-6
+                );
                 delayed += 1;
             }
         }
@@ -170,11 +185,19 @@ fn the_evaluation_path_commands_what_the_daemon_commands_tick_for_tick() {
         }
         let (_, out) = eval.step(&telemetry_at(m, true, true, &target));
         if t_us < engaged_us {
-            assert_eq!(out.command, None, "t = {} s: commanded before the takeover", t_us as f64 * 1e-6);
+            assert_eq!(
+                out.command,
+                None,
+                "t = {} s: commanded before the takeover",
+                t_us as f64 * 1e-6
+            );
             continue;
         }
-        let Some(&theirs) = daemon.get(&t_us) else { continue };
-        let theirs = theirs.unwrap_or_else(|| panic!("t = {} s: the daemon sent nothing", t_us as f64 * 1e-6));
+        let Some(&theirs) = daemon.get(&t_us) else {
+            continue;
+        };
+        let theirs =
+            theirs.unwrap_or_else(|| panic!("t = {} s: the daemon sent nothing", t_us as f64 * 1e-6));
         let ours = out.command.expect("the evaluation path commanded");
         for (a, b) in ours.iter().zip(&theirs) {
             worst_n = worst_n.max(f64::from((a - b).abs()) * max_thrust_n);

@@ -82,7 +82,11 @@ impl PolicyModel for TrainedPolicy {
     fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
         let a = self.file.act(obs);
         if a.len() != out.len() {
-            return Err(InferenceError(format!("{} actions, expected {}", a.len(), out.len())));
+            return Err(InferenceError(format!(
+                "{} actions, expected {}",
+                a.len(),
+                out.len()
+            )));
         }
         out.copy_from_slice(&a);
         Ok(())
@@ -112,7 +116,12 @@ fn wire(v: f64) -> f64 {
 
 /// The telemetry the daemon decodes from the SITL's stream for measurement
 /// `m`, with the autopilot's position target `target_ned_m`.
-pub fn telemetry_at(m: &Measurement, armed: bool, in_air: bool, target_ned_m: &Vector3<f64>) -> [Telemetry; 4] {
+pub fn telemetry_at(
+    m: &Measurement,
+    armed: bool,
+    in_air: bool,
+    target_ned_m: &Vector3<f64>,
+) -> [Telemetry; 4] {
     let t = vehicle_time(m.t_s);
     let q = m.attitude.quaternion();
     let w = &m.rate_body_rad_s;
@@ -165,8 +174,18 @@ impl CoreFlight {
     }
 
     /// A flight that starts with the failed motors of `health` known lost.
-    pub fn with_lost(airframe: &Airframe, params: SupervisorParams, policy: Box<dyn PolicyModel>, health: MotorHealth) -> CoreFlight {
-        let mut f = CoreFlight::new(airframe, params, Box::<NoDetector>::default(), policies_of(policy));
+    pub fn with_lost(
+        airframe: &Airframe,
+        params: SupervisorParams,
+        policy: Box<dyn PolicyModel>,
+        health: MotorHealth,
+    ) -> CoreFlight {
+        let mut f = CoreFlight::new(
+            airframe,
+            params,
+            Box::<NoDetector>::default(),
+            policies_of(policy),
+        );
         f.supervisor.assume_lost(health);
         f
     }

@@ -160,7 +160,11 @@ struct EvalCase {
 impl EvalCase {
     /// What the decision core is told (the daemon's defaults unless a flag says otherwise).
     fn params(&self) -> anyhow::Result<propguard_core::supervisor::SupervisorParams> {
-        anyhow::ensure!(self.predict_ms <= 100, "--predict-ms takes 0..=100 ms, not {}", self.predict_ms);
+        anyhow::ensure!(
+            self.predict_ms <= 100,
+            "--predict-ms takes 0..=100 ms, not {}",
+            self.predict_ms
+        );
         Ok(propguard_core::supervisor::SupervisorParams {
             shaping: self.shaping()?,
             predict_ms: self.predict_ms,

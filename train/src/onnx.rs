@@ -367,7 +367,9 @@ impl PolicyFile {
         airframe: &propguard_core::Airframe,
         health: propguard_core::motors::MotorHealth,
     ) -> anyhow::Result<crate::env::ActionMap> {
-        Ok(self.info(std::path::Path::new(""))?.action_map(airframe, health)?)
+        Ok(self
+            .info(std::path::Path::new(""))?
+            .action_map(airframe, health)?)
     }
 
     /// A metadata value.
