@@ -14,8 +14,10 @@
 //!   (to 4–6 m) and flies aggressive manoeuvres every 1.5–4 s from t = 2.5 s:
 //!   ±2 m horizontal steps, ±1.5 m vertical steps, ±90° yaw steps and
 //!   combinations. The detector sees the autopilot's commands.
-//! - `policy`: an ONNX policy ([`PolicyFile`]) through its [`ActionMap`]
-//!   from a hover 5 m up; four motors: ±1 m target steps every 2–4 s; three
+//! - `policy`: an ONNX policy ([`PolicyFile`]) flown by the daemon's
+//!   decision core ([`crate::fly`]: its target shaping, latency prediction
+//!   and policy step, each command acting one control period after the
+//!   telemetry it answers) from a hover 5 m up; four motors: ±1 m target steps every 2–4 s; three
 //!   motors (stage 3→2): the first motor is lost at t = 0 and the policy
 //!   holds the target. The detector sees the policy's commands.
 //!
@@ -30,11 +32,11 @@
 use std::sync::Arc;
 
 use nalgebra::Vector3;
-use propguard_core::actuation::ActionMap;
 use propguard_core::detect::{CommandSample, GyroSample, ResidualInput, VehicleTime};
 use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
 use propguard_core::observation::ObservationV1;
-use propguard_core::shown_target::{ShownTarget, TargetShaping};
+use propguard_core::shown_target::TargetShaping;
+use propguard_core::supervisor::{AfterFault, SupervisorParams};
 use propguard_core::Airframe;
 use propguard_sitl::disturbance::{SensorNoise, WindConfig};
 use propguard_sitl::fc::{Autopilot, PositionSetpoint};
@@ -42,6 +44,7 @@ use propguard_sitl::{BatchSim, BodyState, Contact, Failure, Sim, SimConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::fly::{telemetry_at, CoreFlight, TrainedPolicy};
 use crate::onnx::PolicyFile;
 
 /// Stage watched.
@@ -496,18 +499,29 @@ impl Scenario {
                 let health = spec.first_failed.map_or(MotorHealth::ALL_WORKING, |m| {
                     MotorHealth::ALL_WORKING.with_failed(m)
                 });
-                let map: ActionMap = policy.action_map(&self.nominal, health)?;
+                // The case must map onto the policy's (an error, not a panic, if not).
+                policy.action_map(&self.nominal, health)?;
+                let trained = TrainedPolicy::new(policy.clone(), std::path::Path::new("policy"))?;
                 let home = Vector3::new(0.0, 0.0, -5.0);
                 let start = home + Vector3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.5..0.5), 0.0);
                 let hover_n = self.nominal.weight_n() / health.working_count() as f64;
                 sim.set_state(BodyState::hovering(start, hover_n));
                 let mut target = home;
-                let mut shown = ShownTarget::new(&self.target_shaping, health.working_count());
+                // The daemon's decision core flies the policy (crate::fly),
+                // following the target as a ground station moves it.
+                let params = SupervisorParams {
+                    after_fault: AfterFault::Follow,
+                    shaping: self.target_shaping,
+                    ..SupervisorParams::default()
+                };
+                let mut flight = CoreFlight::with_lost(&self.nominal, params, Box::new(trained), health);
+                let mut command = [0.0; MOTOR_COUNT];
                 let steps = health.working_count() == MOTOR_COUNT;
                 let mut next_s = rng.gen_range(2.0..4.0);
                 for _ in 0..ticks {
                     let m = sim.measure();
-                    if sim.contact() != Contact::Airborne {
+                    let airborne = sim.contact() == Contact::Airborne;
+                    if !airborne {
                         break;
                     }
                     if steps && m.t_s >= next_s {
@@ -517,21 +531,8 @@ impl Scenario {
                         target[axis] += sign;
                         next_s += rng.gen_range(2.0..4.0);
                     }
-                    let r = *m.attitude.to_rotation_matrix().matrix();
-                    let obs = ObservationV1::new(
-                        &r,
-                        &m.position_ned_m,
-                        &shown.update(
-                            &m.position_ned_m,
-                            &m.velocity_ned_m_s,
-                            &target,
-                            sim.control_dt_s(),
-                        ),
-                        &m.velocity_ned_m_s,
-                        &m.rate_body_rad_s,
-                    );
-                    let action = policy.act(&map.policy_input(&obs));
-                    let command = map.commands(&r, &m.rate_body_rad_s, &action);
+                    let (acting, _) = flight.step(&telemetry_at(&m, true, airborne, &target));
+                    command = acting.unwrap_or(command);
                     if !emit(&sim, &m, &target, command) {
                         break;
                     }
