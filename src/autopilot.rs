@@ -75,6 +75,17 @@ impl Flavour {
     }
 }
 
+/// ArduPilot's motor parameters that make no curve.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum MotorCurveError {
+    /// A parameter has not been received (yet).
+    #[error("parameter {0} not received")]
+    Missing(&'static str),
+    /// The values received make no usable curve.
+    #[error("ArduPilot motor parameters make no usable curve: {0:?}")]
+    Unusable(MotorCurve),
+}
+
 /// ArduPilot's motor curve (AP_MotorsMulticopter), from its parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MotorCurve {
@@ -105,12 +116,8 @@ impl MotorCurve {
     ];
 
     /// The curve of these parameter values, or what is wrong with them.
-    pub fn from_params(p: &BTreeMap<String, f64>) -> Result<MotorCurve, String> {
-        let get = |k: &str| {
-            p.get(k)
-                .copied()
-                .ok_or_else(|| format!("parameter {k} not received"))
-        };
+    pub fn from_params(p: &BTreeMap<String, f64>) -> Result<MotorCurve, MotorCurveError> {
+        let get = |k: &'static str| p.get(k).copied().ok_or(MotorCurveError::Missing(k));
         let (mut min, mut max) = (get("MOT_PWM_MIN")?, get("MOT_PWM_MAX")?);
         if min <= 0.0 || min >= max {
             (min, max) = (get("RC3_MIN")?, get("RC3_MAX")?);
@@ -126,7 +133,7 @@ impl MotorCurve {
         Ok(curve)
     }
 
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), MotorCurveError> {
         let ok = (500.0..2500.0).contains(&self.pwm_min_us)
             && self.pwm_max_us > self.pwm_min_us + 100.0
             && self.pwm_max_us <= 2500.0
@@ -137,9 +144,7 @@ impl MotorCurve {
         if ok {
             Ok(())
         } else {
-            Err(format!(
-                "ArduPilot motor parameters make no usable curve: {self:?}"
-            ))
+            Err(MotorCurveError::Unusable(*self))
         }
     }
 
@@ -247,7 +252,8 @@ impl OutputDecoder {
 
     /// Any telemetry in `message`: its motor outputs, or what [`crate::link::telemetry`] reads.
     pub fn telemetry(&mut self, message: &MavMessage) -> Option<Telemetry> {
-        self.decode(message).or_else(|| crate::link::telemetry(message))
+        self.decode(message)
+            .or_else(|| crate::protocol::telemetry(message))
     }
 
     fn classify(&self, raw: &[f64; MOTOR_COUNT]) -> Option<OutputUnits> {
@@ -353,7 +359,7 @@ mod tests {
         .map(|(k, v)| (k.to_string(), v))
         .collect();
         let e = MotorCurve::from_params(&p).unwrap_err();
-        assert!(e.contains("RC3_MIN"), "{e}");
+        assert_eq!(e, MotorCurveError::Missing("RC3_MIN"), "{e}");
         p.insert("RC3_MIN".into(), 1000.0);
         p.insert("RC3_MAX".into(), 2000.0);
         assert_eq!(MotorCurve::from_params(&p).unwrap(), sitl_curve());

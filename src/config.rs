@@ -442,7 +442,8 @@ impl FileConfig {
         let airframe_name = self.airframe.clone().unwrap_or_else(|| "paper".into());
         let airframe =
             Airframe::resolve(&airframe_name).map_err(|e| ConfigError::new("airframe", e.to_string()))?;
-        let connect = Endpoint::parse(&self.link.connect).map_err(|r| ConfigError::new("link.connect", r))?;
+        let connect = Endpoint::parse(&self.link.connect)
+            .map_err(|r| ConfigError::new("link.connect", r.to_string()))?;
         let signing_key = match &self.link.signing_key {
             Some(p) => {
                 Some(SigningKey::read(p).map_err(|e| ConfigError::new("link.signing_key", e.to_string()))?)

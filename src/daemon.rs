@@ -48,9 +48,10 @@ use tokio_util::sync::CancellationToken;
 
 use crate::actuator::{ActuatorBackend, ArduPilotBridge};
 use crate::autopilot::{self, Flavour, MotorCurve, OutputDecoder, OutputUnits};
-use crate::link::{self, LinkCounts, MavLink, Transport};
+use crate::link::{LinkCounts, MavLink, Transport};
 use crate::model_file::ModelFile;
 use crate::notify::Notifier;
+use crate::protocol;
 use propguard_core::supervisor::{Event, Mode, Supervisor};
 
 /// What a run did (for tests and the exit summary).
@@ -153,9 +154,9 @@ pub async fn run_loop<T: Transport>(
                 flavour.output_stream(),
                 dialect::POSITION_TARGET_LOCAL_NED_DATA::ID,
             ])
-            .map(|&id| link::set_message_interval(target, id, config.stream_hz))
+            .map(|&id| protocol::set_message_interval(target, id, config.stream_hz))
             .collect();
-        msgs.push(link::set_message_interval(
+        msgs.push(protocol::set_message_interval(
             target,
             dialect::EXTENDED_SYS_STATE_DATA::ID,
             10.0,
@@ -171,7 +172,7 @@ pub async fn run_loop<T: Transport>(
         }
         if Instant::now() - last_heartbeat >= Duration::from_secs(1) {
             let engaged = matches!(core.mode(), Mode::Engaged { .. });
-            let _ = io.link.send(&link::heartbeat(engaged)).await;
+            let _ = io.link.send(&protocol::heartbeat(engaged)).await;
             last_heartbeat = Instant::now();
             // Ask once the flavour is known, and again each second while no
             // attitude arrives (a request sent before a relay or the
@@ -193,7 +194,7 @@ pub async fn run_loop<T: Transport>(
         }
         let since = Instant::now() - last_telemetry;
         if since >= config.reclaim_after && Instant::now() - last_reclaim >= config.reclaim_after {
-            let _ = io.link.send(&link::heartbeat(false)).await;
+            let _ = io.link.send(&protocol::heartbeat(false)).await;
             last_reclaim = Instant::now();
         }
         // Only a receive that found nothing waiting can show the link is gone:
@@ -364,7 +365,7 @@ impl<T: Transport> Io<T> {
                 let _ = writeln!(r, "{}", serde_json::json!({"event": format!("{e:?}")}));
             }
             let (severity, text) = e.statustext();
-            let _ = self.link.send(&link::statustext(severity, &text)).await;
+            let _ = self.link.send(&protocol::statustext(severity, &text)).await;
             self.report.events.push(e);
         }
     }

@@ -18,6 +18,7 @@ pub mod link;
 pub mod model_file;
 pub mod notify;
 pub mod policy;
+pub mod protocol;
 
 use std::time::Duration;
 
@@ -36,6 +37,18 @@ pub enum RunError {
     /// The residual detector could not be built for the airframe.
     #[error("residual detector: {0}")]
     Residual(#[from] propguard_core::detector::ResidualSetupError),
+    /// The residual detector cannot judge samples at this rate.
+    #[error(
+        "link.stream_hz = {stream_hz}: the residual detector (supervisor.detector = residual or fused) \
+         is built for one sample every {period_s} s; set link.stream_hz = {}",
+        1.0 / period_s
+    )]
+    ResidualRate {
+        /// The configured rate (Hz).
+        stream_hz: f64,
+        /// The period it needs (s).
+        period_s: f64,
+    },
     /// A learned detector's window could not be built.
     #[error("detector {}: {source}", path.display())]
     Window {
@@ -92,6 +105,17 @@ pub fn build_supervisor(config: &Config) -> Result<Supervisor, RunError> {
         check_stream_period(&info.path, info.dt_s, config.link.stream_hz)?;
     }
     let s = &config.supervisor;
+    let period_s = detector::RESIDUAL_PERIOD_S;
+    let uses_residual = matches!(
+        s.detector,
+        config::DetectorKind::Residual | config::DetectorKind::Fused
+    );
+    if uses_residual && (1.0 / config.link.stream_hz - period_s).abs() > 1e-9 {
+        return Err(RunError::ResidualRate {
+            stream_hz: config.link.stream_hz,
+            period_s,
+        });
+    }
     let residual = || -> Result<detector::Residual, RunError> {
         let r = detector::Residual::new(
             &config.airframe,
@@ -295,4 +319,24 @@ async fn serve<T: link::Transport>(
         "propguard stopped"
     );
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_residual_detector_refuses_a_stream_rate_it_was_not_built_for() {
+        let mut config = Config::for_airframe("paper").expect("config");
+        // Detect-only: no policy (and no ONNX Runtime) is needed.
+        config.supervisor.engage = config::EngageMode::Never;
+        config.link.stream_hz = 50.0;
+        let err = build_supervisor(&config).expect_err("50 Hz accepted").to_string();
+        assert!(
+            err.contains("link.stream_hz = 50") && err.contains("0.01 s"),
+            "{err}"
+        );
+        config.link.stream_hz = 100.0;
+        assert!(build_supervisor(&config).is_ok());
+    }
 }

@@ -20,6 +20,7 @@ use propguard::daemon::{run_loop, LoopConfig, RunReport};
 use propguard::link::{self, MavLink, SerialTransport, SigningKey, UdpTransport};
 use propguard::notify::Notifier;
 use propguard::policy::{Policies, PolicyInfo, PolicyModel};
+use propguard::protocol;
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::observation::LAYOUT_V1_LEN;
 use propguard_core::supervisor::{Event, Supervisor};
@@ -83,7 +84,7 @@ fn a_real_exchange_over_a_pseudo_terminal() {
             MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(200)).with_signing(Some(&key));
 
         // Daemon → autopilot: a signed HEARTBEAT, read off the master.
-        daemon.send(&link::heartbeat(false)).await.unwrap();
+        daemon.send(&protocol::heartbeat(false)).await.unwrap();
         let mut got = Vec::new();
         let mut buf = [0u8; 512];
         let sig = signing(KEY);
@@ -176,7 +177,7 @@ fn over_udp_only_validly_signed_packets_from_the_autopilot_are_heard() {
         let key = SigningKey::from_bytes(KEY);
         let mut daemon =
             MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(50)).with_signing(Some(&key));
-        daemon.send(&link::heartbeat(false)).await.unwrap();
+        daemon.send(&protocol::heartbeat(false)).await.unwrap();
         let first = ap.accept().await;
         let sig = signing(KEY);
         assert_eq!(decode_all(&first, Some(&sig)).len(), 1, "the daemon signs");
@@ -185,7 +186,7 @@ fn over_udp_only_validly_signed_packets_from_the_autopilot_are_heard() {
             "...with its key"
         );
 
-        let hb = link::heartbeat(false);
+        let hb = protocol::heartbeat(false);
         let stranger = MavHeader {
             system_id: 7,
             ..AUTOPILOT
@@ -194,7 +195,7 @@ fn over_udp_only_validly_signed_packets_from_the_autopilot_are_heard() {
         ap.send(&frame(AUTOPILOT, &hb, Some(&signing([1; 32])))).await; // another key
         ap.send(&frame(stranger, &hb, Some(&sig))).await; // signed, wrong system
         ap.send(b"\xfd\x01\x02 not mavlink").await; // garbage
-        ap.send(&frame(AUTOPILOT, &link::statustext(6, "signed"), Some(&sig)))
+        ap.send(&frame(AUTOPILOT, &protocol::statustext(6, "signed"), Some(&sig)))
             .await;
         let mut heard = Vec::new();
         while let Some(m) = daemon.recv().await.unwrap() {
@@ -378,7 +379,7 @@ async fn play(ap: &RawAutopilot, steps: u32, position: impl Fn(u32) -> bool) -> 
             ap.send(&frame(AUTOPILOT, &m, None)).await;
         }
         // A stranger's takeover attempt and line noise: both must be ignored.
-        ap.send(&frame(stranger, &link::heartbeat(false), None)).await;
+        ap.send(&frame(stranger, &protocol::heartbeat(false), None)).await;
         ap.send(&[0xfd, 0x09, 0x00, 0x00, 0x00, 0x01, 0x01, 0x1e]).await;
         let next = start + Duration::from_millis(u64::from(ms));
         while let Ok(Ok(n)) = tokio::time::timeout_at(next, ap.socket.recv(&mut buf)).await {

@@ -2,7 +2,7 @@
 //! cargo-fuzz needs nightly), target `link_bytes`: random datagrams and
 //! byte streams — noise, CRC-valid frames with random payloads and message
 //! ids, adversarial messages corrupted and truncated — through `MavLink`
-//! decode → `link::telemetry` → a decision core. Invariants: no panic, no
+//! decode → `protocol::telemetry` → a decision core. Invariants: no panic, no
 //! hang, every datagram accounted for in the link's counts, and every
 //! command the core gives finite and in [0, 1]. Raw bytes are what an
 //! attacker on the link controls, so this is the first wall.

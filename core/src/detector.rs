@@ -45,9 +45,14 @@ pub trait FaultDetector: Send + std::fmt::Debug {
     }
 }
 
-/// The nominal residual model of `airframe` for 100 Hz telemetry.
+/// The sample period the residual detector and its in-flight identification
+/// are built for (s): their windows, hold-back and lag grids count ticks of
+/// 100 Hz telemetry, so the daemon refuses another stream rate for them.
+pub const RESIDUAL_PERIOD_S: f64 = 0.01;
+
+/// The nominal residual model of `airframe` for telemetry at [`RESIDUAL_PERIOD_S`].
 pub fn nominal_model(airframe: &Airframe, gyro_noise_rad_s: f64) -> ResidualModel {
-    ResidualModel::from_airframe(airframe, gyro_noise_rad_s, 0.01)
+    ResidualModel::from_airframe(airframe, gyro_noise_rad_s, RESIDUAL_PERIOD_S)
 }
 
 /// The residual detector could not be set up.

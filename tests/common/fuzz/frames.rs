@@ -10,7 +10,8 @@ use std::sync::{Arc, Mutex};
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::MavHeader;
-use propguard::link::{self, Framing, Transport};
+use propguard::link::{Framing, Transport};
+use propguard::protocol;
 use proptest::prelude::*;
 use tokio_util::sync::CancellationToken;
 
@@ -122,7 +123,7 @@ pub fn message() -> impl Strategy<Value = MavMessage> {
                 ..Default::default()
             })
         }),
-        "[ -~]{0,60}".prop_map(|s| link::statustext(6, &s)),
+        "[ -~]{0,60}".prop_map(|s| protocol::statustext(6, &s)),
     ]
 }
 
