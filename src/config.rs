@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 
 use propguard_core::shown_target::TargetShaping;
 use propguard_core::supervisor::SupervisorParams;
-use propguard_core::target_boost::TargetBoost;
 use propguard_core::Airframe;
 use serde::{Deserialize, Serialize};
 
@@ -232,34 +231,42 @@ pub struct SupervisorConfig {
     /// `t` reaches the motors one control period later, so the policy is shown
     /// the state predicted this far ahead. 0 disables it.
     pub predict_ms: u64,
+    /// The six target-shaping gains below belong to a policy: each policy
+    /// file records the values it was evaluated with (`shaping_*` metadata),
+    /// and the daemon flies those. A value set here overrides the model's,
+    /// with a warning; unset, and with no model recording one, the built-in
+    /// default (`TargetShaping::DEFAULT`) is flown.
+    ///
     /// Integral gain of the vertical target trim of a policy flight (1/s; 0
     /// turns it off): the policy is shown a target shifted by the integral
     /// of its height error, which takes out a policy's steady sag
     /// (`propguard_core::target_trim`).
-    pub trim_gain_per_s: f64,
+    pub trim_gain_per_s: Option<f64>,
     /// Integral gain of the horizontal target trim (1/s; 0 turns it off),
     /// with three or four working motors only: the two-motor policy's
     /// horizontal error is an orbit, which an integral makes worse.
-    pub horizontal_trim_gain_per_s: f64,
+    pub horizontal_trim_gain_per_s: Option<f64>,
     /// Integral gain of the horizontal target trim with two working motors
     /// (1/s; 0 turns it off), on top of the outer loop below.
-    pub two_motor_horizontal_trim_gain_per_s: f64,
+    pub two_motor_horizontal_trim_gain_per_s: Option<f64>,
     /// Speed limit of the target a policy is shown once a motor is lost
     /// (m/s; 0 turns it off): a jump of the target (`after_fault = follow`)
     /// becomes a ramp (`propguard_core::target_ramp`). A healthy vehicle
     /// (`engage = always`) follows its autopilot's setpoints unramped.
-    pub target_speed_m_s: f64,
+    pub target_speed_m_s: Option<f64>,
     /// Gain on a small horizontal error shown to the two-motor policy (1
     /// turns it off; `propguard_core::target_boost`): its own hold is loose.
-    pub two_motor_error_gain: f64,
+    pub two_motor_error_gain: Option<f64>,
     /// Velocity lead of the two-motor policy's target (s; 0 turns it off):
     /// the velocity times this is shown as an error against it.
-    pub two_motor_velocity_lead_s: f64,
+    pub two_motor_velocity_lead_s: Option<f64>,
 }
 
 impl SupervisorConfig {
-    /// What the decision core's supervisor is told.
-    pub fn params(&self) -> SupervisorParams {
+    /// What the decision core's supervisor is told, with the target shaping
+    /// that `measured` (the policies' metadata) records, overridden by each
+    /// gain set in the config ([`SupervisorConfig::target_shaping`]).
+    pub fn params(&self, measured: Option<&TargetShaping>) -> SupervisorParams {
         SupervisorParams {
             engage: self.engage,
             after_fault: self.after_fault,
@@ -267,22 +274,48 @@ impl SupervisorConfig {
             always_engage_height_m: self.always_engage_height_m,
             land_speed_m_s: self.land_speed_m_s,
             predict_ms: self.predict_ms,
-            shaping: self.target_shaping(),
+            shaping: self.target_shaping(measured).0,
         }
     }
 
-    /// How a policy's target is shaped.
-    pub fn target_shaping(&self) -> TargetShaping {
-        TargetShaping {
-            vertical_trim_gain_per_s: self.trim_gain_per_s,
-            horizontal_trim_gain_per_s: self.horizontal_trim_gain_per_s,
-            two_motor_horizontal_trim_gain_per_s: self.two_motor_horizontal_trim_gain_per_s,
-            target_speed_m_s: self.target_speed_m_s,
-            two_motor_boost: TargetBoost {
-                gain: self.two_motor_error_gain,
-                velocity_lead_s: self.two_motor_velocity_lead_s,
-            },
+    /// The six gains as set in the config (None: not set), in the order of
+    /// `TargetShaping::METADATA_KEYS`, with their config names.
+    pub fn shaping_overrides(&self) -> [(&'static str, Option<f64>); 6] {
+        [
+            ("supervisor.trim_gain_per_s", self.trim_gain_per_s),
+            (
+                "supervisor.horizontal_trim_gain_per_s",
+                self.horizontal_trim_gain_per_s,
+            ),
+            (
+                "supervisor.two_motor_horizontal_trim_gain_per_s",
+                self.two_motor_horizontal_trim_gain_per_s,
+            ),
+            ("supervisor.target_speed_m_s", self.target_speed_m_s),
+            ("supervisor.two_motor_error_gain", self.two_motor_error_gain),
+            (
+                "supervisor.two_motor_velocity_lead_s",
+                self.two_motor_velocity_lead_s,
+            ),
+        ]
+    }
+
+    /// How a policy's target is shaped: `measured` (or the built-in default)
+    /// with each gain set in the config instead, and the config names of the
+    /// gains that differ from what the model was measured with.
+    pub fn target_shaping(&self, measured: Option<&TargetShaping>) -> (TargetShaping, Vec<&'static str>) {
+        let base = measured.copied().unwrap_or(TargetShaping::DEFAULT).values();
+        let mut v = base;
+        let mut overridden = Vec::new();
+        for (i, (name, set)) in self.shaping_overrides().into_iter().enumerate() {
+            if let Some(x) = set {
+                if measured.is_some() && x != base[i] {
+                    overridden.push(name);
+                }
+                v[i] = x;
+            }
         }
+        (TargetShaping::from_values(v), overridden)
     }
 }
 
@@ -303,12 +336,12 @@ impl Default for SupervisorConfig {
             residual_ticks: 3,
             gyro_noise_rad_s: 0.02,
             predict_ms: p.predict_ms,
-            trim_gain_per_s: TargetShaping::DEFAULT.vertical_trim_gain_per_s,
-            horizontal_trim_gain_per_s: TargetShaping::DEFAULT.horizontal_trim_gain_per_s,
-            two_motor_horizontal_trim_gain_per_s: TargetShaping::DEFAULT.two_motor_horizontal_trim_gain_per_s,
-            target_speed_m_s: TargetShaping::DEFAULT.target_speed_m_s,
-            two_motor_error_gain: TargetShaping::DEFAULT.two_motor_boost.gain,
-            two_motor_velocity_lead_s: TargetShaping::DEFAULT.two_motor_boost.velocity_lead_s,
+            trim_gain_per_s: None,
+            horizontal_trim_gain_per_s: None,
+            two_motor_horizontal_trim_gain_per_s: None,
+            target_speed_m_s: None,
+            two_motor_error_gain: None,
+            two_motor_velocity_lead_s: None,
         }
     }
 }
@@ -515,32 +548,6 @@ impl FileConfig {
             ),
             ("supervisor.fused_lstm_agree", s.fused_lstm_agree, -20.0, 100.0),
             ("supervisor.gyro_noise_rad_s", s.gyro_noise_rad_s, 1e-4, 1.0),
-            ("supervisor.trim_gain_per_s", s.trim_gain_per_s, 0.0, 2.0),
-            (
-                "supervisor.horizontal_trim_gain_per_s",
-                s.horizontal_trim_gain_per_s,
-                0.0,
-                2.0,
-            ),
-            (
-                "supervisor.two_motor_horizontal_trim_gain_per_s",
-                s.two_motor_horizontal_trim_gain_per_s,
-                0.0,
-                2.0,
-            ),
-            ("supervisor.target_speed_m_s", s.target_speed_m_s, 0.0, 10.0),
-            (
-                "supervisor.two_motor_error_gain",
-                s.two_motor_error_gain,
-                1.0,
-                4.0,
-            ),
-            (
-                "supervisor.two_motor_velocity_lead_s",
-                s.two_motor_velocity_lead_s,
-                0.0,
-                2.0,
-            ),
             (
                 "identify.solve_every_s",
                 self.identify.solve_every_s,
@@ -550,6 +557,18 @@ impl FileConfig {
             ("identify.until_s", self.identify.until_s, 10.0, 86_400.0),
         ] {
             if !(v.is_finite() && (lo..=hi).contains(&v)) {
+                return Err(ConfigError::new(field, format!("{v} is outside {lo}..={hi}")));
+            }
+        }
+        for ((field, set), (lo, hi)) in s.shaping_overrides().into_iter().zip([
+            (0.0, 2.0),
+            (0.0, 2.0),
+            (0.0, 2.0),
+            (0.0, 10.0),
+            (1.0, 4.0),
+            (0.0, 2.0),
+        ]) {
+            if let Some(v) = set.filter(|v| !(v.is_finite() && (lo..=hi).contains(v))) {
                 return Err(ConfigError::new(field, format!("{v} is outside {lo}..={hi}")));
             }
         }
@@ -714,9 +733,26 @@ mod tests {
         let f = FileConfig::parse(&text).unwrap();
         assert_eq!(f.models.dir, PathBuf::from("/opt/propguard/onnx"));
         assert_eq!(f.supervisor.predict_ms, 10);
-        // The example says what the daemon does without it.
-        let shaping = f.supervisor.target_shaping();
-        assert_eq!(shaping, TargetShaping::DEFAULT);
+        // The example sets no shaping gain: the policies' own are flown.
+        assert!(f.supervisor.shaping_overrides().iter().all(|(_, v)| v.is_none()));
+        let measured = TargetShaping::NONE;
+        assert_eq!(f.supervisor.target_shaping(Some(&measured)), (measured, vec![]));
+    }
+
+    #[test]
+    fn a_shaping_gain_in_the_config_overrides_the_models_and_is_named() {
+        let c = Config::from_toml_str("[supervisor]\ntrim_gain_per_s = 0.5\n[models]\ndir=\"src\"").unwrap();
+        let measured = TargetShaping::DEFAULT;
+        let (shaping, overridden) = c.supervisor.target_shaping(Some(&measured));
+        assert_eq!(shaping.vertical_trim_gain_per_s, 0.5);
+        assert_eq!(
+            shaping.horizontal_trim_gain_per_s,
+            measured.horizontal_trim_gain_per_s
+        );
+        assert_eq!(overridden, vec!["supervisor.trim_gain_per_s"]);
+        let e = Config::from_toml_str("[supervisor]\ntwo_motor_error_gain = 0.5\n[models]\ndir=\"src\"")
+            .unwrap_err();
+        assert_eq!(e.field, "supervisor.two_motor_error_gain");
     }
 
     #[test]

@@ -159,12 +159,58 @@ pub fn build_supervisor(config: &Config) -> Result<Supervisor, RunError> {
             },
         )),
     };
+    let measured = measured_shaping(&policies)?;
+    let (shaping, overridden) = s.target_shaping(measured.as_ref());
+    for field in overridden {
+        tracing::warn!(
+            field,
+            "the config overrides the target shaping the policies were evaluated with"
+        );
+    }
+    if measured.is_none() && policies.iter().next().is_some() {
+        tracing::warn!(
+            "no policy records the target shaping it was evaluated with: flying the built-in default"
+        );
+    }
+    let params = propguard_core::supervisor::SupervisorParams {
+        shaping,
+        ..s.params(None)
+    };
     Ok(Supervisor::new(
         config.airframe.clone(),
-        s.params(),
+        params,
         detector,
         policies,
     ))
+}
+
+/// The target shaping the loaded policies were evaluated with (their
+/// `shaping_*` metadata): one for all of them, or none recorded.
+fn measured_shaping(
+    policies: &policy::Policies,
+) -> Result<Option<propguard_core::shown_target::TargetShaping>, RunError> {
+    let mut found: Option<(&std::path::Path, propguard_core::shown_target::TargetShaping)> = None;
+    for p in policies.iter() {
+        let info = p.info();
+        let Some(shaping) = info.shaping else { continue };
+        match found {
+            Some((first, f)) if f != shaping => {
+                return Err(policy::mismatch(
+                    &info.path,
+                    "shaping_*",
+                    format!("{shaping:?}"),
+                    format!(
+                        "the shaping of {}: {f:?} (the supervisor flies one)",
+                        first.display()
+                    ),
+                )
+                .into())
+            }
+            Some(_) => {}
+            None => found = Some((&info.path, shaping)),
+        }
+    }
+    Ok(found.map(|f| f.1))
 }
 
 /// Where this vehicle's identified residual model is kept, if anywhere.

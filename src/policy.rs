@@ -229,6 +229,13 @@ impl OnnxPolicy {
             }
         }
         let commit = get("commit");
+        let shaping = propguard_core::shown_target::TargetShaping::from_metadata(get).map_err(|e| {
+            mismatch(
+                e.key,
+                e.found,
+                "a finite number >= 0, with every shaping_* key".into(),
+            )
+        })?;
         drop(meta);
         let inputs = session.inputs();
         let outputs = session.outputs();
@@ -262,6 +269,7 @@ impl OnnxPolicy {
             dt_s,
             airframe: airframe.name.clone(),
             commit,
+            shaping,
         };
         // Prove the map exists for the canonical case (it always does; a bad mask fails here).
         info.action_map(airframe, canonical)?;

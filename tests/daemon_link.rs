@@ -243,6 +243,7 @@ fn constant(canonical: MotorHealth) -> Box<dyn PolicyModel> {
         dt_s: 0.01,
         airframe: "paper".into(),
         commit: None,
+        shaping: None,
     }))
 }
 
@@ -266,7 +267,7 @@ fn stand_in_core(engage: EngageMode) -> Supervisor {
         three: Some(constant(m1)),
         two: Some(constant(m1.with_failed(Motor::M2))),
     };
-    Supervisor::new(airframe, config.params(), Box::new(detector), policies)
+    Supervisor::new(airframe, config.params(None), Box::new(detector), policies)
 }
 
 fn loop_config() -> LoopConfig {

@@ -16,6 +16,7 @@ use crate::actuation::ActionMap;
 use crate::control::AttitudeError;
 use crate::motors::{MotorHealth, MOTOR_COUNT};
 use crate::observation::{ObservationV1, LAYOUT_V1_LEN};
+use crate::shown_target::TargetShaping;
 use crate::state::VehicleState;
 use crate::Airframe;
 
@@ -41,6 +42,9 @@ pub struct PolicyInfo {
     pub airframe: String,
     /// Training commit, if recorded.
     pub commit: Option<String>,
+    /// The target shaping it was evaluated with (its `shaping_*` metadata),
+    /// if recorded: the daemon flies it unless the operator overrides it.
+    pub shaping: Option<TargetShaping>,
 }
 
 /// A policy cannot fly a case.

@@ -50,6 +50,85 @@ impl TargetShaping {
         target_speed_m_s: 0.0,
         two_motor_boost: TargetBoost::NONE,
     };
+
+    /// The metadata keys of a policy model that record the shaping it was
+    /// measured with, in the order of [`TargetShaping::values`].
+    pub const METADATA_KEYS: [&'static str; 6] = [
+        "shaping_vertical_trim_gain_per_s",
+        "shaping_horizontal_trim_gain_per_s",
+        "shaping_two_motor_horizontal_trim_gain_per_s",
+        "shaping_target_speed_m_s",
+        "shaping_two_motor_error_gain",
+        "shaping_two_motor_velocity_lead_s",
+    ];
+
+    /// The six numbers, in the order of [`TargetShaping::METADATA_KEYS`].
+    pub fn values(&self) -> [f64; 6] {
+        [
+            self.vertical_trim_gain_per_s,
+            self.horizontal_trim_gain_per_s,
+            self.two_motor_horizontal_trim_gain_per_s,
+            self.target_speed_m_s,
+            self.two_motor_boost.gain,
+            self.two_motor_boost.velocity_lead_s,
+        ]
+    }
+
+    /// The shaping of six numbers in the order of [`TargetShaping::METADATA_KEYS`].
+    pub fn from_values(v: [f64; 6]) -> TargetShaping {
+        TargetShaping {
+            vertical_trim_gain_per_s: v[0],
+            horizontal_trim_gain_per_s: v[1],
+            two_motor_horizontal_trim_gain_per_s: v[2],
+            target_speed_m_s: v[3],
+            two_motor_boost: TargetBoost {
+                gain: v[4],
+                velocity_lead_s: v[5],
+            },
+        }
+    }
+
+    /// As metadata props (key, value).
+    pub fn to_metadata(&self) -> Vec<(String, String)> {
+        Self::METADATA_KEYS
+            .iter()
+            .zip(self.values())
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect()
+    }
+
+    /// From a model's metadata (`get` reads one key): `None` when the model
+    /// records no shaping (none of the keys), an error naming the key when
+    /// it records some but not all, or a value that is not a finite number ≥ 0.
+    pub fn from_metadata(
+        get: impl Fn(&str) -> Option<String>,
+    ) -> Result<Option<TargetShaping>, ShapingMetadataError> {
+        let found: Vec<Option<String>> = Self::METADATA_KEYS.iter().map(|k| get(k)).collect();
+        if found.iter().all(Option::is_none) {
+            return Ok(None);
+        }
+        let mut v = [0.0; 6];
+        for (i, (key, value)) in Self::METADATA_KEYS.iter().zip(found).enumerate() {
+            let bad = |found: String| ShapingMetadataError { key, found };
+            let text = value.ok_or_else(|| bad("missing".into()))?;
+            v[i] = text
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite() && *x >= 0.0)
+                .ok_or_else(|| bad(text.clone()))?;
+        }
+        Ok(Some(Self::from_values(v)))
+    }
+}
+
+/// A model's shaping metadata that is incomplete or not a number.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("metadata `{key}` is `{found}`, expected a finite number >= 0 (with every shaping_* key)")]
+pub struct ShapingMetadataError {
+    /// The key.
+    pub key: &'static str,
+    /// What the model says.
+    pub found: String,
 }
 
 /// The shaping state of one policy flight.
@@ -173,5 +252,28 @@ mod tests {
                 assert_eq!(none.update(&(target + off), &off, &step, 0.01), step);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod metadata_tests {
+    use super::*;
+
+    #[test]
+    fn shaping_metadata_reads_back_and_partial_or_bad_metadata_names_the_key() {
+        let meta = TargetShaping::DEFAULT.to_metadata();
+        let get = |m: &Vec<(String, String)>, k: &str| m.iter().find(|(a, _)| a == k).map(|(_, v)| v.clone());
+        assert_eq!(
+            TargetShaping::from_metadata(|k| get(&meta, k)),
+            Ok(Some(TargetShaping::DEFAULT))
+        );
+        assert_eq!(TargetShaping::from_metadata(|_| None), Ok(None));
+        let partial: Vec<_> = meta[1..].to_vec();
+        let e = TargetShaping::from_metadata(|k| get(&partial, k)).unwrap_err();
+        assert_eq!(e.key, TargetShaping::METADATA_KEYS[0]);
+        let mut bad = meta.clone();
+        bad[3].1 = "-1".into();
+        let e = TargetShaping::from_metadata(|k| get(&bad, k)).unwrap_err();
+        assert_eq!((e.key, e.found.as_str()), (TargetShaping::METADATA_KEYS[3], "-1"));
     }
 }

@@ -9,7 +9,6 @@ use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::shown_target::TargetShaping;
-use propguard_core::target_boost::TargetBoost;
 use propguard_core::Airframe;
 use propguard_train::plot::{line_plots, Panel, Series};
 use propguard_train::ppo::{checkpoint_path, write_curve_csv, Checkpoint, PpoConfig, Trainer};
@@ -28,6 +27,8 @@ enum Command {
     Policy(PolicyArgs),
     /// Write a trained agent (`*.agent.json`) as an ONNX policy with its metadata.
     Export(ExportArgs),
+    /// Record metadata in an ONNX model (e.g. what it was evaluated with); the graph is untouched.
+    ModelMeta(ModelMetaArgs),
     /// Plot a learning curve CSV (written by `policy`) as PNG.
     Curve(CurveArgs),
     /// Plot a SITL flight (its `--log` truth CSV) as PNG: position, thrusts, body rates.
@@ -127,30 +128,30 @@ struct EvalCase {
     #[arg(long, default_value = "paper")]
     airframe: String,
     /// Integral gain of the vertical target trim (1/s; 0 = none; default:
-    /// the daemon's `supervisor.trim_gain_per_s`).
-    #[arg(long, default_value_t = TargetShaping::DEFAULT.vertical_trim_gain_per_s)]
-    trim_gain: f64,
+    /// what the policy file records, as the daemon flies it).
+    #[arg(long)]
+    trim_gain: Option<f64>,
     /// Integral gain of the horizontal target trim, three or four motors
-    /// (1/s; 0 = none; default: the daemon's
-    /// `supervisor.horizontal_trim_gain_per_s`).
-    #[arg(long, default_value_t = TargetShaping::DEFAULT.horizontal_trim_gain_per_s)]
-    horizontal_trim_gain: f64,
+    /// (1/s; 0 = none; default: what the policy
+    /// file records).
+    #[arg(long)]
+    horizontal_trim_gain: Option<f64>,
     /// Integral gain of the horizontal target trim with two motors (1/s; 0
-    /// = none; default: the daemon's `supervisor.two_motor_horizontal_trim_gain_per_s`).
-    #[arg(long, default_value_t = TargetShaping::DEFAULT.two_motor_horizontal_trim_gain_per_s)]
-    two_motor_horizontal_trim_gain: f64,
+    /// = none; default: what the policy file records).
+    #[arg(long)]
+    two_motor_horizontal_trim_gain: Option<f64>,
     /// Speed limit of the target the policy is shown once a motor is lost (m/s; 0 = none;
-    /// default: the daemon's `supervisor.target_speed_m_s`).
-    #[arg(long, default_value_t = TargetShaping::DEFAULT.target_speed_m_s)]
-    target_speed: f64,
+    /// default: what the policy file records).
+    #[arg(long)]
+    target_speed: Option<f64>,
     /// Gain on a small horizontal error shown to the two-motor policy (1 = none;
-    /// default: the daemon's `supervisor.two_motor_error_gain`).
-    #[arg(long, default_value_t = TargetShaping::DEFAULT.two_motor_boost.gain)]
-    two_motor_error_gain: f64,
+    /// default: what the policy file records).
+    #[arg(long)]
+    two_motor_error_gain: Option<f64>,
     /// Velocity lead of the two-motor policy's target (s; 0 = none; default:
-    /// the daemon's `supervisor.two_motor_velocity_lead_s`).
-    #[arg(long, default_value_t = TargetShaping::DEFAULT.two_motor_boost.velocity_lead_s)]
-    two_motor_velocity_lead: f64,
+    /// what the policy file records).
+    #[arg(long)]
+    two_motor_velocity_lead: Option<f64>,
     /// Latency compensation (ms; 0 = none; default: the daemon's
     /// `supervisor.predict_ms`): the policy is shown the state this far ahead.
     #[arg(long, default_value_t = propguard_core::supervisor::SupervisorParams::default().predict_ms)]
@@ -158,52 +159,52 @@ struct EvalCase {
 }
 
 impl EvalCase {
-    /// What the decision core is told (the daemon's defaults unless a flag says otherwise).
-    fn params(&self) -> anyhow::Result<propguard_core::supervisor::SupervisorParams> {
+    /// What the decision core is told: the daemon's defaults, the shaping
+    /// `policy` records, and what the flags say instead.
+    fn params(
+        &self,
+        policy: &propguard_train::fly::TrainedPolicy,
+    ) -> anyhow::Result<propguard_core::supervisor::SupervisorParams> {
+        use propguard_core::policy::PolicyModel;
         anyhow::ensure!(
             self.predict_ms <= 100,
             "--predict-ms takes 0..=100 ms, not {}",
             self.predict_ms
         );
         Ok(propguard_core::supervisor::SupervisorParams {
-            shaping: self.shaping()?,
+            shaping: self.shaping(policy.info().shaping.as_ref())?,
             predict_ms: self.predict_ms,
             ..Default::default()
         })
     }
 
-    /// How the policy's target is shaped.
-    fn shaping(&self) -> anyhow::Result<TargetShaping> {
-        for (flag, v) in [
-            ("--trim-gain", self.trim_gain),
-            ("--horizontal-trim-gain", self.horizontal_trim_gain),
+    /// How the policy's target is shaped: what the policy file records
+    /// (`measured`; the built-in default where it records nothing), with
+    /// each shaping flag given instead.
+    fn shaping(&self, measured: Option<&TargetShaping>) -> anyhow::Result<TargetShaping> {
+        let flags = [
+            ("--trim-gain", self.trim_gain, 0.0),
+            ("--horizontal-trim-gain", self.horizontal_trim_gain, 0.0),
             (
                 "--two-motor-horizontal-trim-gain",
                 self.two_motor_horizontal_trim_gain,
+                0.0,
             ),
-            ("--target-speed", self.target_speed),
-            ("--two-motor-velocity-lead", self.two_motor_velocity_lead),
-        ] {
-            anyhow::ensure!(
-                v.is_finite() && v >= 0.0,
-                "{flag} must be a finite number ≥ 0, not {v}"
-            );
+            ("--target-speed", self.target_speed, 0.0),
+            ("--two-motor-error-gain", self.two_motor_error_gain, 1.0),
+            ("--two-motor-velocity-lead", self.two_motor_velocity_lead, 0.0),
+        ];
+        let mut v = measured.copied().unwrap_or(TargetShaping::DEFAULT).values();
+        for (i, (flag, set, min)) in flags.into_iter().enumerate() {
+            if let Some(x) = set {
+                anyhow::ensure!(
+                    x.is_finite() && x >= min,
+                    "{flag} must be a finite number ≥ {min}, not {x}"
+                );
+                v[i] = x;
+            }
         }
-        anyhow::ensure!(
-            self.two_motor_error_gain.is_finite() && self.two_motor_error_gain >= 1.0,
-            "--two-motor-error-gain must be a finite number ≥ 1 (1 = none), not {}",
-            self.two_motor_error_gain
-        );
-        Ok(TargetShaping {
-            vertical_trim_gain_per_s: self.trim_gain,
-            horizontal_trim_gain_per_s: self.horizontal_trim_gain,
-            two_motor_horizontal_trim_gain_per_s: self.two_motor_horizontal_trim_gain,
-            target_speed_m_s: self.target_speed,
-            two_motor_boost: TargetBoost {
-                gain: self.two_motor_error_gain,
-                velocity_lead_s: self.two_motor_velocity_lead,
-            },
-        })
+        Ok(TargetShaping::from_values(v))
     }
 
     /// The airframe, the real motor health and the policy (checked against
@@ -220,6 +221,20 @@ impl EvalCase {
         let policy = propguard_train::fly::TrainedPolicy::new(std::sync::Arc::new(file), &path)?;
         Ok((airframe, health, policy))
     }
+}
+
+#[derive(Debug, clap::Args)]
+struct ModelMetaArgs {
+    /// The ONNX model, rewritten in place.
+    #[arg(long)]
+    model: PathBuf,
+    /// `key=value` to record (repeatable).
+    #[arg(long)]
+    set: Vec<String>,
+    /// Record the built-in target shaping (`shaping_*` keys), what `eval
+    /// failure-rate` and `eval tracking` fly without shaping flags.
+    #[arg(long)]
+    default_shaping: bool,
 }
 
 #[derive(Debug, clap::Args)]
@@ -543,6 +558,37 @@ fn export(args: &ExportArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn model_meta(args: &ModelMetaArgs) -> anyhow::Result<()> {
+    let mut set = Vec::new();
+    for kv in &args.set {
+        let (k, v) = kv
+            .split_once('=')
+            .filter(|(k, _)| !k.is_empty())
+            .with_context(|| format!("--set {kv}: expected key=value"))?;
+        set.push((k.to_string(), v.to_string()));
+    }
+    if args.default_shaping {
+        set.extend(TargetShaping::DEFAULT.to_metadata());
+    }
+    anyhow::ensure!(
+        !set.is_empty(),
+        "nothing to record: give --set key=value or --default-shaping"
+    );
+    let bytes = std::fs::read(&args.model).with_context(|| format!("{}", args.model.display()))?;
+    let out = propguard_train::onnx::with_metadata(&bytes, &set)
+        .with_context(|| format!("{}", args.model.display()))?;
+    std::fs::write(&args.model, out).with_context(|| format!("{}", args.model.display()))?;
+    println!(
+        "{}: recorded {}",
+        args.model.display(),
+        set.iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    Ok(())
+}
+
 fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.runs > 0, "--runs must be > 0");
     anyhow::ensure!(
@@ -553,7 +599,7 @@ fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
     let r = propguard_train::eval::failure_rate(
         &airframe,
         health,
-        &args.case.params()?,
+        &args.case.params(&policy)?,
         args.runs,
         args.seed,
         args.flight_s,
@@ -625,7 +671,7 @@ fn eval_tracking_spread(args: &TrackingArgs) -> anyhow::Result<()> {
     let r = propguard_train::eval::tracking_spread(
         &airframe,
         health,
-        &args.case.params()?,
+        &args.case.params(&policy)?,
         step_ned_m(&args.step_ne_m)?,
         args.runs as usize,
         args.seed,
@@ -719,7 +765,7 @@ fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
     let r = propguard_train::eval::tracking(
         &airframe,
         health,
-        &args.case.params()?,
+        &args.case.params(&policy)?,
         &scenario,
         Box::new(policy),
         |t, p, g, w| {
@@ -878,6 +924,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Policy(args) => train_policy(&args),
         Command::Export(args) => export(&args),
+        Command::ModelMeta(args) => model_meta(&args),
         Command::Curve(args) => curve(&args),
         Command::FlightPlot(args) => {
             let target = [0.0, 0.0, -args.target_altitude_m];

@@ -244,6 +244,23 @@ pub fn to_bytes(model: &ModelProto) -> anyhow::Result<Vec<u8>> {
     Ok(model.write_to_bytes()?)
 }
 
+/// `bytes` of a model with each (key, value) of `set` in its metadata
+/// (replacing a key it already has); the graph is untouched.
+pub fn with_metadata(bytes: &[u8], set: &[(String, String)]) -> anyhow::Result<Vec<u8>> {
+    let mut model = ModelProto::parse_from_bytes(bytes)?;
+    for (key, value) in set {
+        match model.metadata_props.iter_mut().find(|p| &p.key == key) {
+            Some(p) => p.value = value.clone(),
+            None => model.metadata_props.push(StringStringEntryProto {
+                key: key.clone(),
+                value: value.clone(),
+                ..Default::default()
+            }),
+        }
+    }
+    to_bytes(&model)
+}
+
 /// The floats of an initializer (`float_data`, or little-endian `raw_data`).
 fn tensor_floats(t: &TensorProto) -> Vec<f32> {
     if t.float_data.is_empty() {
@@ -357,6 +374,9 @@ impl PolicyFile {
             dt_s: positive("dt_s")?,
             airframe: self.meta("airframe").unwrap_or_default().to_string(),
             commit: self.meta("commit").map(str::to_string),
+            shaping: propguard_core::shown_target::TargetShaping::from_metadata(|k| {
+                self.meta(k).map(str::to_string)
+            })?,
         })
     }
 
@@ -429,6 +449,9 @@ pub fn policy_metadata(
     if agent.action_delay_steps > 0 {
         meta.push(("action_delay_steps".into(), agent.action_delay_steps.to_string()));
     }
+    // The shaping its evaluations fly by default (`eval --trim-gain` etc. change it there;
+    // `propguard-train model-meta --set` records another).
+    meta.extend(propguard_core::shown_target::TargetShaping::DEFAULT.to_metadata());
     if agent.attitude_error != propguard_core::control::AttitudeError::RotationVector {
         meta.push((
             propguard_core::control::AttitudeError::METADATA_KEY.into(),

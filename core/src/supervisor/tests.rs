@@ -76,6 +76,7 @@ fn info(canonical: MotorHealth) -> PolicyInfo {
         dt_s: 0.01,
         airframe: "paper".into(),
         commit: None,
+        shaping: None,
     }
 }
 

@@ -74,6 +74,7 @@ fn reference_policy(motors: usize) -> Box<dyn PolicyModel> {
         dt_s: meta("dt_s").parse().unwrap(),
         airframe: meta("airframe").into(),
         commit: None,
+        shaping: None,
     };
     Box::new(ReferencePolicy { info, file })
 }
@@ -136,7 +137,7 @@ pub fn make_core(c: CoreChoice, onnx: bool) -> Supervisor {
         three: Some(reference_policy(3)),
         two: Some(reference_policy(2)),
     };
-    Supervisor::new(airframe, supervisor.params(), Box::new(detector), policies)
+    Supervisor::new(airframe, supervisor.params(None), Box::new(detector), policies)
 }
 
 pub fn command_ok(c: &[f32; MOTOR_COUNT]) -> bool {
