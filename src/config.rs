@@ -215,12 +215,16 @@ pub struct SupervisorConfig {
     /// The fault detector.
     pub detector: DetectorKind,
     /// Fusion: residual score at or above which it agrees with the LSTM.
-    pub fused_residual_agree: f64,
+    /// The three fusion values belong to the 4→3 LSTM model: one that
+    /// records its rule (`fusion_*` metadata) is flown with it; a value set
+    /// here overrides it, with a warning; with neither, the built-in rule
+    /// ([`BUILT_IN_FUSION`]) is flown, with a warning.
+    pub fused_residual_agree: Option<f64>,
     /// Fusion: LSTM log-odds at or above which it agrees with the residual.
-    pub fused_lstm_agree: f64,
+    pub fused_lstm_agree: Option<f64>,
     /// Fusion: consecutive ticks of agreement on one motor that confirm it
     /// (a one-tick agreement false-alarmed in the healthy evaluation hours).
-    pub fused_agree_ticks: u32,
+    pub fused_agree_ticks: Option<u32>,
     /// Residual detector threshold (twice the log-likelihood ratio).
     pub residual_threshold: f64,
     /// Evaluations the threshold must hold to confirm a fault.
@@ -319,6 +323,52 @@ impl SupervisorConfig {
     }
 }
 
+/// The agreement rule flown when neither the 4→3 model nor the config gives
+/// one: chosen on seed-2001 calibration flights with an earlier 4→3 model
+/// (docs/results.md, "Fused"), not re-measured with the committed one.
+pub const BUILT_IN_FUSION: propguard_core::detect::agreement::AgreementRule =
+    propguard_core::detect::agreement::AgreementRule {
+        residual_agree: 12.0,
+        lstm_agree: 3.0,
+        ticks: propguard_core::detector::DEFAULT_AGREE_TICKS,
+    };
+
+impl SupervisorConfig {
+    /// The agreement rule of `fused`: `measured` (the 4→3 model's) or
+    /// [`BUILT_IN_FUSION`], with each value set in the config instead, and
+    /// the config names of those that differ from the model's.
+    pub fn fusion_rule(
+        &self,
+        measured: Option<&propguard_core::detect::agreement::AgreementRule>,
+    ) -> (
+        propguard_core::detect::agreement::AgreementRule,
+        Vec<&'static str>,
+    ) {
+        let base = measured.copied().unwrap_or(BUILT_IN_FUSION);
+        let mut rule = base;
+        let mut overridden = Vec::new();
+        if let Some(v) = self.fused_residual_agree {
+            if measured.is_some() && v != base.residual_agree {
+                overridden.push("supervisor.fused_residual_agree");
+            }
+            rule.residual_agree = v;
+        }
+        if let Some(v) = self.fused_lstm_agree {
+            if measured.is_some() && v != base.lstm_agree {
+                overridden.push("supervisor.fused_lstm_agree");
+            }
+            rule.lstm_agree = v;
+        }
+        if let Some(v) = self.fused_agree_ticks {
+            if measured.is_some() && v != base.ticks {
+                overridden.push("supervisor.fused_agree_ticks");
+            }
+            rule.ticks = v;
+        }
+        (rule, overridden)
+    }
+}
+
 impl Default for SupervisorConfig {
     fn default() -> Self {
         let p = SupervisorParams::default();
@@ -329,9 +379,9 @@ impl Default for SupervisorConfig {
             always_engage_height_m: p.always_engage_height_m,
             land_speed_m_s: p.land_speed_m_s,
             detector: DetectorKind::Residual,
-            fused_residual_agree: 12.0,
-            fused_lstm_agree: 3.0,
-            fused_agree_ticks: propguard_core::detector::DEFAULT_AGREE_TICKS,
+            fused_residual_agree: None,
+            fused_lstm_agree: None,
+            fused_agree_ticks: None,
             residual_threshold: 40.0,
             residual_ticks: 3,
             gyro_noise_rad_s: 0.02,
@@ -540,13 +590,6 @@ impl FileConfig {
             ),
             ("supervisor.land_speed_m_s", s.land_speed_m_s, 0.05, 3.0),
             ("supervisor.residual_threshold", s.residual_threshold, 1.0, 1e6),
-            (
-                "supervisor.fused_residual_agree",
-                s.fused_residual_agree,
-                1.0,
-                1e6,
-            ),
-            ("supervisor.fused_lstm_agree", s.fused_lstm_agree, -20.0, 100.0),
             ("supervisor.gyro_noise_rad_s", s.gyro_noise_rad_s, 1e-4, 1.0),
             (
                 "identify.solve_every_s",
@@ -575,11 +618,24 @@ impl FileConfig {
         if !(1..=100).contains(&s.residual_ticks) {
             return Err(ConfigError::new("supervisor.residual_ticks", "must be 1..=100"));
         }
-        if !(1..=100).contains(&s.fused_agree_ticks) {
+        if s.fused_agree_ticks.is_some_and(|t| !(1..=100).contains(&t)) {
             return Err(ConfigError::new(
                 "supervisor.fused_agree_ticks",
                 "must be 1..=100",
             ));
+        }
+        for (field, set, lo, hi) in [
+            (
+                "supervisor.fused_residual_agree",
+                s.fused_residual_agree,
+                1.0,
+                1e6,
+            ),
+            ("supervisor.fused_lstm_agree", s.fused_lstm_agree, -20.0, 100.0),
+        ] {
+            if let Some(v) = set.filter(|v| !(v.is_finite() && (lo..=hi).contains(v))) {
+                return Err(ConfigError::new(field, format!("{v} is outside {lo}..={hi}")));
+            }
         }
         if !self.models.dir.is_dir() {
             return Err(ConfigError::new(
@@ -753,6 +809,22 @@ mod tests {
         let e = Config::from_toml_str("[supervisor]\ntwo_motor_error_gain = 0.5\n[models]\ndir=\"src\"")
             .unwrap_err();
         assert_eq!(e.field, "supervisor.two_motor_error_gain");
+    }
+
+    #[test]
+    fn the_fusion_rule_is_the_models_unless_the_config_sets_a_value() {
+        use propguard_core::detect::agreement::AgreementRule;
+        let c = Config::from_toml_str("[supervisor]\nfused_agree_ticks = 3\n[models]\ndir=\"src\"").unwrap();
+        let measured = AgreementRule {
+            residual_agree: 20.0,
+            lstm_agree: 4.0,
+            ticks: 2,
+        };
+        let (rule, overridden) = c.supervisor.fusion_rule(Some(&measured));
+        assert_eq!((rule.residual_agree, rule.lstm_agree, rule.ticks), (20.0, 4.0, 3));
+        assert_eq!(overridden, vec!["supervisor.fused_agree_ticks"]);
+        let (rule, overridden) = SupervisorConfig::default().fusion_rule(None);
+        assert_eq!((rule, overridden), (BUILT_IN_FUSION, vec![]));
     }
 
     #[test]

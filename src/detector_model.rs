@@ -40,6 +40,9 @@ pub struct DetectorInfo {
     pub debounce: DebounceConfig,
     /// Training commit, if recorded.
     pub commit: Option<String>,
+    /// The agreement rule chosen for this model (`fusion_*` metadata;
+    /// `supervisor.detector = "fused"`), if recorded.
+    pub fusion: Option<propguard_core::detect::agreement::AgreementRule>,
 }
 
 /// An ONNX LSTM detector (batch 1, one thread).
@@ -101,6 +104,8 @@ impl OnnxDetector {
         };
         let classes = classes_for(probe_stage);
         let commit = get("commit");
+        let fusion = propguard_core::detect::agreement::AgreementRule::from_metadata(get)
+            .map_err(|e| mismatch(e.key, e.found, "a threshold, with every fusion_* key".into()))?;
         drop(meta);
         let inputs = session.inputs();
         let input_ok = inputs.len() == 1
@@ -139,6 +144,7 @@ impl OnnxDetector {
                     ticks: ticks as u32,
                 },
                 commit,
+                fusion,
             },
         })
     }

@@ -148,16 +148,24 @@ pub fn build_supervisor(config: &Config) -> Result<Supervisor, RunError> {
     };
     let detector: Box<dyn detector::FaultDetector> = match s.detector {
         config::DetectorKind::Residual => Box::new(residual()?),
-        config::DetectorKind::Lstm => Box::new(load_lstm(config, true)?),
-        config::DetectorKind::Fused => Box::new(detector::Fused::with_rule(
-            residual()?,
-            load_lstm(config, false)?,
-            detector::AgreementRule {
-                residual_agree: s.fused_residual_agree,
-                lstm_agree: s.fused_lstm_agree,
-                ticks: s.fused_agree_ticks,
-            },
-        )),
+        config::DetectorKind::Lstm => Box::new(load_lstm(config, true)?.0),
+        config::DetectorKind::Fused => {
+            let (lstm, measured) = load_lstm(config, false)?;
+            let (rule, overridden) = s.fusion_rule(measured.as_ref());
+            for field in overridden {
+                tracing::warn!(
+                    field,
+                    "the config overrides the agreement rule chosen for detector_4to3.onnx"
+                );
+            }
+            if measured.is_none() {
+                tracing::warn!(
+                    ?rule,
+                    "detector_4to3.onnx records no agreement rule (fusion_*): flying the built-in one"
+                );
+            }
+            Box::new(detector::Fused::with_rule(residual()?, lstm, rule))
+        }
     };
     let measured = measured_shaping(&policies)?;
     let (shaping, overridden) = s.target_shaping(measured.as_ref());
@@ -238,7 +246,13 @@ pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
 fn load_lstm(
     config: &Config,
     three_to_two: bool,
-) -> Result<detector::Lstm<detector_model::OnnxDetector>, RunError> {
+) -> Result<
+    (
+        detector::Lstm<detector_model::OnnxDetector>,
+        Option<propguard_core::detect::agreement::AgreementRule>,
+    ),
+    RunError,
+> {
     use propguard_core::detect::{Stage, WindowDetector};
     let window = |stage: &str, watch: Stage| -> Result<_, RunError> {
         let path = config.models.detector_path(stage);
@@ -247,21 +261,22 @@ fn load_lstm(
         check_stream_period(&path, info.dt_s, config.link.stream_hz)?;
         tracing::info!(path = %path.display(), stage, steps = info.steps, layout = info.layout.id(),
             threshold = info.debounce.threshold, ticks = info.debounce.ticks, "LSTM detector loaded");
-        WindowDetector::new(model, info.layout, info.steps, info.dt_s, watch, info.debounce)
-            .map_err(|source| RunError::Window { path, source })
+        let detector = WindowDetector::new(model, info.layout, info.steps, info.dt_s, watch, info.debounce)
+            .map_err(|source| RunError::Window { path, source })?;
+        Ok((detector, info.fusion))
     };
-    let four = window("4to3", Stage::FourToThree)?;
+    let (four, fusion) = window("4to3", Stage::FourToThree)?;
     // Config validation has checked that `lstm` has its 3→2 model.
     let three = if three_to_two {
         // Built for any first failure; its stage is set at the first loss.
         let watch = Stage::ThreeToTwo {
             first_failed: propguard_core::motors::Motor::M1,
         };
-        Some(window("3to2", watch)?)
+        Some(window("3to2", watch)?.0)
     } else {
         None
     };
-    Ok(detector::Lstm::new(four, three))
+    Ok((detector::Lstm::new(four, three), fusion))
 }
 
 /// The effective user id (from /proc; `None` where there is no /proc).

@@ -252,10 +252,17 @@ fn check_config(text: &str) -> Result<bool, TestCaseError> {
                 s.always_engage_height_m,
                 s.land_speed_m_s,
                 s.residual_threshold,
-                s.fused_residual_agree,
-                s.fused_lstm_agree,
                 s.gyro_noise_rad_s,
             ] {
+                prop_assert!(v.is_finite(), "{s:?}");
+            }
+            // Optional values (a model's unless set) are finite when set.
+            let (_, set_shaping): (Vec<_>, Vec<_>) = s.shaping_overrides().into_iter().unzip();
+            for v in set_shaping
+                .into_iter()
+                .chain([s.fused_residual_agree, s.fused_lstm_agree])
+                .flatten()
+            {
                 prop_assert!(v.is_finite(), "{s:?}");
             }
             prop_assert!(c.models.dir.is_dir());

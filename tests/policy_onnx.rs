@@ -98,10 +98,15 @@ fn the_daemon_refuses_a_telemetry_rate_its_policies_were_not_trained_at() {
             && err.contains("link.stream_hz = 50"),
         "{err}"
     );
-    // Detect-only loads no policy, and the residual detector records no
-    // trained rate to check.
+    // Detect-only loads no policy, but the residual detector is built for
+    // 100 Hz samples and refuses 50 Hz too.
     config.supervisor.engage = propguard::config::EngageMode::Never;
-    assert!(propguard::build_supervisor(&config).is_ok());
+    let err = propguard::build_supervisor(&config).err().map(|e| e.to_string());
+    assert!(
+        err.as_deref()
+            .is_some_and(|e| e.contains("residual detector") && e.contains("link.stream_hz = 50")),
+        "{err:?}"
+    );
     config.supervisor.engage = propguard::config::EngageMode::OnFault;
     config.link.stream_hz = 100.0;
     assert!(propguard::build_supervisor(&config).is_ok());

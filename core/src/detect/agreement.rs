@@ -32,6 +32,67 @@ impl AgreementRule {
         ticks: 1,
     };
 
+    /// The metadata keys of a 4→3 LSTM detector model that record the rule
+    /// chosen for it (`eval detection --detector fused` on calibration flights).
+    pub const METADATA_KEYS: [&'static str; 3] =
+        ["fusion_residual_agree", "fusion_lstm_agree", "fusion_agree_ticks"];
+
+    /// As metadata props (key, value).
+    pub fn to_metadata(&self) -> Vec<(String, String)> {
+        let v = [
+            self.residual_agree.to_string(),
+            self.lstm_agree.to_string(),
+            self.ticks.to_string(),
+        ];
+        Self::METADATA_KEYS
+            .iter()
+            .zip(v)
+            .map(|(k, v)| (k.to_string(), v))
+            .collect()
+    }
+
+    /// From a model's metadata (`get` reads one key): `None` when it records
+    /// no rule, an error naming the key when it records part of one or a
+    /// value that is no threshold (thresholds: numbers, not NaN; ticks ≥ 1).
+    pub fn from_metadata(
+        get: impl Fn(&str) -> Option<String>,
+    ) -> Result<Option<AgreementRule>, RuleMetadataError> {
+        let found: Vec<Option<String>> = Self::METADATA_KEYS.iter().map(|k| get(k)).collect();
+        if found.iter().all(Option::is_none) {
+            return Ok(None);
+        }
+        let text = |i: usize| {
+            found[i].clone().ok_or_else(|| RuleMetadataError {
+                key: Self::METADATA_KEYS[i],
+                found: "missing".into(),
+            })
+        };
+        let number = |i: usize| -> Result<f64, RuleMetadataError> {
+            let t = text(i)?;
+            t.parse::<f64>()
+                .ok()
+                .filter(|x| !x.is_nan())
+                .ok_or(RuleMetadataError {
+                    key: Self::METADATA_KEYS[i],
+                    found: t,
+                })
+        };
+        let t = text(2)?;
+        let ticks = t
+            .parse::<u32>()
+            .ok()
+            .filter(|n| *n >= 1)
+            .ok_or(RuleMetadataError {
+                key: Self::METADATA_KEYS[2],
+                found: t,
+            })?;
+        Ok(Some(AgreementRule {
+            residual_agree: number(0)?,
+            lstm_agree: number(1)?,
+            ticks,
+        }))
+    }
+
     /// The motor both lead at or above their agreement thresholds this tick, if any.
     pub fn agrees_now(&self, residual: Option<(Motor, f64)>, lstm: Option<(Motor, f64)>) -> Option<Motor> {
         match (residual, lstm) {
@@ -43,6 +104,16 @@ impl AgreementRule {
             _ => None,
         }
     }
+}
+
+/// A model's agreement-rule metadata that is incomplete or not a number.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("metadata `{key}` is `{found}`, expected a threshold (with every fusion_* key)")]
+pub struct RuleMetadataError {
+    /// The key.
+    pub key: &'static str,
+    /// What the model says.
+    pub found: String,
 }
 
 /// The run of consecutive agreement ticks.
@@ -99,6 +170,22 @@ impl Agreement {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_rule_reads_back_from_metadata_and_a_partial_one_names_the_key() {
+        let rule = AgreementRule {
+            residual_agree: 12.0,
+            lstm_agree: 3.0,
+            ticks: 2,
+        };
+        let meta = rule.to_metadata();
+        let get = |m: &Vec<(String, String)>, k: &str| m.iter().find(|(a, _)| a == k).map(|(_, v)| v.clone());
+        assert_eq!(AgreementRule::from_metadata(|k| get(&meta, k)), Ok(Some(rule)));
+        assert_eq!(AgreementRule::from_metadata(|_| None), Ok(None));
+        let partial = meta[..2].to_vec();
+        let e = AgreementRule::from_metadata(|k| get(&partial, k)).unwrap_err();
+        assert_eq!(e.key, "fusion_agree_ticks");
+    }
 
     const RULE: AgreementRule = AgreementRule {
         residual_agree: 5.0,
