@@ -19,6 +19,7 @@ pub mod model_file;
 pub mod notify;
 pub mod policy;
 pub mod protocol;
+pub mod session;
 
 use std::time::Duration;
 
@@ -305,18 +306,31 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<RunRepor
             let transport = link::UdpTransport::connect(address).await.map_err(udp_err)?;
             let local = transport.local_addr().map_err(udp_err)?;
             tracing::info!(local = %local, "udp socket open");
-            serve(&config, core, transport, notifier, shutdown).await
+            serve_supervisor(&config, core, transport, notifier, shutdown).await
         }
         link::Endpoint::Serial { path, baud } => {
             let transport = link::SerialTransport::open(path, *baud)?;
             tracing::info!(device = %path.display(), baud, "serial port open");
-            serve(&config, core, transport, notifier, shutdown).await
+            serve_supervisor(&config, core, transport, notifier, shutdown).await
         }
     }
 }
 
-/// The loop of [`run`] over an open transport.
-async fn serve<T: link::Transport>(
+/// The daemon over an already open `transport` (what [`run`] does once it
+/// has opened `config.connect`): models loaded and checked, then the loop
+/// until `shutdown`. Tests reach the real wiring through this.
+pub async fn serve<T: link::Transport>(
+    transport: T,
+    config: &Config,
+    shutdown: CancellationToken,
+) -> Result<RunReport, RunError> {
+    let core = build_supervisor(config)?;
+    let notifier = notify::Notifier::from_env()?;
+    serve_supervisor(config, core, transport, notifier, shutdown).await
+}
+
+/// The loop of [`run`] and [`serve`] with its supervisor built.
+async fn serve_supervisor<T: link::Transport>(
     config: &Config,
     core: Supervisor,
     transport: T,
