@@ -39,21 +39,21 @@ pub const STOPPED_BELOW_MIN_US: f64 = 25.0;
 
 /// Which autopilot streams to us.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Flavour {
+pub enum Autopilot {
     /// PX4, or an autopilot that speaks like it (PropGuard's SITL).
     Px4,
     /// ArduPilot (ArduCopter).
     ArduPilot,
 }
 
-impl Flavour {
+impl Autopilot {
     /// The flavour a HEARTBEAT announces (`None`: not an autopilot we know,
     /// e.g. a ground station's).
-    pub fn from_heartbeat(d: &dialect::HEARTBEAT_DATA) -> Option<Flavour> {
+    pub fn from_heartbeat(d: &dialect::HEARTBEAT_DATA) -> Option<Autopilot> {
         use dialect::MavAutopilot as A;
         match d.autopilot {
-            A::MAV_AUTOPILOT_PX4 | A::MAV_AUTOPILOT_GENERIC => Some(Flavour::Px4),
-            A::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Flavour::ArduPilot),
+            A::MAV_AUTOPILOT_PX4 | A::MAV_AUTOPILOT_GENERIC => Some(Autopilot::Px4),
+            A::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(Autopilot::ArduPilot),
             _ => None,
         }
     }
@@ -61,16 +61,16 @@ impl Flavour {
     /// The message carrying its motor outputs.
     pub fn output_stream(self) -> u32 {
         match self {
-            Flavour::Px4 => dialect::ACTUATOR_OUTPUT_STATUS_DATA::ID,
-            Flavour::ArduPilot => dialect::SERVO_OUTPUT_RAW_DATA::ID,
+            Autopilot::Px4 => dialect::ACTUATOR_OUTPUT_STATUS_DATA::ID,
+            Autopilot::ArduPilot => dialect::SERVO_OUTPUT_RAW_DATA::ID,
         }
     }
 
     /// Name for logs.
     pub fn name(self) -> &'static str {
         match self {
-            Flavour::Px4 => "px4",
-            Flavour::ArduPilot => "ardupilot",
+            Autopilot::Px4 => "px4",
+            Autopilot::ArduPilot => "ardupilot",
         }
     }
 }
@@ -448,13 +448,13 @@ mod tests {
         };
         use dialect::MavAutopilot as A;
         assert_eq!(
-            Flavour::from_heartbeat(&hb(A::MAV_AUTOPILOT_PX4)),
-            Some(Flavour::Px4)
+            Autopilot::from_heartbeat(&hb(A::MAV_AUTOPILOT_PX4)),
+            Some(Autopilot::Px4)
         );
         assert_eq!(
-            Flavour::from_heartbeat(&hb(A::MAV_AUTOPILOT_ARDUPILOTMEGA)),
-            Some(Flavour::ArduPilot)
+            Autopilot::from_heartbeat(&hb(A::MAV_AUTOPILOT_ARDUPILOTMEGA)),
+            Some(Autopilot::ArduPilot)
         );
-        assert_eq!(Flavour::from_heartbeat(&hb(A::MAV_AUTOPILOT_INVALID)), None);
+        assert_eq!(Autopilot::from_heartbeat(&hb(A::MAV_AUTOPILOT_INVALID)), None);
     }
 }

@@ -34,8 +34,8 @@ pub struct RunArgs {
     #[arg(long, value_name = "udp:HOST:PORT|serial:DEVICE:BAUD")]
     pub connect: Option<String>,
     /// Which autopilot (overrides link.autopilot; default: from its HEARTBEAT).
-    #[arg(long, value_enum)]
-    pub autopilot: Option<crate::config::AutopilotKind>,
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(crate::config::AUTOPILOT_NAMES))]
+    pub autopilot: Option<String>,
     /// Residual detector threshold (overrides supervisor.residual_threshold).
     #[arg(long, value_name = "SCORE")]
     pub residual_threshold: Option<f64>,
@@ -85,8 +85,9 @@ impl RunArgs {
         if let Some(c) = &self.connect {
             f.link.connect = c.clone();
         }
-        if let Some(a) = self.autopilot {
-            f.link.autopilot = a;
+        if let Some(a) = &self.autopilot {
+            f.link.autopilot =
+                crate::config::parse_autopilot(a).map_err(|r| ConfigError::new("--autopilot", r))?;
         }
         if let Some(t) = self.residual_threshold {
             f.supervisor.residual_threshold = t;

@@ -14,29 +14,39 @@ use crate::link::{Endpoint, SigningKey};
 
 pub use propguard_core::supervisor::{AfterFault, EngageMode};
 
-/// Which autopilot the daemon talks to (`[link] autopilot`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, Default, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum AutopilotKind {
-    /// From its HEARTBEAT (MAV_AUTOPILOT_PX4 or GENERIC: px4; ARDUPILOTMEGA: ardupilot).
-    #[default]
-    Auto,
-    /// PX4 (and PropGuard's SITL): ACTUATOR_OUTPUT_STATUS, SET_ACTUATOR_CONTROL_TARGET.
-    Px4,
-    /// ArduPilot: SERVO_OUTPUT_RAW, its motor parameters, the Lua bridge.
-    Ardupilot,
-}
+/// `[link] autopilot`: `"auto"` (from its HEARTBEAT: MAV_AUTOPILOT_PX4 or
+/// GENERIC is px4, ARDUPILOTMEGA ardupilot), `"px4"` (and PropGuard's SITL:
+/// ACTUATOR_OUTPUT_STATUS, SET_ACTUATOR_CONTROL_TARGET) or `"ardupilot"`
+/// (SERVO_OUTPUT_RAW, its motor parameters, the Lua bridge); `None` is auto.
+mod autopilot_setting {
+    use serde::{Deserialize, Deserializer, Serializer};
 
-impl AutopilotKind {
-    /// The flavour it fixes (`None`: decided by the HEARTBEAT).
-    pub fn flavour(self) -> Option<crate::autopilot::Flavour> {
-        match self {
-            AutopilotKind::Auto => None,
-            AutopilotKind::Px4 => Some(crate::autopilot::Flavour::Px4),
-            AutopilotKind::Ardupilot => Some(crate::autopilot::Flavour::ArduPilot),
+    use crate::autopilot::Autopilot;
+
+    /// The names a config or flag may give.
+    pub const NAMES: [&str; 3] = ["auto", "px4", "ardupilot"];
+
+    /// `name` as a setting (`None`: auto), or why not.
+    pub fn parse(name: &str) -> Result<Option<Autopilot>, String> {
+        match name {
+            "auto" => Ok(None),
+            "px4" => Ok(Some(Autopilot::Px4)),
+            "ardupilot" => Ok(Some(Autopilot::ArduPilot)),
+            other => Err(format!("unknown variant `{other}`, expected one of {NAMES:?}")),
         }
     }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Autopilot>, D::Error> {
+        let name = String::deserialize(d)?;
+        parse(&name).map_err(serde::de::Error::custom)
+    }
+
+    pub fn serialize<S: Serializer>(v: &Option<Autopilot>, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(v.map_or("auto", Autopilot::name))
+    }
 }
+
+pub use autopilot_setting::{parse as parse_autopilot, NAMES as AUTOPILOT_NAMES};
 
 /// Which fault detector the supervisor listens to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, clap::ValueEnum)]
@@ -115,7 +125,8 @@ pub struct LinkConfig {
     /// detector it loads must have been trained at this rate (their `dt_s`).
     pub stream_hz: f64,
     /// Which autopilot: `auto` (from its HEARTBEAT), `px4` or `ardupilot`.
-    pub autopilot: AutopilotKind,
+    #[serde(with = "autopilot_setting")]
+    pub autopilot: Option<crate::autopilot::Autopilot>,
     /// PX4's reported motor outputs (ACTUATOR_OUTPUT_STATUS in PWM): the PWM
     /// at zero thrust (PWM_MAIN_MIN, µs). Below it by 25 µs a motor is stopped.
     pub pwm_min_us: f64,
@@ -142,7 +153,7 @@ impl Default for LinkConfig {
             reclaim_after_ms: 15,
             stream_hz: 100.0,
             max_inbound_per_s: 5000,
-            autopilot: AutopilotKind::Auto,
+            autopilot: None,
             pwm_min_us: 1000.0,
             pwm_max_us: 2000.0,
         }

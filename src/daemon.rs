@@ -4,7 +4,7 @@
 //!
 //! Behaviour (of the session):
 //! - start: HEARTBEAT (MAV_TYPE_ONBOARD_CONTROLLER); once the autopilot's
-//!   flavour is known (`link.autopilot`, or its first HEARTBEAT,
+//!   autopilot is known (`link.autopilot`, or its first HEARTBEAT,
 //!   [`crate::autopilot`]), MAV_CMD_SET_MESSAGE_INTERVAL for
 //!   ATTITUDE_QUATERNION, LOCAL_POSITION_NED and its motor outputs
 //!   (ACTUATOR_OUTPUT_STATUS on PX4, SERVO_OUTPUT_RAW on ArduPilot) at
@@ -47,7 +47,7 @@ use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 use crate::actuator::ActuatorBackend;
-use crate::autopilot::Flavour;
+use crate::autopilot::Autopilot;
 use crate::link::{LinkCounts, MavLink, Transport};
 use crate::model_file::ModelFile;
 use crate::notify::Notifier;
@@ -68,8 +68,8 @@ pub struct RunReport {
     pub commands_sent: u64,
     /// Link counters.
     pub link: LinkCounts,
-    /// The autopilot's flavour, once known.
-    pub flavour: Option<Flavour>,
+    /// The autopilot, once known.
+    pub autopilot: Option<Autopilot>,
     /// Measured rate of ATTITUDE_QUATERNION, LOCAL_POSITION_NED and the motor outputs (Hz, last check).
     pub stream_hz: [f64; 3],
     /// Last vehicle time seen.
@@ -90,8 +90,8 @@ pub struct LoopConfig {
     pub reclaim_after: Duration,
     /// Wall time without telemetry = link lost.
     pub link_timeout: Duration,
-    /// The autopilot's flavour if configured (`None`: from its HEARTBEAT).
-    pub flavour: Option<Flavour>,
+    /// The autopilot if configured (`None`: from its HEARTBEAT).
+    pub autopilot: Option<Autopilot>,
     /// PX4's PWM range of its reported motor outputs (µs).
     pub pwm_range_us: (f64, f64),
     /// Where an identified residual model is saved (none: not kept).

@@ -366,7 +366,7 @@ async fn serve_supervisor<T: link::Transport>(
         stream_hz: l.stream_hz,
         reclaim_after: Duration::from_millis(l.reclaim_after_ms),
         link_timeout: Duration::from_millis(l.link_timeout_ms),
-        flavour: l.autopilot.flavour(),
+        autopilot: l.autopilot,
         pwm_range_us: (l.pwm_min_us, l.pwm_max_us),
         model_file: model_file(config),
     };

@@ -17,11 +17,11 @@ use propguard_core::supervisor::{Event, Mode, Supervisor};
 use tokio::time::Instant;
 
 use crate::actuator::{ActuatorBackend, ArduPilotBridge};
-use crate::autopilot::{self, Flavour, MotorCurve, OutputDecoder, OutputUnits};
+use crate::autopilot::{self, Autopilot, MotorCurve, OutputDecoder, OutputUnits};
 use crate::daemon::{log_event, LoopConfig, RunReport};
 use crate::protocol;
 
-/// Streams the core needs at full rate (with the flavour's motor outputs).
+/// Streams the core needs at full rate (with the autopilot's motor outputs).
 const FAST_STREAMS: [u32; 2] = [
     dialect::ATTITUDE_QUATERNION_DATA::ID,
     dialect::LOCAL_POSITION_NED_DATA::ID,
@@ -76,7 +76,7 @@ pub struct Session {
     window_start: Option<VehicleTime>,
     requested: bool,
     last_attitude: Option<Instant>,
-    flavour: Option<Flavour>,
+    autopilot_known: Option<Autopilot>,
     outputs: OutputDecoder,
     params: std::collections::BTreeMap<String, f64>,
     curve_error_said: bool,
@@ -93,7 +93,7 @@ impl Session {
         watchdog: Option<Duration>,
         now: Instant,
     ) -> Session {
-        let flavour = config.flavour;
+        let known = config.autopilot;
         let outputs = OutputDecoder::new(config.pwm_range_us);
         Session {
             core,
@@ -101,7 +101,7 @@ impl Session {
             autopilot,
             watchdog,
             report: RunReport {
-                flavour,
+                autopilot: known,
                 ..RunReport::default()
             },
             ready: false,
@@ -116,7 +116,7 @@ impl Session {
             window_start: None,
             requested: false,
             last_attitude: None,
-            flavour,
+            autopilot_known: known,
             outputs,
             params: Default::default(),
             curve_error_said: false,
@@ -129,13 +129,13 @@ impl Session {
         &self.core
     }
 
-    /// The stream requests for `flavour`.
-    fn requests(&self, flavour: Flavour) -> Vec<MavMessage> {
+    /// The stream requests for `autopilot`.
+    fn requests(&self, autopilot: Autopilot) -> Vec<MavMessage> {
         let hz = self.config.stream_hz;
         let mut msgs: Vec<MavMessage> = FAST_STREAMS
             .iter()
             .chain(&[
-                flavour.output_stream(),
+                autopilot.output_stream(),
                 dialect::POSITION_TARGET_LOCAL_NED_DATA::ID,
             ])
             .map(|&id| protocol::set_message_interval(self.autopilot, id, hz))
@@ -160,18 +160,18 @@ impl Session {
             let engaged = matches!(self.core.mode(), Mode::Engaged { .. });
             out.push(Output::Send(protocol::heartbeat(engaged)));
             self.last_heartbeat = now;
-            // Ask once the flavour is known, and again each second while no
+            // Ask once the autopilot is known, and again each second while no
             // attitude arrives (a request sent before a relay or the
             // autopilot's link was up is lost).
             let no_attitude = self
                 .last_attitude
                 .is_none_or(|t: Instant| now - t > Duration::from_secs(2));
-            if let (true, Some(f)) = (!self.requested || no_attitude, self.flavour) {
+            if let (true, Some(f)) = (!self.requested || no_attitude, self.autopilot_known) {
                 out.extend(self.requests(f).into_iter().map(Output::Send));
                 self.requested = true;
             }
             let curve_known = matches!(self.outputs.units, Some(OutputUnits::ArduPilot(_)));
-            if self.flavour == Some(Flavour::ArduPilot) && !curve_known {
+            if self.autopilot_known == Some(Autopilot::ArduPilot) && !curve_known {
                 for name in MotorCurve::PARAMS
                     .iter()
                     .filter(|n| !self.params.contains_key(**n))
@@ -267,20 +267,20 @@ impl Session {
         }
     }
 
-    /// What a message says about the autopilot itself: its flavour (from
+    /// What a message says about the autopilot itself: which it is (from
     /// its HEARTBEAT) and, on ArduPilot, its motor curve parameters.
     fn learn(&mut self, message: &MavMessage, now: Instant) {
         match message {
-            MavMessage::HEARTBEAT(d) if self.flavour.is_none() => {
-                self.flavour = Flavour::from_heartbeat(d);
-                if let Some(f) = self.flavour {
-                    tracing::info!(autopilot = f.name(), "autopilot flavour from its HEARTBEAT");
-                    self.report.flavour = self.flavour;
+            MavMessage::HEARTBEAT(d) if self.autopilot_known.is_none() => {
+                self.autopilot_known = Autopilot::from_heartbeat(d);
+                if let Some(f) = self.autopilot_known {
+                    tracing::info!(autopilot = f.name(), "autopilot known from its HEARTBEAT");
+                    self.report.autopilot = self.autopilot_known;
                     // Ask for the streams now rather than at the next heartbeat.
                     self.last_heartbeat = now - Duration::from_secs(10);
                 }
             }
-            MavMessage::PARAM_VALUE(d) if self.flavour == Some(Flavour::ArduPilot) => {
+            MavMessage::PARAM_VALUE(d) if self.autopilot_known == Some(Autopilot::ArduPilot) => {
                 let Some((name, value)) = autopilot::param_value(d) else {
                     return;
                 };
@@ -322,7 +322,7 @@ impl Session {
                 outputs_hz = hz[2],
                 "telemetry below the requested rate: asking again"
             );
-            if let Some(f) = self.flavour {
+            if let Some(f) = self.autopilot_known {
                 out.extend(self.requests(f).into_iter().map(Output::Send));
             }
         }
@@ -424,7 +424,7 @@ mod tests {
             stream_hz: 100.0,
             reclaim_after: Duration::from_millis(15),
             link_timeout: Duration::from_millis(500),
-            flavour: Some(Flavour::Px4),
+            autopilot: Some(Autopilot::Px4),
             pwm_range_us: (1000.0, 2000.0),
             model_file: None,
         };

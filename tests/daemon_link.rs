@@ -14,7 +14,7 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::{MavHeader, MavlinkReader, MavlinkVersion, MessageData};
-use propguard::autopilot::Flavour;
+use propguard::autopilot::Autopilot;
 use propguard::config::{EngageMode, SupervisorConfig};
 use propguard::daemon::{run_loop, LoopConfig, RunReport};
 use propguard::link::{self, MavLink, SerialTransport, SigningKey, UdpTransport};
@@ -275,7 +275,7 @@ fn loop_config() -> LoopConfig {
         stream_hz: 100.0,
         reclaim_after: Duration::from_millis(15),
         link_timeout: Duration::from_millis(500),
-        flavour: Some(Flavour::Px4),
+        autopilot: Some(Autopilot::Px4),
         pwm_range_us: (1000.0, 2000.0),
         model_file: None,
     }
@@ -445,7 +445,7 @@ fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_p
     rt().block_on(async {
         let ap = RawAutopilot::bind().await;
         let config = LoopConfig {
-            flavour: None,
+            autopilot: None,
             ..loop_config()
         };
         let (token, handle) = spawn_loop_with(ap.addr(), stand_in_core(EngageMode::Always), None, None, config);
@@ -531,12 +531,12 @@ fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_p
         let report = handle.await.unwrap();
         eprintln!(
             "flavour {:?}; params asked {asked_params:?}; intervals {intervals:?}; {} commands, first {:?}; events {:?}",
-            report.flavour,
+            report.autopilot,
             pwm_commands.len(),
             pwm_commands.first(),
             report.events
         );
-        assert_eq!(report.flavour, Some(Flavour::ArduPilot));
+        assert_eq!(report.autopilot, Some(Autopilot::ArduPilot));
         assert_eq!(asked_params.len(), 7, "{asked_params:?}");
         assert!(intervals.contains_key(&dialect::SERVO_OUTPUT_RAW_DATA::ID), "{intervals:?}");
         assert!(!intervals.contains_key(&dialect::ACTUATOR_OUTPUT_STATUS_DATA::ID), "{intervals:?}");

@@ -24,7 +24,7 @@ use fuzz::{budget, fuzz, long_budget, ort, wild_f32, wild_us, Outcome};
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::{MavHeader, MavlinkReader, MavlinkVersion};
 use propguard::actuator::{ActuatorBackend, SetActuatorControlTarget};
-use propguard::autopilot::Flavour;
+use propguard::autopilot::Autopilot;
 use propguard::daemon::{run_loop, LoopConfig};
 use propguard::link::{Framing, MavLink, SigningKey};
 use propguard_core::motors::MOTOR_COUNT;
@@ -434,7 +434,7 @@ fn target_daemon_loop(cases: u32, random: bool) -> Outcome {
             stream_hz: 100.0,
             reclaim_after: Duration::from_millis(15),
             link_timeout: Duration::from_millis(500),
-            flavour: Some(Flavour::Px4),
+            autopilot: Some(Autopilot::Px4),
             pwm_range_us: (1000.0, 2000.0),
             model_file: None,
         };
