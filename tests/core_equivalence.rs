@@ -10,10 +10,11 @@
 //! SITL's truth log gives the state at every tick. The evaluation path is
 //! fed that state as `fly::telemetry_at` turns it into telemetry, told the
 //! loss at the tick the daemon engaged, and must answer each tick with the
-//! daemon's command within 1e-6 N of thrust (the two sides run the same
-//! weights, in ONNX Runtime and in the trainer's MLP). The truth log also
-//! shows the plant model of the evaluation: each answer acts from the next
-//! control period on.
+//! daemon's command: within 2e-6 N of thrust with ONNX Runtime on both
+//! sides (not bit for bit: see the ODOMETRY note at the assertion), within
+//! 2e-6 N with the trainer's MLP (the same weights; its tanh is a rational
+//! approximation). The truth log also shows the plant model of the
+//! evaluation: each answer acts from the next control period on.
 
 mod common;
 #[path = "common/flight.rs"]
@@ -139,80 +140,103 @@ fn the_evaluation_path_commands_what_the_daemon_commands_tick_for_tick() {
     let truth = truth_ticks(&truth_path);
     let _ = std::fs::remove_dir_all(&dir);
 
-    // The evaluation path, fed the same states.
-    let policy = |motors: usize| {
+    // The evaluation path, fed the same states: once with the daemon's own
+    // inference (ONNX Runtime), where it must agree bit for bit, and once
+    // with the trainer's MLP, what `eval` flies.
+    let max_thrust_n = airframe.motor_max_thrust_n;
+    let onnx = |motors: usize| {
+        let path = flight::models_dir().join(format!("policy_{motors}.onnx"));
+        Box::new(propguard::policy::OnnxPolicy::load(&path, motors, &airframe).unwrap())
+            as Box<dyn propguard_core::policy::PolicyModel>
+    };
+    let trained = |motors: usize| {
         let path = flight::models_dir().join(format!("policy_{motors}.onnx"));
         let file = propguard_train::onnx::PolicyFile::read(&path).unwrap();
         Box::new(TrainedPolicy::new(std::sync::Arc::new(file), &path).unwrap())
             as Box<dyn propguard_core::policy::PolicyModel>
     };
-    let three = policy(3);
-    // The shaping the daemon flies: what the policy file records.
-    let measured = three.info().shaping;
-    let policies = propguard_core::policy::Policies {
-        four: None,
-        three: Some(three),
-        two: Some(policy(2)),
-    };
-    let params = propguard::Config::for_airframe("paper")
-        .unwrap()
-        .supervisor
-        .params(measured.as_ref());
-    let mut eval = CoreFlight::new(&airframe, params, Box::<NoDetector>::default(), policies);
-    let engaged_us = (engaged_s * 1e6).round() as u64;
-    let target = nalgebra::Vector3::from(target);
-    let max_thrust_n = airframe.motor_max_thrust_n;
-    let (mut compared, mut worst_n) = (0, 0.0f64);
-    let mut answers: BTreeMap<u64, [f32; 4]> = BTreeMap::new();
-    let (mut delayed, mut late) = (0, Vec::new());
-    for (&t_us, (m, applied, source)) in truth.range(engaged_us - 200_000..) {
-        // The first substep after a tick flies that tick's acting command:
-        // the answer to the tick before.
-        if let Some(c) = t_us.checked_sub(12_500).and_then(|k| answers.get(&k)) {
-            if source == "override" {
-                let acting: [f64; 4] = c.map(f64::from);
-                if *applied == acting {
-                    delayed += 1;
-                } else {
-                    late.push(t_us as f64 * 1e-6);
+    let replay = |policy: &dyn Fn(usize) -> Box<dyn propguard_core::policy::PolicyModel>| {
+        let three = policy(3);
+        // The shaping the daemon flies: what the policy file records.
+        let measured = three.info().shaping;
+        let policies = propguard_core::policy::Policies {
+            four: None,
+            three: Some(three),
+            two: Some(policy(2)),
+        };
+        let params = propguard::Config::for_airframe("paper")
+            .unwrap()
+            .supervisor
+            .params(measured.as_ref());
+        let mut eval = CoreFlight::new(&airframe, params, Box::<NoDetector>::default(), policies);
+        let engaged_us = (engaged_s * 1e6).round() as u64;
+        let target = nalgebra::Vector3::from(target);
+        let (mut compared, mut worst_n, mut unequal) = (0, 0.0f64, 0);
+        let mut answers: BTreeMap<u64, [f32; 4]> = BTreeMap::new();
+        let (mut delayed, mut late) = (0, Vec::new());
+        for (&t_us, (m, applied, source)) in truth.range(engaged_us - 200_000..) {
+            // The first substep after a tick flies that tick's acting command:
+            // the answer to the tick before.
+            if let Some(c) = t_us.checked_sub(12_500).and_then(|k| answers.get(&k)) {
+                if source == "override" {
+                    let acting: [f64; 4] = c.map(f64::from);
+                    if *applied == acting {
+                        delayed += 1;
+                    } else {
+                        late.push(t_us as f64 * 1e-6);
+                    }
                 }
             }
+            if t_us % 10_000 != 0 {
+                continue;
+            }
+            if t_us == engaged_us {
+                eval.supervisor.assume_lost(want);
+            }
+            let (_, out) = eval.step(&telemetry_at(m, true, true, &target));
+            if t_us < engaged_us {
+                assert_eq!(
+                    out.command,
+                    None,
+                    "t = {} s: commanded before the takeover",
+                    t_us as f64 * 1e-6
+                );
+                continue;
+            }
+            let Some(&theirs) = daemon.get(&t_us) else {
+                continue;
+            };
+            let theirs =
+                theirs.unwrap_or_else(|| panic!("t = {} s: the daemon sent nothing", t_us as f64 * 1e-6));
+            let ours = out.command.expect("the evaluation path commanded");
+            for (a, b) in ours.iter().zip(&theirs) {
+                worst_n = worst_n.max(f64::from((a - b).abs()) * max_thrust_n);
+            }
+            unequal += usize::from(ours != theirs);
+            compared += 1;
+            answers.insert(t_us, theirs);
         }
-        if t_us % 10_000 != 0 {
-            continue;
-        }
-        if t_us == engaged_us {
-            eval.supervisor.assume_lost(want);
-        }
-        let (_, out) = eval.step(&telemetry_at(m, true, true, &target));
-        if t_us < engaged_us {
-            assert_eq!(
-                out.command,
-                None,
-                "t = {} s: commanded before the takeover",
-                t_us as f64 * 1e-6
-            );
-            continue;
-        }
-        let Some(&theirs) = daemon.get(&t_us) else {
-            continue;
-        };
-        let theirs =
-            theirs.unwrap_or_else(|| panic!("t = {} s: the daemon sent nothing", t_us as f64 * 1e-6));
-        let ours = out.command.expect("the evaluation path commanded");
-        for (a, b) in ours.iter().zip(&theirs) {
-            worst_n = worst_n.max(f64::from((a - b).abs()) * max_thrust_n);
-        }
-        compared += 1;
-        answers.insert(t_us, theirs);
-    }
+        (compared, worst_n, unequal, delayed, late)
+    };
+    let (compared, worst_onnx_n, unequal, delayed, late) = replay(&onnx);
+    let (_, worst_n, _, _, _) = replay(&trained);
     eprintln!(
-        "engaged at {engaged_s:.2} s; {compared} ticks compared, largest difference {worst_n:.2e} N; \
-         {delayed} periods flew the previous tick's answer, {} another ({} lock-step timeouts)",
+        "engaged at {engaged_s:.2} s; {compared} ticks compared: {unequal} differ with ONNX Runtime on both \
+         sides, by at most {worst_onnx_n:.2e} N; at most {worst_n:.2e} N with the trainer's MLP; {delayed} periods flew the previous tick's \
+         answer, {} another ({} lock-step timeouts)",
         late.len(),
         summary.lockstep_timeouts
     );
     assert!(compared > 400, "only {compared} ticks compared");
+    // Not bit for bit even with the same inference: the SITL also streams
+    // ODOMETRY (30 Hz), whose velocity the daemon rotates from the body frame
+    // and takes in place of LOCAL_POSITION_NED's when it arrives second at the
+    // same time stamp; the replay feeds LOCAL_POSITION_NED's alone.
+    // Measured 6.7e-7 N; the bound leaves room for other flights.
+    assert!(
+        worst_onnx_n <= 2e-6,
+        "with the same inference the paths differ by {worst_onnx_n} N ({unequal} ticks)"
+    );
     assert!(delayed > 400, "only {delayed} delayed periods checked");
     // A period flies an older answer when the lock-step gave up waiting for
     // the new one (a starved daemon; the SITL counts those) and, seen once
@@ -223,5 +247,7 @@ fn the_evaluation_path_commands_what_the_daemon_commands_tick_for_tick() {
         "periods that flew another command at {late:?} s, {} lock-step timeouts",
         summary.lockstep_timeouts
     );
-    assert!(worst_n <= 1e-6, "the two paths differ by {worst_n} N");
+    // The trainer's MLP computes tanh by a rational approximation (max error
+    // 3.6e-7, train/src/nn.rs): measured 0.8–1.1e-6 N over these flights.
+    assert!(worst_n <= 2e-6, "the trainer's MLP differs by {worst_n} N");
 }
