@@ -452,30 +452,6 @@ pub fn fly_all(
         .collect()
 }
 
-/// Every tick of `flights` as CSV rows (`set,flight,t_s,airborne,fault_t_s,fault_motor,
-/// residual_motor,residual_score,residual_confirmed,lstm_motor,lstm_score`), for analysis.
-pub fn write_ticks(w: &mut impl std::io::Write, set: &str, flights: &[FlownFlight]) -> std::io::Result<()> {
-    let num = |m: Option<Motor>| m.map_or(0, |m| m.number());
-    for (i, (ticks, fault)) in flights.iter().enumerate() {
-        for t in ticks {
-            writeln!(
-                w,
-                "{set},{i},{:.2},{},{},{},{},{:.3},{},{},{:.3}",
-                t.t_s,
-                u8::from(t.airborne),
-                fault.map_or(-1.0, |f| f.0),
-                num(fault.map(|f| f.1)),
-                num(t.residual.map(|r| r.0)),
-                t.residual.map_or(f64::NAN, |r| r.1),
-                num(t.residual_confirmed),
-                num(t.lstm.map(|l| l.candidate)),
-                t.lstm.map_or(f64::NAN, |l| l.score),
-            )?;
-        }
-    }
-    Ok(())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

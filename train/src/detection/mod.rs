@@ -213,9 +213,6 @@ pub struct DetectionArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
-    /// Fused only: write every flown tick (calibration and evaluation) to this CSV, for analysis.
-    #[arg(long, hide = true)]
-    pub dump_ticks: Option<PathBuf>,
 }
 
 /// Latency statistics (s).
@@ -854,15 +851,6 @@ fn run_fused_eval(
     let bar = campaign::progress(ctx.cal_specs.len(), "fusion calibration flights", args.quiet);
     let cal = fused::fly_all(scenario, ctx.model, ctx.config, &lstm, ctx.cal_specs, &bar)?;
     bar.finish_and_clear();
-    let mut dump = match &args.dump_ticks {
-        Some(p) => Some(std::io::BufWriter::new(
-            std::fs::File::create(p).with_context(|| format!("{}", p.display()))?,
-        )),
-        None => None,
-    };
-    if let Some(w) = dump.as_mut() {
-        fused::write_ticks(w, "cal", &cal)?;
-    }
     let fchoice = fused::choose(
         &cal,
         ctx.config.debounce.threshold,
@@ -873,10 +861,6 @@ fn run_fused_eval(
     let bar = campaign::progress(ctx.specs.len(), "evaluation flights", args.quiet);
     let flights = fused::fly_all(scenario, ctx.model, ctx.config, &lstm, ctx.specs, &bar)?;
     bar.finish_and_clear();
-    if let Some(mut w) = dump.take() {
-        fused::write_ticks(&mut w, "eval", &flights)?;
-        std::io::Write::flush(&mut w)?;
-    }
     // Each flight scored once per detector: its outcome, and every false alarm
     // with the flight (index into the evaluation specs and its seed).
     let run = |rule: Option<&fused::AgreementRule>, r: bool, l: bool| -> (Vec<Scored>, serde_json::Value) {
