@@ -187,9 +187,6 @@ pub struct DetectionArgs {
     /// Per-motor efficiency spread (±, fraction).
     #[arg(long, default_value_t = 0.05)]
     pub efficiency_spread: f64,
-    /// Override the LSTM's debounce tick count from its metadata (to measure another choice).
-    #[arg(long)]
-    pub lstm_ticks: Option<u32>,
     /// The paper's scenario (FC): take off to 5 m, +1 m step in Y and the fault at t = 10 s.
     #[arg(long)]
     pub paper_step: bool,
@@ -818,7 +815,7 @@ fn load_lstm(
     };
     let debounce = DebounceConfig {
         threshold: number("debounce_threshold")?,
-        ticks: args.lstm_ticks.unwrap_or(number("debounce_ticks")? as u32).max(1),
+        ticks: (number("debounce_ticks")? as u32).max(1),
     };
     Ok((path, file, layout, debounce))
 }
