@@ -11,7 +11,7 @@
 //!    is chosen for zero false alarms there, each tick count's threshold
 //!    checked out of sample on the other half of the flights
 //!    ([`campaign::choose`]). The identification leaves yaw nominal as the
-//!    daemon does (`--identify-yaw` fits it too).
+//!    daemon does (`--experiment identify_yaw=true` fits it too).
 //! 2. Evaluation set (`--seed`): `--flights` failure flights (a random motor,
 //!    at a random time in flight) and `--healthy-hours` of healthy flights
 //!    (60 s each), flown with the online detector. Latency = confirmed
@@ -35,10 +35,13 @@
 //! 0.5 s), `--misalign-ticks N` (command stamps N ticks late; negative
 //! early), `--sample-loss P` (gyro and command samples lost, in bursts),
 //! `--inertia-scale`, `--lag-s` (the real vehicle differs from the
-//! airframe), `--efficiency-spread` (±5 % per motor by default).
+//! airframe), `--experiment efficiency_spread=F` (±5 % per motor by
+//! default). The other switches of measurements that no default run needs
+//! are keys of `--experiment KEY=VALUE` too ([`experiment`]).
 
 pub mod campaign;
 pub mod dataset;
+pub mod experiment;
 pub mod flights;
 pub mod fused;
 pub mod learned;
@@ -54,6 +57,7 @@ use propguard_core::Airframe;
 use serde::Serialize;
 
 use campaign::{Choice, Scored, Stats};
+use experiment::Experiments;
 use flights::{LossKind, Pilot, Scenario, StageKind};
 
 /// `--stage`.
@@ -143,12 +147,6 @@ pub struct DetectionArgs {
     /// Residual model: identified (default) or nominal.
     #[arg(long, value_enum, default_value = "identified")]
     pub model: ModelArg,
-    /// Fusion: the LSTM's agreement threshold = largest healthy calibration log-odds + this.
-    #[arg(long, default_value_t = 1.0)]
-    pub lstm_margin: f64,
-    /// Threshold = largest healthy calibration score × this.
-    #[arg(long, default_value_t = 1.25)]
-    pub threshold_margin: f64,
     /// Residual threshold at least the level a tail fitted to the calibration
     /// flights' healthy maxima exceeds this often per flight-hour (0: off).
     #[arg(long, default_value_t = tail::DEFAULT_RATE_PER_H)]
@@ -156,13 +154,6 @@ pub struct DetectionArgs {
     /// Least-squares window (ticks).
     #[arg(long, default_value_t = 6)]
     pub window: usize,
-    /// Leave the rotor-momentum terms out of the model.
-    #[arg(long)]
-    pub no_rotor_terms: bool,
-    /// Identify the yaw axis too (the daemon does not: its closed-loop yaw
-    /// fit is biased, see `IdentifyConfig::identify_yaw`).
-    #[arg(long)]
-    pub identify_yaw: bool,
     /// Failure kind.
     #[arg(long, value_enum, default_value = "total")]
     pub loss: LossArg,
@@ -172,21 +163,12 @@ pub struct DetectionArgs {
     /// Telemetry loss: each gyro and command sample lost with this probability (bursts of 4 in 10 % of losses).
     #[arg(long, default_value_t = 0.0)]
     pub sample_loss: f64,
-    /// Longest lost-command hole bridged by interpolation (ms; 0: none, the old command held and not judged).
-    #[arg(long, default_value_t = AlignConfig::default().max_bridged_hole_s * 1e3)]
-    pub bridge_ms: f64,
-    /// The residual std's multiplier on intervals a bridged command reaches.
-    #[arg(long, default_value_t = AlignConfig::default().bridged_std_scale)]
-    pub bridged_std_scale: f64,
     /// The real vehicle's inertia relative to the airframe's.
     #[arg(long, default_value_t = 1.0)]
     pub inertia_scale: f64,
     /// The real vehicle's motor time constant (s) (default: the airframe's).
     #[arg(long)]
     pub lag_s: Option<f64>,
-    /// Per-motor efficiency spread (±, fraction).
-    #[arg(long, default_value_t = 0.05)]
-    pub efficiency_spread: f64,
     /// The paper's scenario (FC): take off to 5 m, +1 m step in Y and the fault at t = 10 s.
     #[arg(long)]
     pub paper_step: bool,
@@ -210,6 +192,21 @@ pub struct DetectionArgs {
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,
+    /// Experiment switch KEY=VALUE, repeatable (keys: see --help).
+    #[arg(
+        long = "experiment",
+        value_name = "KEY=VALUE",
+        value_parser = experiment::parse_setting,
+        long_help = experiment::help()
+    )]
+    pub experiments: Vec<experiment::Setting>,
+}
+
+impl DetectionArgs {
+    /// The experiment switches of `--experiment` (the default run's without it).
+    pub fn experiments(&self) -> anyhow::Result<Experiments> {
+        Experiments::from_settings(&self.experiments)
+    }
 }
 
 /// Latency statistics (s).
@@ -329,14 +326,10 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         args.healthy_hours.is_finite() && args.healthy_hours >= 0.0,
         "--healthy-hours must be ≥ 0"
     );
-    anyhow::ensure!(args.threshold_margin >= 1.0, "--threshold-margin must be ≥ 1");
+    let x = args.experiments()?;
     args.setpoints
         .check(args.regime == RegimeArg::Fc, args.paper_step)?;
     let tail_rate = tail::rate_arg(args.tail_rate_per_h)?;
-    anyhow::ensure!(
-        args.bridge_ms.is_finite() && (0.0..=100.0).contains(&args.bridge_ms),
-        "--bridge-ms must be in [0, 100]"
-    );
     anyhow::ensure!(
         (0.0..0.5).contains(&args.sample_loss),
         "--sample-loss must be in [0, 0.5)"
@@ -344,10 +337,6 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
         args.inertia_scale.is_finite() && args.inertia_scale > 0.0,
         "--inertia-scale must be > 0"
-    );
-    anyhow::ensure!(
-        (0.0..0.5).contains(&args.efficiency_spread),
-        "--efficiency-spread must be in [0, 0.5)"
     );
     if let Some(l) = args.lag_s {
         anyhow::ensure!(l.is_finite() && l > 0.0, "--lag-s must be > 0");
@@ -377,7 +366,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         sample_loss: args.sample_loss,
         inertia_scale: args.inertia_scale,
         true_lag_s: args.lag_s,
-        efficiency_spread: args.efficiency_spread,
+        efficiency_spread: x.efficiency_spread,
         healthy_flight_s: 60.0,
         paper_step: args.paper_step,
         vehicle_spread: None,
@@ -386,17 +375,17 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     };
     let quiet = args.quiet;
     if args.detector == DetectorArg::Lstm {
-        return run_lstm_eval(args, &scenario, calibration_seed, started);
+        return run_lstm_eval(args, &x, &scenario, calibration_seed, started);
     }
 
     // 1. The model.
     let mut nominal = ResidualModel::from_airframe(&airframe, 0.02, 0.01);
-    nominal.rotor_terms = !args.no_rotor_terms;
+    nominal.rotor_terms = x.rotor_terms;
     let (model, identification) = match args.model {
         ModelArg::Nominal => (nominal.clone(), serde_json::json!({"model": "nominal"})),
         ModelArg::Identified => {
             let specs = scenario.identification_specs(calibration_seed, args.identification_flights.max(1));
-            let id = campaign::identify(&scenario, &nominal, &specs, args.identify_yaw, quiet)?;
+            let id = campaign::identify(&scenario, &nominal, &specs, x.identify_yaw, quiet)?;
             let true_delay_s = -0.01 * f64::from(args.misalign_ticks);
             let json = serde_json::json!({
                 "model": "identified",
@@ -413,7 +402,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
                 "clamped": id.clamped,
                 "at_grid_edge": id.at_grid_edge,
                 "at_bounds": id.at_bounds(),
-                "identify_yaw": args.identify_yaw,
+                "identify_yaw": x.identify_yaw,
             });
             (id.model, json)
         }
@@ -426,14 +415,14 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     let base = ResidualConfig {
         window_ticks: args.window,
         align: AlignConfig {
-            max_bridged_hole_s: args.bridge_ms * 1e-3,
-            bridged_std_scale: args.bridged_std_scale,
+            max_bridged_hole_s: x.bridge_ms * 1e-3,
+            bridged_std_scale: x.bridged_std_scale,
             ..AlignConfig::default()
         },
         ..ResidualConfig::default()
     };
     let traces = campaign::trace(&scenario, &model, &base, &cal_specs, quiet)?;
-    let margin = args.threshold_margin;
+    let margin = x.threshold_margin;
     let choice = campaign::choose(&traces, |m| (m * margin).max(10.0), tail_rate);
     drop(traces);
 
@@ -455,6 +444,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
             identification,
             calibration_seed,
             choice,
+            experiments: x,
         };
         return run_fused_eval(args, &scenario, ctx, started);
     }
@@ -462,6 +452,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     let result = summarize(
         "residual",
         args,
+        &x,
         &scenario,
         &scored,
         choice,
@@ -519,6 +510,7 @@ fn write_result(args: &DetectionArgs, result: &DetectionResult, scored: &[Scored
 fn summarize(
     detector: &'static str,
     args: &DetectionArgs,
+    experiments: &Experiments,
     scenario: &Scenario,
     scored: &[Scored],
     choice: Choice,
@@ -639,12 +631,12 @@ fn summarize(
             "loss": format!("{:?}", scenario.loss),
             "misalign_ticks": scenario.misalign_ticks,
             "sample_loss": scenario.sample_loss,
-            "bridge_ms": args.bridge_ms,
-            "bridged_std_scale": args.bridged_std_scale,
+            "bridge_ms": experiments.bridge_ms,
+            "bridged_std_scale": experiments.bridged_std_scale,
             "inertia_scale": scenario.inertia_scale,
             "lag_s": scenario.true_lag_s,
             "efficiency_spread": scenario.efficiency_spread,
-            "rotor_terms": !args.no_rotor_terms,
+            "rotor_terms": experiments.rotor_terms,
             "noise": "attitude 0.5°, gyro 0.02 rad/s, position 2 cm, velocity 3 cm/s",
             "wind": "mean 0–3 m/s, gusts 0.5–2.5 m/s (1 s)",
         }),
@@ -718,6 +710,7 @@ pub fn pilot(regime: RegimeArg, stage: StageKind, policy: Option<PathBuf>) -> an
 /// metadata, chosen on its validation flights) over the evaluation flights.
 fn run_lstm_eval(
     args: &DetectionArgs,
+    experiments: &Experiments,
     scenario: &Scenario,
     calibration_seed: u64,
     started: Instant,
@@ -762,6 +755,7 @@ fn run_lstm_eval(
     let mut result = summarize(
         "lstm",
         args,
+        experiments,
         scenario,
         &scored,
         choice,
@@ -828,6 +822,7 @@ struct FusedContext<'a> {
     identification: serde_json::Value,
     calibration_seed: u64,
     choice: Choice,
+    experiments: Experiments,
 }
 
 /// `eval detection --detector fused`: residual, LSTM and their fusion over
@@ -852,7 +847,7 @@ fn run_fused_eval(
         &cal,
         ctx.config.debounce.threshold,
         lstm_debounce,
-        args.lstm_margin,
+        ctx.experiments.lstm_margin,
     );
     drop(cal);
     let bar = campaign::progress(ctx.specs.len(), "evaluation flights", args.quiet);
@@ -889,6 +884,7 @@ fn run_fused_eval(
         let r = summarize(
             name,
             args,
+            &ctx.experiments,
             scenario,
             scored,
             ctx.choice.clone(),
@@ -927,6 +923,51 @@ fn run_fused_eval(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[derive(Debug, clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: DetectionArgs,
+    }
+
+    fn parse(line: &str) -> Result<DetectionArgs, clap::Error> {
+        use clap::Parser as _;
+        let argv = std::iter::once("detection").chain(line.split_whitespace());
+        Cli::try_parse_from(argv).map(|c| c.args)
+    }
+
+    #[test]
+    fn experiment_switches_are_one_repeatable_flag() {
+        assert_eq!(parse("").unwrap().experiments().unwrap(), Experiments::default());
+        let x = parse("--experiment bridge_ms=0 --experiment identify_yaw=true")
+            .unwrap()
+            .experiments()
+            .unwrap();
+        assert_eq!((x.bridge_ms, x.identify_yaw), (0.0, true));
+        assert_eq!(x.bridged_std_scale, Experiments::default().bridged_std_scale);
+        let e = parse("--experiment lstm_ticks=3").unwrap_err().to_string();
+        assert!(
+            e.contains("unknown key `lstm_ticks`") && e.contains("bridge_ms"),
+            "{e}"
+        );
+        let e = parse("--experiment bridge_ms=500").unwrap_err().to_string();
+        assert!(e.contains("bridge_ms takes"), "{e}");
+        let e = parse("--experiment rotor_terms=false --experiment rotor_terms=true")
+            .unwrap()
+            .experiments()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rotor_terms given twice"), "{e}");
+        // The retired flags are gone, not silently accepted.
+        for old in [
+            "--bridge-ms 0",
+            "--no-rotor-terms",
+            "--lstm-ticks 2",
+            "--dump-ticks t.csv",
+        ] {
+            assert!(parse(old).is_err(), "{old}");
+        }
+    }
 
     #[test]
     fn a_false_alarm_serializes_flat_with_its_flight() {
