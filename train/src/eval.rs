@@ -21,7 +21,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::env::{default_target, initial_state, on_ground_below, touched_down, ActionMap, InitialStates};
-use crate::fly::{telemetry_at, CoreFlight};
+use crate::fly::CoreFlight;
 
 /// Makes one policy instance (one per flight: a policy may keep state).
 pub type PolicySource<'a> = dyn Fn() -> Box<dyn PolicyModel> + Sync + 'a;
@@ -124,11 +124,7 @@ pub fn failure_rate(
             let mut touched = false;
             let mut command = [0.0; MOTOR_COUNT];
             for _ in 0..steps {
-                let m = sim.measure();
-                let airborne = sim.contact() == Contact::Airborne;
-                let (acting, _) = flight.step(&telemetry_at(&m, true, airborne, &target));
-                command = acting.unwrap_or(command);
-                sim.step(&command);
+                flight.fly_period(&mut sim, &target, &mut command);
                 touched |= sim.contact() != Contact::Airborne;
             }
             Ok((*sim.state(), touched))
@@ -303,11 +299,7 @@ pub fn tracking(
             along_step_at_step_m = Some((sim.state().position_ned_m - target).dot(&along_step));
             target = default_target() + step_ned_m;
         }
-        let m = sim.measure();
-        let airborne = sim.contact() == Contact::Airborne;
-        let (acting, _) = flight.step(&telemetry_at(&m, true, airborne, &target));
-        command = acting.unwrap_or(command);
-        sim.step(&command);
+        flight.fly_period(&mut sim, &target, &mut command);
         let s = sim.state();
         trace(sim.time_s(), &s.position_ned_m, &target, s.rate_body_rad_s.z);
         if touched_down(sim.contact(), &mut airborne_once) {

@@ -24,6 +24,7 @@ use propguard_core::state::Telemetry;
 use propguard_core::supervisor::{Event, Supervisor, SupervisorParams, TickOutput};
 use propguard_core::Airframe;
 use propguard_sitl::sim::Measurement;
+use propguard_sitl::{Contact, Sim};
 
 use crate::onnx::PolicyFile;
 
@@ -212,5 +213,16 @@ impl CoreFlight {
             self.held = answer;
         }
         (acting, out)
+    }
+
+    /// One control period of `sim`, the autopilot's target `target_ned_m`:
+    /// measure, [`CoreFlight::step`] on its telemetry, and fly the physics
+    /// with the command acting now (`held`, the last one, while none comes).
+    pub fn fly_period(&mut self, sim: &mut Sim, target_ned_m: &Vector3<f64>, held: &mut [f64; MOTOR_COUNT]) {
+        let m = sim.measure();
+        let airborne = sim.contact() == Contact::Airborne;
+        let (acting, _) = self.step(&telemetry_at(&m, true, airborne, target_ned_m));
+        *held = acting.unwrap_or(*held);
+        sim.step(held);
     }
 }
