@@ -84,7 +84,10 @@ fn the_evaluation_path_commands_what_the_daemon_commands_tick_for_tick() {
         thrust_scale: 0.0,
     });
     let mut config = ServerConfig::new(LinkAddress::Listen(([127, 0, 0, 1], 0).into()), sim);
-    config.speed = Speed::Factor(4.0);
+    // Real time: the daemon (ONNX Runtime, three models) must be up and
+    // hearing the vehicle before the loss at 8 s, also on a loaded machine
+    // running the other tests beside it (at 4x it once was not).
+    config.speed = Speed::Factor(1.0);
     config.lockstep = Some(Duration::from_millis(500));
     config.truth_log = Some(truth_path.clone());
     config.duration_s = Some(END_S);
