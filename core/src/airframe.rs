@@ -7,6 +7,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::envelope::{Envelope, EnvelopeError};
 use crate::motors::{Motor, MotorHealth, MOTOR_COUNT};
 
 /// How the motors sit on the frame. Only PX4 Quad-X is modelled.
@@ -54,10 +55,45 @@ pub struct Airframe {
     /// depends on the coupling, so a policy trained with it tumbles there.
     #[serde(default = "coupled")]
     pub rigid_body_coupling: bool,
+    /// Each motor's thrust as a fraction of `motor_max_thrust_n` (default
+    /// 1: matched motors). The simulator flies it; the decision core's
+    /// allocation assumes matched motors.
+    #[serde(default = "matched", skip_serializing_if = "is_matched")]
+    pub motor_thrust_scale: [f64; MOTOR_COUNT],
+    /// Centre of mass relative to the rotors' centre, body forward and
+    /// right (m); the rotors' torques act about it. Default 0.
+    #[serde(default, skip_serializing_if = "is_zero2")]
+    pub center_of_mass_offset_m: [f64; 2],
+    /// Time from a motor command to the motor (s): the link, the
+    /// autopilot's mixer and the ESC. The simulator delays every command by
+    /// it (to its physics step); default 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub command_latency_s: f64,
+    /// How far the real vehicle may differ from this one, for the
+    /// evaluations' `--vehicle envelope` and the randomized training
+    /// (default: [`Envelope::DESIGN`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub envelope: Option<Envelope>,
 }
 
 fn coupled() -> bool {
     true
+}
+
+fn matched() -> [f64; MOTOR_COUNT] {
+    [1.0; MOTOR_COUNT]
+}
+
+fn is_matched(s: &[f64; MOTOR_COUNT]) -> bool {
+    *s == matched()
+}
+
+fn is_zero2(v: &[f64; 2]) -> bool {
+    *v == [0.0; 2]
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// A bad airframe: which field, and why.
@@ -84,6 +120,9 @@ pub enum AirframeError {
         /// The OS error.
         source: std::io::Error,
     },
+    /// The `[envelope]` table is not valid.
+    #[error("airframe [envelope]: {0}")]
+    Envelope(#[source] Box<EnvelopeError>),
     /// Neither a preset name nor a readable file.
     #[error("unknown airframe `{0}`: expected `paper`, `mueller2014` or a path to a .toml file")]
     Unknown(String),
@@ -118,6 +157,10 @@ impl Airframe {
             rotor_thrust_coefficient_n_s2: 1e-6,
             layout: MotorLayout::QuadX,
             rigid_body_coupling: true,
+            motor_thrust_scale: matched(),
+            center_of_mass_offset_m: [0.0; 2],
+            command_latency_s: 0.0,
+            envelope: None,
         }
     }
 
@@ -235,8 +278,43 @@ impl Airframe {
             "rotor_thrust_coefficient_n_s2",
             self.rotor_thrust_coefficient_n_s2,
         )?;
+        for (i, field) in [
+            "motor_thrust_scale[0] (M1)",
+            "motor_thrust_scale[1] (M2)",
+            "motor_thrust_scale[2] (M3)",
+            "motor_thrust_scale[3] (M4)",
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            positive(field, self.motor_thrust_scale[i])?;
+        }
+        let [ox, oy] = self.center_of_mass_offset_m;
+        let offset_m = ox.hypot(oy);
+        if !(offset_m.is_finite() && offset_m < 0.5 * self.arm_length_m) {
+            return Err(AirframeError::Invalid {
+                field: "center_of_mass_offset_m",
+                value: offset_m,
+                reason: "must be finite and less than half the arm length",
+            });
+        }
+        if !(self.command_latency_s.is_finite() && (0.0..1.0).contains(&self.command_latency_s)) {
+            return Err(AirframeError::Invalid {
+                field: "command_latency_s",
+                value: self.command_latency_s,
+                reason: "must be a finite number of seconds in [0, 1)",
+            });
+        }
+        if let Some(e) = &self.envelope {
+            e.validate().map_err(|e| AirframeError::Envelope(Box::new(e)))?;
+        }
         let weight_n = self.mass_kg * crate::frame::GRAVITY_M_S2;
-        if self.motor_max_thrust_n * MOTOR_COUNT as f64 <= weight_n {
+        let lift_n: f64 = self
+            .motor_thrust_scale
+            .iter()
+            .map(|s| s * self.motor_max_thrust_n)
+            .sum();
+        if lift_n <= weight_n {
             return Err(AirframeError::Invalid {
                 field: "motor_max_thrust_n",
                 value: self.motor_max_thrust_n,
@@ -256,10 +334,22 @@ impl Airframe {
         self.weight_n() / MOTOR_COUNT as f64
     }
 
-    /// Motor position in the body frame (m): (forward, right, 0).
+    /// Motor position relative to the centre of mass in the body frame (m):
+    /// (forward, right, 0).
     pub fn motor_position_body_m(&self, motor: Motor) -> [f64; 3] {
         let [x, y] = motor.arm_direction();
-        [x * self.arm_length_m, y * self.arm_length_m, 0.0]
+        let [ox, oy] = self.center_of_mass_offset_m;
+        [x * self.arm_length_m - ox, y * self.arm_length_m - oy, 0.0]
+    }
+
+    /// The envelope a real vehicle of this airframe is drawn from.
+    pub fn envelope(&self) -> Envelope {
+        self.envelope.unwrap_or(Envelope::DESIGN)
+    }
+
+    /// Largest thrust of each motor (N): `motor_max_thrust_n` × its scale.
+    pub fn motor_max_thrusts_n(&self) -> [f64; MOTOR_COUNT] {
+        self.motor_thrust_scale.map(|s| s * self.motor_max_thrust_n)
     }
 
     /// Torque about body x, y, z (N·m) per newton of thrust of `motor`:

@@ -18,6 +18,7 @@ pub mod airframe;
 pub mod control;
 pub mod detect;
 pub mod detector;
+pub mod envelope;
 pub mod frame;
 pub mod identification;
 pub mod motors;

@@ -19,7 +19,8 @@ use crate::sim::{advance, measure, Extras, Measurement, Shared, SimConfig, SimEr
 /// Vehicles per rayon task: big enough that scheduling costs nothing.
 const MIN_VEHICLES_PER_TASK: usize = 64;
 
-/// A batch of vehicles with the same airframe and rates.
+/// A batch of vehicles with the same rates; each vehicle's airframe is the
+/// batch's unless [`BatchSim::set_airframe`] gives it its own.
 #[derive(Debug, Clone)]
 pub struct BatchSim {
     shared: Shared,
@@ -110,14 +111,25 @@ impl BatchSim {
         } else {
             Contact::Airborne
         };
+        self.extras[i].delay = Default::default();
     }
 
     /// Restart vehicle `i`: new body, fresh random streams, only `failures`
     /// scheduled (relative to the batch clock), all propellers whole.
     pub fn reset_vehicle(&mut self, i: usize, body: BodyState, episode: u64, failures: Vec<Failure>) {
         let seed = Self::vehicle_seed(self.seed ^ episode.wrapping_mul(0xD1B5_4A32_D192_ED03), i);
+        let params = std::mem::replace(&mut self.extras[i].params, self.shared.params.clone());
         self.extras[i] = Extras::new(&self.shared, seed, failures);
+        self.extras[i].params = params;
         self.set_body(i, body);
+    }
+
+    /// Fly vehicle `i` as `airframe` from now on (the batch's rates stay):
+    /// for training over a vehicle envelope. A bad airframe is refused.
+    pub fn set_airframe(&mut self, i: usize, airframe: &propguard_core::Airframe) -> Result<(), SimError> {
+        airframe.validate()?;
+        self.extras[i].params = crate::physics::PhysicsParams::new(airframe, self.shared.physics_hz);
+        Ok(())
     }
 
     /// Which motors of vehicle `i` still make thrust.

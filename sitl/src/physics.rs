@@ -6,8 +6,11 @@
 //! vectorized [`crate::BatchSim`] both call it, so they agree bit for bit.
 //!
 //! Model, body frame FRD, world NED, `R` body → world:
-//! - motor i: `ḟᵢ = (cᵢ·f_max − fᵢ)/τ`, produced thrust `Tᵢ = sᵢ·fᵢ` with `sᵢ`
-//!   the health scale (0 = propeller lost);
+//! - motor i: `ḟᵢ = (cᵢ·f_max,ᵢ − fᵢ)/τ` (`f_max,ᵢ` with the motor's own
+//!   mismatch), produced thrust `Tᵢ = sᵢ·fᵢ` with `sᵢ` the health scale
+//!   (0 = propeller lost); the command `cᵢ` reaches the motor after the
+//!   airframe's command latency (see [`crate::sim`]);
+//! - the rotor positions `(xᵢ, yᵢ)` are taken about the centre of mass;
 //! - force `R·(0, 0, −ΣTᵢ) + m·g·ẑ − c_lin·(v − wind)`;
 //! - torque `Σ Tᵢ·(−yᵢ, xᵢ, −spinᵢ·κ) − c_rot·ω − ḣ − ω × (I·ω + h)`, where
 //!   `h = Σ J_r·Ωᵢ·spinᵢ·ẑ` is the rotors' angular momentum and
@@ -31,8 +34,11 @@ pub struct PhysicsParams {
     pub inertia_kg_m2: Vector3<f64>,
     /// Its inverse.
     pub inertia_inv: Vector3<f64>,
-    /// Largest thrust per motor (N).
-    pub max_thrust_n: f64,
+    /// Largest thrust of each motor (N), its mismatch included.
+    pub max_thrust_n: [f64; MOTOR_COUNT],
+    /// Physics steps a command waits before it reaches the motors
+    /// ([`Airframe::command_latency_s`] rounded to the step).
+    pub latency_steps: usize,
     /// Motor lag blend per step: `1 − exp(−dt/τ)`.
     pub lag_alpha: f64,
     /// Torque (N·m) per newton of thrust of each motor, body x, y, z.
@@ -70,7 +76,8 @@ impl PhysicsParams {
             mass_kg: airframe.mass_kg,
             inertia_kg_m2: inertia,
             inertia_inv: inertia.map(|v| 1.0 / v),
-            max_thrust_n: airframe.motor_max_thrust_n,
+            max_thrust_n: airframe.motor_max_thrusts_n(),
+            latency_steps: (airframe.command_latency_s * physics_hz).round() as usize,
             lag_alpha: 1.0 - (-dt_s / airframe.motor_time_constant_s).exp(),
             torque_per_thrust: Motor::ALL.map(|m| Vector3::from(airframe.torque_per_thrust(m))),
             spin_z: Motor::ALL.map(|m| m.spin().z_sign()),
@@ -195,7 +202,7 @@ pub fn step(
     let before = produced_thrust_n(s, health_scale);
     let h_before = rotor_momentum_z(p, &before);
     for i in 0..MOTOR_COUNT {
-        let target = sanitize_command(command[i]) * p.max_thrust_n;
+        let target = sanitize_command(command[i]) * p.max_thrust_n[i];
         s.motor_thrust_n[i] += (target - s.motor_thrust_n[i]) * p.lag_alpha;
     }
     if contact.is_crashed() {

@@ -87,6 +87,7 @@ pub struct Measurement {
 #[derive(Debug, Clone)]
 pub(crate) struct Shared {
     pub(crate) params: PhysicsParams,
+    pub(crate) physics_hz: f64,
     pub(crate) substeps: u32,
     pub(crate) control_dt_s: f64,
     pub(crate) noise: Option<SensorNoise>,
@@ -111,6 +112,7 @@ impl Shared {
         }
         Ok(Shared {
             params: PhysicsParams::new(&config.airframe, f64::from(physics_hz)),
+            physics_hz: f64::from(physics_hz),
             substeps: physics_hz / control_hz,
             control_dt_s: 1.0 / f64::from(control_hz),
             noise: config.noise,
@@ -119,9 +121,34 @@ impl Shared {
     }
 }
 
+/// Commands on their way to the motors: the command latency, in physics
+/// steps. Empty until the first command, which fills it (a vehicle put in a
+/// state starts with the motors already at that command).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct CommandDelay {
+    queue: std::collections::VecDeque<[f64; MOTOR_COUNT]>,
+}
+
+impl CommandDelay {
+    /// Send `command` and return the one that reaches the motors now.
+    fn pass(&mut self, command: &[f64; MOTOR_COUNT], steps: usize) -> [f64; MOTOR_COUNT] {
+        if steps == 0 {
+            return *command;
+        }
+        if self.queue.is_empty() {
+            self.queue.extend(std::iter::repeat_n(*command, steps));
+        }
+        self.queue.push_back(*command);
+        self.queue.pop_front().unwrap_or(*command)
+    }
+}
+
 /// Everything of one vehicle besides its body state.
 #[derive(Debug, Clone)]
 pub(crate) struct Extras {
+    /// This vehicle's physics (a batch's vehicles may differ).
+    pub(crate) params: PhysicsParams,
+    pub(crate) delay: CommandDelay,
     pub(crate) health_scale: [f64; MOTOR_COUNT],
     pub(crate) failures: FailureSchedule,
     pub(crate) gust_ned_m_s: Vector3<f64>,
@@ -138,6 +165,8 @@ impl Extras {
         sensor_rng.set_stream(2);
         let mean = shared.wind.map_or(Vector3::zeros(), |w| w.mean_ned_m_s);
         Extras {
+            params: shared.params.clone(),
+            delay: CommandDelay::default(),
             health_scale: [1.0; MOTOR_COUNT],
             failures: FailureSchedule::new(failures),
             gust_ned_m_s: Vector3::zeros(),
@@ -179,11 +208,12 @@ pub(crate) fn substep(
     *steps += 1;
     let t_s = *steps as f64 * shared.params.dt_s;
     let applied = extras.failures.apply_due(t_s, &mut extras.health_scale);
+    let acting = extras.delay.pass(command, extras.params.latency_steps);
     physics::step(
-        &shared.params,
+        &extras.params,
         body,
         contact,
-        command,
+        &acting,
         &extras.health_scale,
         &extras.wind_ned_m_s,
         t_s,
@@ -264,6 +294,7 @@ impl Sim {
             Contact::Airborne
         };
         self.body = body;
+        self.extras.delay = CommandDelay::default();
     }
 
     /// Schedule a failure (e.g. from MAV_CMD_INJECT_FAILURE).

@@ -405,3 +405,70 @@ fn a_torque_free_body_spinning_off_its_principal_axes_changes_its_rates_only_whe
         "uncoupled: {without:?}"
     );
 }
+
+#[test]
+fn a_command_reaches_the_motors_after_the_command_latency() {
+    let mut a = Airframe::paper();
+    a.command_latency_s = 0.01; // 4 physics steps at 400 Hz.
+    let mut late = hovering_sim(a.clone(), 5.0);
+    let mut prompt = hovering_sim(Airframe::paper(), 5.0);
+    let hover = hover_command(&a);
+    late.step(&hover);
+    prompt.step(&hover);
+    let full = [1.0; 4];
+    late.physics_step(&full);
+    prompt.physics_step(&full);
+    // The prompt motors start to spin up at once; the late ones still hold hover.
+    assert!(prompt.state().motor_thrust_n[0] > a.hover_thrust_per_motor_n() + 0.01);
+    assert!((late.state().motor_thrust_n[0] - a.hover_thrust_per_motor_n()).abs() < 1e-12);
+    for _ in 0..3 {
+        late.physics_step(&full);
+    }
+    assert!((late.state().motor_thrust_n[0] - a.hover_thrust_per_motor_n()).abs() < 1e-12);
+    late.physics_step(&full);
+    assert!(late.state().motor_thrust_n[0] > a.hover_thrust_per_motor_n() + 0.01);
+}
+
+#[test]
+fn a_weaker_motor_and_an_offset_centre_of_mass_tilt_a_vehicle_flown_with_equal_commands() {
+    // M1 (front right) 5 % weak: it sinks, so the vehicle rolls right and pitches down.
+    let mut a = Airframe::paper();
+    a.motor_thrust_scale = [0.95, 1.0, 1.0, 1.0];
+    let mut sim = hovering_sim(a.clone(), 5.0);
+    for _ in 0..20 {
+        sim.step(&hover_command(&a));
+    }
+    let w = sim.state().rate_body_rad_s;
+    assert!(w.x > 0.01 && w.y < -0.01, "{w:?}");
+    // The centre of mass 1 cm forward: the rear motors' arms are longer, the nose drops.
+    let mut a = Airframe::paper();
+    a.center_of_mass_offset_m = [0.01, 0.0];
+    let mut sim = hovering_sim(a.clone(), 5.0);
+    for _ in 0..20 {
+        sim.step(&hover_command(&a));
+    }
+    let w = sim.state().rate_body_rad_s;
+    assert!(w.y < -0.01 && w.x.abs() < 1e-9, "{w:?}");
+}
+
+#[test]
+fn a_batch_vehicle_flies_its_own_airframe() {
+    let a = Airframe::paper();
+    let mut heavy = a.clone();
+    heavy.mass_kg *= 1.2;
+    let mut batch = BatchSim::new(&SimConfig::new(a.clone()), 2).unwrap();
+    for i in 0..2 {
+        batch.set_body(
+            i,
+            BodyState::hovering(Vector3::new(0.0, 0.0, -5.0), a.hover_thrust_per_motor_n()),
+        );
+    }
+    batch.set_airframe(1, &heavy).unwrap();
+    for _ in 0..50 {
+        batch.step(&[hover_command(&a); 2]);
+    }
+    assert!(batch.velocity_ned_m_s[0].norm() < 1e-9);
+    assert!(batch.velocity_ned_m_s[1].z > 0.1, "the heavier vehicle sinks");
+    heavy.mass_kg = -1.0;
+    assert!(batch.set_airframe(1, &heavy).is_err());
+}
