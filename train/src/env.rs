@@ -144,6 +144,12 @@ pub struct RecoveryEnv {
     /// Share of episodes that start on the ground below the target (a
     /// take-off), the rest in the air as `initial` says.
     pub takeoff_fraction: f64,
+    /// Draw each episode's vehicle from this envelope around the airframe
+    /// the policy is trained for (`None`: every episode flies that airframe).
+    /// The control map keeps believing the nominal airframe, as the daemon does.
+    pub vehicle_envelope: Option<propguard_core::envelope::Envelope>,
+    nominal: Airframe,
+    vehicle_rng: ChaCha8Rng,
     pending: Vec<[f64; MOTOR_COUNT]>,
     /// Whether vehicle `i` has been airborne this episode (a take-off start
     /// may rest on the ground until it lifts off; after that, a touch fails).
@@ -231,6 +237,9 @@ impl RecoveryEnv {
         let map = ActionMap::with_scale(airframe, health, action_scale_n);
         let mut rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
         rng.set_stream(7);
+        // Its own stream: runs without an envelope replay exactly as before.
+        let mut vehicle_rng = <ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
+        vehicle_rng.set_stream(8);
         let mut env = RecoveryEnv {
             batch,
             map,
@@ -244,6 +253,9 @@ impl RecoveryEnv {
             extra_yaw_rate_rad_s: 0.0,
             action_delay_steps: 0,
             takeoff_fraction: 0.0,
+            vehicle_envelope: None,
+            nominal: airframe.clone(),
+            vehicle_rng,
             pending: vec![[0.0; MOTOR_COUNT]; count],
             airborne_once: vec![true; count],
         };
@@ -279,6 +291,14 @@ impl RecoveryEnv {
             &vec![0.0; self.map.health().working_count()],
         );
         self.episodes += 1;
+        if let Some(envelope) = &self.vehicle_envelope {
+            let rng = &mut self.vehicle_rng;
+            // The envelope was validated when it was set; a draw that fails
+            // keeps the vehicle it had, and the nominal airframe is valid.
+            if let Ok((vehicle, _)) = envelope.draw(&self.nominal, &mut || rng.gen::<f64>()) {
+                let _ = self.batch.set_airframe(i, &vehicle);
+            }
+        }
         let failures = propguard_sitl::Failure::lost_from_start(self.map.health());
         self.batch.reset_vehicle(i, body, self.episodes, failures);
         // Apply the failures now (t = 0 is due), so the first step already flies without them.

@@ -22,6 +22,10 @@ use serde::Serialize;
 
 use crate::env::{default_target, initial_state, on_ground_below, touched_down, ActionMap, InitialStates};
 use crate::fly::CoreFlight;
+use crate::vehicle::{breakdown, ParameterBins, VehicleSpec};
+
+/// Bins per parameter of a breakdown over the envelope.
+pub const BREAKDOWN_BINS: usize = 4;
 
 /// Makes one policy instance (one per flight: a policy may keep state).
 pub type PolicySource<'a> = dyn Fn() -> Box<dyn PolicyModel> + Sync + 'a;
@@ -47,6 +51,14 @@ pub struct FailureRate {
     pub median_final_error_m: f64,
     /// Median final |yaw rate| of the survivors (rad/s).
     pub median_final_yaw_rate_rad_s: f64,
+    /// The simulated vehicle (`--vehicle`); the core believed `airframe`.
+    pub vehicle: String,
+    /// The airframe the decision core believed.
+    pub airframe: String,
+    /// Failure rate of the policy in bins of each drawn vehicle parameter
+    /// (runs = exposure, failures = events); empty unless drawn per run.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub by_parameter: Vec<ParameterBins>,
     /// Failure rate per 30° bin of initial tilt: (bin centre deg, policy, FC).
     #[serde(skip)]
     pub by_tilt: Vec<(f64, f64, f64)>,
@@ -62,9 +74,12 @@ pub fn initial_states(airframe: &Airframe, health: MotorHealth, runs: usize, see
 }
 
 /// Fly `starts` for `steps` control periods with `control` choosing every
-/// vehicle's commands; returns each vehicle's final state and whether it touched the ground.
+/// vehicle's commands; returns each vehicle's final state and whether it
+/// touched the ground. Vehicle `i` flies `vehicles[i]` (`airframe` where
+/// `vehicles` has none).
 pub fn fly_batch(
     airframe: &Airframe,
+    vehicles: &[Airframe],
     health: MotorHealth,
     starts: &[BodyState],
     steps: usize,
@@ -77,6 +92,9 @@ pub fn fly_batch(
     };
     let mut batch = BatchSim::new(&config, starts.len())?;
     for (i, s) in starts.iter().enumerate() {
+        if let Some(v) = vehicles.get(i) {
+            batch.set_airframe(i, v)?;
+        }
         batch.set_body(i, *s);
     }
     let mut touched = vec![false; starts.len()];
@@ -92,9 +110,12 @@ pub fn fly_batch(
 
 /// Failure rate of `policy` flown by the decision core with `params`
 /// (the daemon's supervisor, holding the target), and of the FC baseline.
+/// The core believes `airframe`; the simulator flies `vehicle`'s (the FC,
+/// an autopilot tuned to its vehicle, is given the vehicle flown).
 #[allow(clippy::too_many_arguments)]
 pub fn failure_rate(
     airframe: &Airframe,
+    vehicle: &VehicleSpec,
     health: MotorHealth,
     params: &SupervisorParams,
     runs: usize,
@@ -111,12 +132,14 @@ pub fn failure_rate(
         after_fault: AfterFault::Hold,
         ..params.clone()
     };
+    let vehicles = vehicle.vehicles(airframe, seed, runs)?;
     let policy_flights = starts
         .par_iter()
-        .map(|start| {
+        .zip(&vehicles)
+        .map(|(start, (truth, _))| {
             let config = SimConfig {
                 failures: Failure::lost_from_start(health),
-                ..SimConfig::new(airframe.clone())
+                ..SimConfig::new(truth.clone())
             };
             let mut sim = propguard_sitl::Sim::new(config)?;
             sim.set_state(*start);
@@ -130,10 +153,10 @@ pub fn failure_rate(
             Ok((*sim.state(), touched))
         })
         .collect::<anyhow::Result<Vec<(BodyState, bool)>>>()?;
-    let mut fcs: Vec<Autopilot> = starts
+    let mut fcs: Vec<Autopilot> = vehicles
         .iter()
-        .map(|_| {
-            let mut ap = Autopilot::new(airframe, 0.01);
+        .map(|(truth, _)| {
+            let mut ap = Autopilot::new(truth, 0.01);
             // A fresh autopilot is always willing to hold; an error here is a bug in the target.
             let _ = ap.engage_in_flight(PositionSetpoint {
                 position_ned_m: target,
@@ -142,7 +165,8 @@ pub fn failure_rate(
             ap
         })
         .collect();
-    let baseline = fly_batch(airframe, health, &starts, steps, |batch| {
+    let truths: Vec<Airframe> = vehicles.iter().map(|(a, _)| a.clone()).collect();
+    let baseline = fly_batch(airframe, &truths, health, &starts, steps, |batch| {
         (0..batch.len())
             .map(|i| {
                 let m = propguard_sitl::sim::Measurement {
@@ -188,7 +212,20 @@ pub fn failure_rate(
             )
         })
         .collect();
+    let by_parameter = if vehicle.is_drawn() {
+        let outcomes: Vec<_> = vehicles
+            .iter()
+            .zip(policy)
+            .map(|((_, draw), (_, failed))| (*draw, 1.0, usize::from(*failed)))
+            .collect();
+        breakdown(&airframe.envelope(), &outcomes, BREAKDOWN_BINS)
+    } else {
+        Vec::new()
+    };
     Ok(FailureRate {
+        vehicle: vehicle.label(),
+        airframe: airframe.name.clone(),
+        by_parameter,
         by_tilt,
         motors: k,
         failed: health.failed().map(|m| m.number()).collect(),
@@ -262,9 +299,11 @@ pub const PAPER_STEP_NED_M: Vector3<f64> = Vector3::new(0.0, 1.0, 0.0);
 /// against the new target. The decision core flies `policy` with `params`,
 /// following the autopilot's target (`after_fault = follow`), so the policy
 /// is shown it shaped (ramped, trimmed) as the daemon shows it. `trace`
-/// receives (t, position, target, yaw rate) each tick.
+/// receives (t, position, target, yaw rate) each tick. The core believes
+/// `airframe`; the simulator flies `vehicle`.
 pub fn tracking(
     airframe: &Airframe,
+    vehicle: &Airframe,
     health: MotorHealth,
     params: &SupervisorParams,
     scenario: &StepScenario,
@@ -276,7 +315,7 @@ pub fn tracking(
     let config = SimConfig {
         seed: scenario.seed,
         failures,
-        ..SimConfig::new(airframe.clone())
+        ..SimConfig::new(vehicle.clone())
     };
     let mut sim = propguard_sitl::Sim::new(config)?;
     sim.set_state(on_ground_below(&default_target(), scenario.heading_rad));
@@ -421,6 +460,8 @@ pub struct TrackingSpread {
     pub max_yaw_rate_rad_s: Spread,
     /// Over the survivors: the hold at the step, along it (m; see [`Tracking`]).
     pub along_step_at_step_m: Spread,
+    /// The simulated vehicle (`--vehicle`).
+    pub vehicle: String,
     /// Every flight.
     pub flights: Vec<Tracking>,
 }
@@ -444,10 +485,13 @@ pub fn stratified_headings_rad(runs: usize, seed: u64) -> Vec<f64> {
         .collect()
 }
 
-/// Fly the step scenario from `runs` headings (see [`TrackingSpread`]), in parallel.
+/// Fly the step scenario from `runs` headings (see [`TrackingSpread`]), in
+/// parallel; flight `i` flies vehicle `i` of `vehicle` (one drawn per flight
+/// for `envelope`).
 #[allow(clippy::too_many_arguments)]
 pub fn tracking_spread(
     airframe: &Airframe,
+    vehicle: &VehicleSpec,
     health: MotorHealth,
     params: &SupervisorParams,
     step_ned_m: Vector3<f64>,
@@ -459,15 +503,25 @@ pub fn tracking_spread(
     if runs == 0 {
         anyhow::bail!("a tracking spread needs at least one flight");
     }
+    let vehicles = vehicle.vehicles(airframe, seed, runs)?;
     let flights = stratified_headings_rad(runs, seed)
         .par_iter()
-        .map(|&heading_rad| {
+        .zip(&vehicles)
+        .map(|(&heading_rad, (truth, _))| {
             let scenario = StepScenario {
                 step_ned_m,
                 heading_rad,
                 seed,
             };
-            tracking(airframe, health, params, &scenario, policy(), |_, _, _, _| {})
+            tracking(
+                airframe,
+                truth,
+                health,
+                params,
+                &scenario,
+                policy(),
+                |_, _, _, _| {},
+            )
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     let alive: Vec<&Tracking> = flights.iter().filter(|f| f.survived).collect();
@@ -493,6 +547,7 @@ pub fn tracking_spread(
         max_err_z_m: spread(|t| t.max_err_z_m),
         max_yaw_rate_rad_s: spread(|t| t.max_yaw_rate_rad_s),
         along_step_at_step_m: spread(|t| t.along_step_at_step_m),
+        vehicle: vehicle.label(),
         flights,
     })
 }

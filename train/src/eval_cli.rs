@@ -9,6 +9,7 @@ use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::shown_target::TargetShaping;
 use propguard_core::Airframe;
 use propguard_train::plot::{Panel, Series};
+use propguard_train::vehicle::VehicleSpec;
 
 use crate::plot_or_warn;
 
@@ -75,9 +76,13 @@ pub(crate) struct EvalCase {
     /// Policy ONNX (default: onnx/policy_<motors>.onnx).
     #[arg(long)]
     policy: Option<PathBuf>,
-    /// Airframe preset or TOML file.
+    /// Airframe the decision core believes: preset or TOML file (the daemon's `airframe`).
     #[arg(long, default_value = "paper")]
     airframe: String,
+    /// Vehicle the simulator flies: `nominal` (the `--airframe`), `envelope`
+    /// (one drawn per run from the airframe's envelope) or a preset / TOML file.
+    #[arg(long, default_value = "nominal")]
+    vehicle: String,
     /// Integral gain of the vertical target trim (1/s; 0 = none; default:
     /// what the policy file records, as the daemon flies it).
     #[arg(long)]
@@ -161,7 +166,7 @@ impl EvalCase {
     /// The airframe, the real motor health and the policy (checked against
     /// the case: its control map must exist for `health`).
     fn resolve(&self) -> anyhow::Result<(Airframe, MotorHealth, propguard_train::fly::TrainedPolicy)> {
-        let airframe = Airframe::resolve(&self.airframe)?;
+        let airframe = Airframe::resolve(&self.airframe).map_err(|e| anyhow::anyhow!("--airframe: {e}"))?;
         let health = health_from(self.motors, &self.failed)?;
         let path = self
             .policy
@@ -171,6 +176,11 @@ impl EvalCase {
         file.action_map(&airframe, health)?;
         let policy = propguard_train::fly::TrainedPolicy::new(std::sync::Arc::new(file), &path)?;
         Ok((airframe, health, policy))
+    }
+
+    /// The `--vehicle`.
+    fn vehicle(&self) -> anyhow::Result<VehicleSpec> {
+        VehicleSpec::parse(&self.vehicle)
     }
 }
 
@@ -228,8 +238,10 @@ pub(crate) fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
         "--flight-s must be > 0"
     );
     let (airframe, health, policy) = args.case.resolve()?;
+    let vehicle = args.case.vehicle()?;
     let r = propguard_train::eval::failure_rate(
         &airframe,
+        &vehicle,
         health,
         &args.case.params(&policy)?,
         args.runs,
@@ -238,12 +250,14 @@ pub(crate) fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
         &|| Box::new(policy.clone()),
     )?;
     println!(
-        "failure rate {:.1} % ({}/{}) with {} motors (failed {:?}); built-in FC alone {:.1} %; survivors' median error {:.2} m, yaw rate {:.1} rad/s",
+        "failure rate {:.1} % ({}/{}) with {} motors (failed {:?}), vehicle {} (core believes {}); built-in FC alone {:.1} %; survivors' median error {:.2} m, yaw rate {:.1} rad/s",
         100.0 * r.failure_rate,
         r.failures,
         r.runs,
         r.motors,
         r.failed,
+        r.vehicle,
+        r.airframe,
         100.0 * r.baseline_fc_failure_rate,
         r.median_final_error_m,
         r.median_final_yaw_rate_rad_s
@@ -265,6 +279,22 @@ pub(crate) fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
             series: vec![series("policy", |b| b.1), series("built-in FC alone", |b| b.2)],
         };
         plot_or_warn(&out.with_extension("png"), &[panel]);
+        if !r.by_parameter.is_empty() {
+            let path = out.with_extension("by-parameter.png");
+            let title = format!(
+                "failure rate, {} motors (failed {:?}), {} vehicles",
+                r.motors, r.failed, r.runs
+            );
+            if let Err(e) = propguard_train::vehicle::plot_breakdown(
+                &path,
+                &title,
+                "failure rate (%)",
+                100.0,
+                &r.by_parameter,
+            ) {
+                eprintln!("warning: no plot {}: {e:#}", path.display());
+            }
+        }
     }
     println!("{json}");
     Ok(())
@@ -294,6 +324,7 @@ fn eval_tracking_spread(args: &TrackingArgs) -> anyhow::Result<()> {
     let (airframe, health, policy) = args.case.resolve()?;
     let r = propguard_train::eval::tracking_spread(
         &airframe,
+        &args.case.vehicle()?,
         health,
         &args.case.params(&policy)?,
         step_ned_m(&args.step_ne_m)?,
@@ -386,8 +417,10 @@ pub(crate) fn eval_tracking(args: &TrackingArgs) -> anyhow::Result<()> {
         heading_rad,
         seed: args.seed,
     };
+    let truth = args.case.vehicle()?.vehicle(&airframe, args.seed, 0)?.0;
     let r = propguard_train::eval::tracking(
         &airframe,
+        &truth,
         health,
         &args.case.params(&policy)?,
         &scenario,

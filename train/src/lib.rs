@@ -2,7 +2,7 @@
 //!
 //! PPO on the vectorized batch environment of propguard-sitl, with
 //! hand-written networks ([`nn`]); the recovery environment ([`env`]);
-//! evaluation campaigns ([`eval`]); ONNX export ([`onnx`]) and plots ([`plot`]).
+//! evaluation campaigns ([`eval`]) on the vehicle of [`vehicle`]; ONNX export ([`onnx`]) and plots ([`plot`]).
 //!
 //! # Where a training epoch's time goes (measured, 2-core machine, 2026-12)
 //! One PPO update = 256 vehicles × 256 steps = 65,536 environment steps
@@ -31,3 +31,4 @@ pub mod nn;
 pub mod onnx;
 pub mod plot;
 pub mod ppo;
+pub mod vehicle;

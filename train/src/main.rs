@@ -185,6 +185,11 @@ struct PolicyArgs {
     /// at every heading; see `core/src/control.rs`).
     #[arg(long, default_value = "rotation_vector", value_parser = attitude_error)]
     pd_attitude_error: propguard_core::control::AttitudeError,
+    /// Draw each episode's vehicle from the `--airframe`'s envelope (its
+    /// `[envelope]`, DESIGN.md's by default): train for the vehicles users
+    /// fly, not the preset alone.
+    #[arg(long)]
+    vehicle_envelope: bool,
     /// No progress bar (logs one line per update instead).
     #[arg(long)]
     quiet: bool,
@@ -245,6 +250,7 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             episode_steps: episode_steps(args.episode_s)?,
             takeoff_fraction: takeoff_fraction(args.takeoff_starts)?,
             attitude_error: args.pd_attitude_error,
+            vehicle_envelope: args.vehicle_envelope.then(|| airframe.envelope()),
             reward,
             ..PpoConfig::default()
         };

@@ -55,12 +55,19 @@ pub struct Panel {
 
 /// Write `panels` stacked vertically into a PNG.
 pub fn line_plots(path: &Path, panels: &[Panel]) -> anyhow::Result<()> {
+    grid_plots(path, panels, 1)
+}
+
+/// Write `panels` into a PNG, `columns` to a row.
+pub fn grid_plots(path: &Path, panels: &[Panel], columns: usize) -> anyhow::Result<()> {
     ensure_font()?;
     anyhow::ensure!(!panels.is_empty(), "nothing to plot");
-    let height = 300 * panels.len() as u32;
-    let root = BitMapBackend::new(path, (900, height)).into_drawing_area();
+    let columns = columns.clamp(1, panels.len());
+    let rows = panels.len().div_ceil(columns);
+    let width = if columns == 1 { 900 } else { 450 * columns as u32 };
+    let root = BitMapBackend::new(path, (width, 300 * rows as u32)).into_drawing_area();
     root.fill(&WHITE)?;
-    let areas = root.split_evenly((panels.len(), 1));
+    let areas = root.split_evenly((rows, columns));
     for (panel, area) in panels.iter().zip(areas.iter()) {
         let pts = panel
             .series

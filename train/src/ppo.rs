@@ -86,6 +86,9 @@ pub struct PpoConfig {
     /// The attitude error of the PD inner loop (the paper's by default).
     #[serde(default)]
     pub attitude_error: propguard_core::control::AttitudeError,
+    /// Draw each episode's vehicle from this envelope (see [`RecoveryEnv`]).
+    #[serde(default)]
+    pub vehicle_envelope: Option<propguard_core::envelope::Envelope>,
 }
 
 fn default_action_scale_fraction() -> f64 {
@@ -119,6 +122,7 @@ impl Default for PpoConfig {
             action_delay_steps: 0,
             takeoff_fraction: 0.0,
             attitude_error: propguard_core::control::AttitudeError::RotationVector,
+            vehicle_envelope: None,
         }
     }
 }
@@ -488,6 +492,10 @@ impl Trainer {
         env.extra_yaw_rate_rad_s = config.extra_yaw_rate_rad_s;
         env.action_delay_steps = config.action_delay_steps;
         env.takeoff_fraction = config.takeoff_fraction;
+        if let Some(e) = &config.vehicle_envelope {
+            e.validate()?;
+        }
+        env.vehicle_envelope = config.vehicle_envelope;
         env.set_attitude_error(agent.attitude_error);
         env.restart_keeping_clocks();
         let policy_adam = Adam::new(agent.policy.params.len() + agent.log_std.len(), config.lr);

@@ -12,6 +12,7 @@ use propguard_core::Airframe;
 use propguard_train::eval::failure_rate;
 use propguard_train::fly::TrainedPolicy;
 use propguard_train::onnx::PolicyFile;
+use propguard_train::vehicle::VehicleSpec;
 
 /// The committed two-motor policy on the paper airframe, flying with `a` and `b` lost.
 fn committed_two_motor(a: Motor, b: Motor) -> (TrainedPolicy, Airframe, MotorHealth) {
@@ -29,6 +30,7 @@ fn the_two_motor_policy_flies_a_minute_as_well_as_ten_seconds() {
     let flown = |flight_s: f64| {
         failure_rate(
             &airframe,
+            &VehicleSpec::Nominal,
             health,
             &SupervisorParams::default(),
             40,
@@ -64,6 +66,7 @@ fn the_step_error_starts_from_the_hold_and_every_heading_survives() {
     let params = SupervisorParams::default();
     let spread = tracking_spread(
         &airframe,
+        &VehicleSpec::Nominal,
         health,
         &params,
         StepScenario::PAPER.step_ned_m,
@@ -92,6 +95,7 @@ fn the_step_error_starts_from_the_hold_and_every_heading_survives() {
     let first = &spread.flights[0];
     let single = tracking(
         &airframe,
+        &airframe,
         health,
         &params,
         &StepScenario {
@@ -104,4 +108,48 @@ fn the_step_error_starts_from_the_hold_and_every_heading_survives() {
     .expect("flight");
     assert_eq!(single.max_err_y_m, first.max_err_y_m);
     assert_eq!(single.along_step_at_step_m, first.along_step_at_step_m);
+}
+
+/// The simulator flies `--vehicle`, the decision core believes `--airframe`:
+/// a heavier vehicle flies another flight than the nominal one, and a core
+/// that believes the heavier vehicle flies it differently again.
+#[test]
+fn the_core_believes_the_airframe_while_the_simulator_flies_the_vehicle() {
+    use propguard_train::eval::{tracking, StepScenario};
+
+    let (policy, paper, health) = committed_two_motor(Motor::M1, Motor::M2);
+    let mut heavy = paper.clone();
+    heavy.mass_kg *= 1.15;
+    heavy.inertia_kg_m2 = heavy.inertia_kg_m2.map(|i| i * 1.15);
+    let params = SupervisorParams::default();
+    let fly = |believed: &Airframe, flown: &Airframe| {
+        tracking(
+            believed,
+            flown,
+            health,
+            &params,
+            &StepScenario::PAPER,
+            Box::new(policy.clone()),
+            |_, _, _, _| {},
+        )
+        .expect("flight")
+    };
+    let nominal = fly(&paper, &paper);
+    let split = fly(&paper, &heavy);
+    let knows = fly(&heavy, &heavy);
+    eprintln!(
+        "final error: nominal {} m, heavy vehicle believed paper {} m, believed heavy {} m",
+        nominal.final_err_m, split.final_err_m, knows.final_err_m
+    );
+    assert_ne!(
+        nominal.max_err_y_m, split.max_err_y_m,
+        "the simulator ignored --vehicle"
+    );
+    assert_ne!(
+        split.max_err_y_m, knows.max_err_y_m,
+        "the core ignored --airframe"
+    );
+    // Envelope vehicles differ per run and follow the seed.
+    let e = VehicleSpec::Envelope.vehicles(&paper, 1001, 3).expect("draws");
+    assert!(e[0].0 != e[1].0 && e[0].0.mass_kg != paper.mass_kg);
 }
