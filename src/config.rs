@@ -5,6 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
+use propguard_core::detector::{ResidualSettings, SHIPPED_IDENTIFY};
 use propguard_core::shown_target::TargetShaping;
 use propguard_core::supervisor::SupervisorParams;
 use propguard_core::Airframe;
@@ -393,9 +394,9 @@ impl Default for SupervisorConfig {
             fused_residual_agree: None,
             fused_lstm_agree: None,
             fused_agree_ticks: None,
-            residual_threshold: 40.0,
-            residual_ticks: 3,
-            gyro_noise_rad_s: 0.02,
+            residual_threshold: ResidualSettings::SHIPPED.threshold,
+            residual_ticks: ResidualSettings::SHIPPED.ticks,
+            gyro_noise_rad_s: ResidualSettings::SHIPPED.gyro_noise_rad_s,
             predict_ms: p.predict_ms,
             trim_gain_per_s: None,
             horizontal_trim_gain_per_s: None,
@@ -426,8 +427,8 @@ impl Default for IdentifyConfig {
         IdentifyConfig {
             enabled: true,
             file: None,
-            solve_every_s: 20.0,
-            until_s: 300.0,
+            solve_every_s: SHIPPED_IDENTIFY.solve_every_s,
+            until_s: SHIPPED_IDENTIFY.until_s,
         }
     }
 }

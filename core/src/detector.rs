@@ -55,6 +55,52 @@ pub fn nominal_model(airframe: &Airframe, gyro_noise_rad_s: f64) -> ResidualMode
     ResidualModel::from_airframe(airframe, gyro_noise_rad_s, RESIDUAL_PERIOD_S)
 }
 
+/// The daemon's shipped identification schedule (`[identify]`).
+pub const SHIPPED_IDENTIFY: IdentifySchedule = IdentifySchedule {
+    solve_every_s: 20.0,
+    until_s: 300.0,
+};
+
+/// How the daemon builds its residual detector (`supervisor.residual_*`,
+/// `supervisor.gyro_noise_rad_s`, `[identify]`); [`ResidualSettings::SHIPPED`]
+/// are the shipped defaults, which every in-process evaluation of the
+/// daemon's detection flies unchanged.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ResidualSettings {
+    /// Debounce threshold on the evidence.
+    pub threshold: f64,
+    /// Debounce ticks.
+    pub ticks: u32,
+    /// Gyro noise of the model (rad/s).
+    pub gyro_noise_rad_s: f64,
+    /// In-flight identification (`None`: the nominal model only).
+    pub identify: Option<IdentifySchedule>,
+}
+
+impl ResidualSettings {
+    /// The daemon's shipped defaults.
+    pub const SHIPPED: ResidualSettings = ResidualSettings {
+        threshold: 40.0,
+        ticks: 3,
+        gyro_noise_rad_s: 0.02,
+        identify: Some(SHIPPED_IDENTIFY),
+    };
+
+    /// The detector for `airframe`, starting from `saved` (an earlier
+    /// flight's identification) when given.
+    pub fn build(
+        &self,
+        airframe: &Airframe,
+        saved: Option<Identified>,
+    ) -> Result<Residual, ResidualSetupError> {
+        let r = Residual::new(airframe, self.gyro_noise_rad_s, self.threshold, self.ticks)?;
+        match self.identify {
+            Some(schedule) => r.with_identification(schedule, saved),
+            None => Ok(r),
+        }
+    }
+}
+
 /// The residual detector could not be set up.
 #[derive(Debug, thiserror::Error)]
 pub enum ResidualSetupError {

@@ -31,4 +31,5 @@ pub mod nn;
 pub mod onnx;
 pub mod plot;
 pub mod ppo;
+pub mod system;
 pub mod vehicle;

@@ -12,6 +12,7 @@ use propguard_core::shown_target::TargetShaping;
 use propguard_core::Airframe;
 use propguard_train::plot::{line_plots, Panel, Series};
 mod eval_cli;
+mod system_cli;
 
 use eval_cli::{eval_failure_rate, eval_tracking, health_from, FailureRateArgs, TrackingArgs};
 use propguard_train::ppo::{checkpoint_path, write_curve_csv, Checkpoint, PpoConfig, Trainer};
@@ -62,6 +63,9 @@ enum EvalCommand {
     Tracking(TrackingArgs),
     /// Detection latency, misses, wrong motor, false alarms per hour.
     Detection(propguard_train::detection::DetectionArgs),
+    /// The complete system in process: the daemon's core with its shipped
+    /// settings through single and double losses, on `--vehicle`.
+    System(system_cli::SystemArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -505,6 +509,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Eval(EvalCommand::FailureRate(args)) => eval_failure_rate(&args),
         Command::Eval(EvalCommand::Tracking(args)) => eval_tracking(&args),
+        Command::Eval(EvalCommand::System(args)) => system_cli::eval_system(&args),
         Command::Eval(EvalCommand::Detection(args)) => propguard_train::detection::run_detection_eval(&args),
         Command::Detector(DetectorCommand::Dataset(args)) => {
             propguard_train::detection::learned::run_dataset(&args, &command_line())

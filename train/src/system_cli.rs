@@ -1,0 +1,141 @@
+//! `propguard-train eval system`: see [`propguard_train::system`].
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use propguard_core::policy::Policies;
+use propguard_core::Airframe;
+use propguard_train::fly::TrainedPolicy;
+use propguard_train::onnx::PolicyFile;
+use propguard_train::system::{self, SystemFlight};
+use propguard_train::vehicle::VehicleSpec;
+
+#[derive(Debug, clap::Args)]
+pub(crate) struct SystemArgs {
+    /// Flights.
+    #[arg(long, default_value_t = 40)]
+    flights: usize,
+    /// Seed of the vehicles, losses, wind and noise (never a training or calibration seed).
+    #[arg(long, default_value_t = 7001)]
+    seed: u64,
+    /// Share of flights that also lose the opposite motor 3–8 s after the first.
+    #[arg(long, default_value_t = 0.5)]
+    double_share: f64,
+    /// Airframe the decision core believes (the daemon's `airframe`).
+    #[arg(long, default_value = "paper")]
+    airframe: String,
+    /// Vehicle the simulator flies: `nominal`, `envelope` (one per flight) or a preset / TOML file.
+    #[arg(long, default_value = "envelope")]
+    vehicle: String,
+    /// Three-motor policy ONNX.
+    #[arg(long, default_value = "onnx/policy_3.onnx")]
+    policy_3: PathBuf,
+    /// Two-motor policy ONNX.
+    #[arg(long, default_value = "onnx/policy_2.onnx")]
+    policy_2: PathBuf,
+    /// The daemon's `supervisor.residual_threshold` (default: as shipped).
+    #[arg(long)]
+    residual_threshold: Option<f64>,
+    /// The daemon's `supervisor.gyro_noise_rad_s` (default: as shipped).
+    #[arg(long)]
+    gyro_noise_rad_s: Option<f64>,
+    /// Also write every flight (JSON lines) and the summary here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn policy(path: &std::path::Path) -> anyhow::Result<TrainedPolicy> {
+    TrainedPolicy::new(Arc::new(PolicyFile::read(path)?), path)
+}
+
+pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
+    use rayon::prelude::*;
+    anyhow::ensure!(args.flights > 0, "--flights must be > 0");
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&args.double_share),
+        "--double-share is a share, 0..=1, not {}",
+        args.double_share
+    );
+    let believed = Airframe::resolve(&args.airframe).map_err(|e| anyhow::anyhow!("--airframe: {e}"))?;
+    let vehicle = VehicleSpec::parse(&args.vehicle)?;
+    let three = policy(&args.policy_3)?;
+    let two = policy(&args.policy_2)?;
+    let policies = || Policies {
+        three: Some(Box::new(three.clone())),
+        two: Some(Box::new(two.clone())),
+        ..Policies::default()
+    };
+    let shipped = propguard_core::detector::ResidualSettings::SHIPPED;
+    let settings = propguard_core::detector::ResidualSettings {
+        threshold: args.residual_threshold.unwrap_or(shipped.threshold),
+        gyro_noise_rad_s: args.gyro_noise_rad_s.unwrap_or(shipped.gyro_noise_rad_s),
+        ..shipped
+    };
+    anyhow::ensure!(
+        settings.threshold.is_finite() && settings.threshold >= 1.0,
+        "--residual-threshold must be ≥ 1, as the daemon's config"
+    );
+    anyhow::ensure!(
+        settings.gyro_noise_rad_s.is_finite() && (1e-4..=1.0).contains(&settings.gyro_noise_rad_s),
+        "--gyro-noise-rad-s must be in [1e-4, 1], as the daemon's config"
+    );
+    let specs = system::specs(&believed, &vehicle, args.flights, args.double_share, args.seed)?;
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(specs.len() as u64)
+    };
+    bar.set_style(ProgressStyle::with_template(
+        "{bar:30} {pos}/{len} flights {elapsed_precise} eta {eta}",
+    )?);
+    let flights = specs
+        .par_iter()
+        .map(|s| {
+            let f = system::fly(&believed, &settings, s, &policies);
+            bar.inc(1);
+            f
+        })
+        .collect::<anyhow::Result<Vec<SystemFlight>>>()?;
+    bar.finish_and_clear();
+    let summary = system::summarize(&believed, &vehicle, &flights);
+    let mut lines = String::new();
+    for f in &flights {
+        lines.push_str(&serde_json::to_string(f)?);
+        lines.push('\n');
+    }
+    print!("{lines}");
+    let json = serde_json::to_string(&summary)?;
+    let s = &summary;
+    println!(
+        "{} flights, vehicle {} (core believes {}): crashed {}/{} single, {}/{} double; {} false verdicts ({} at 4→3) in {} flights; \
+         first loss named median {:.0} ms (max {:.0}), {} missed; second loss median {:.0} ms, {} missed; \
+         max error after a single loss median {:.2} m, max {:.2} m",
+        s.flights, s.vehicle, s.airframe, s.single_loss_crashes, s.single_loss_flights, s.double_loss_crashes,
+        s.double_loss_flights, s.false_verdicts, s.false_verdicts_4to3, s.false_verdict_flights,
+        1e3 * s.first_latency_s.median, 1e3 * s.first_latency_s.max, s.first_misses,
+        1e3 * s.second_latency_s.median, s.second_misses,
+        s.max_error_after_single_loss_m.median, s.max_error_after_single_loss_m.max,
+    );
+    if let Some(out) = &args.out {
+        std::fs::write(out, format!("{lines}{json}\n"))?;
+        if !s.crashes_by_parameter.is_empty() {
+            let path = out.with_extension("by-parameter.png");
+            let title = format!("crash rate, {} flights", s.flights);
+            if let Err(e) = propguard_train::vehicle::plot_breakdown(
+                &path,
+                &title,
+                "crashes (%)",
+                100.0,
+                &s.crashes_by_parameter,
+            ) {
+                eprintln!("warning: no plot {}: {e:#}", path.display());
+            }
+        }
+    }
+    println!("{json}");
+    Ok(())
+}

@@ -1,0 +1,53 @@
+//! `eval system` on the nominal vehicle: the daemon's core with its shipped
+//! settings names every loss, names no healthy motor and keeps every
+//! single-loss vehicle in the air. A change to the core, its defaults or
+//! the committed policies that breaks the complete system fails here.
+
+use std::sync::Arc;
+
+use propguard_core::detector::ResidualSettings;
+use propguard_core::policy::Policies;
+use propguard_core::Airframe;
+use propguard_train::fly::TrainedPolicy;
+use propguard_train::onnx::PolicyFile;
+use propguard_train::system;
+use propguard_train::vehicle::VehicleSpec;
+
+fn policy(name: &str) -> TrainedPolicy {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("onnx")
+        .join(name);
+    TrainedPolicy::new(
+        Arc::new(PolicyFile::read(&path).expect("committed policy")),
+        &path,
+    )
+    .expect("metadata")
+}
+
+#[test]
+fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
+    let paper = Airframe::paper();
+    let (three, two) = (policy("policy_3.onnx"), policy("policy_2.onnx"));
+    let policies = || Policies {
+        three: Some(Box::new(three.clone())),
+        two: Some(Box::new(two.clone())),
+        ..Policies::default()
+    };
+    let specs = system::specs(&paper, &VehicleSpec::Nominal, 6, 0.5, 7101).expect("specs");
+    let flights: Vec<_> = specs
+        .iter()
+        .map(|s| system::fly(&paper, &ResidualSettings::SHIPPED, s, &policies).expect("flight"))
+        .collect();
+    let summary = system::summarize(&paper, &VehicleSpec::Nominal, &flights);
+    eprintln!("{}", serde_json::to_string(&summary).unwrap());
+    assert!(
+        summary.single_loss_flights > 0 && summary.double_loss_flights > 0,
+        "{summary:?}"
+    );
+    assert_eq!(summary.false_verdicts, 0, "{summary:?}");
+    assert_eq!(summary.first_misses, 0, "{summary:?}");
+    assert_eq!(summary.single_loss_crashes, 0, "{summary:?}");
+    assert!(summary.first_latency_s.max < 0.1, "{summary:?}");
+    assert!(summary.max_error_after_single_loss_m.max < 2.0, "{summary:?}");
+}
