@@ -118,34 +118,37 @@ pub fn build_supervisor(config: &Config) -> Result<Supervisor, RunError> {
         });
     }
     let residual = || -> Result<detector::Residual, RunError> {
-        let r = detector::Residual::new(
-            &config.airframe,
-            s.gyro_noise_rad_s,
-            s.residual_threshold,
-            s.residual_ticks,
-        )
-        .map_err(propguard_core::detector::ResidualSetupError::from)?;
-        if !config.identify.enabled {
-            return Ok(r);
-        }
-        let saved = match model_file(config).map(|f| f.load()) {
-            Some(Ok(Some(identified))) => {
-                tracing::info!(samples = identified.samples, lag_s = identified.lag_s,
-                    delay_s = identified.delay_s, inertia_kg_m2 = ?identified.inertia_kg_m2,
-                    "residual model: the saved identification of this vehicle");
-                Some(identified)
-            }
-            Some(Err(e)) => {
-                tracing::error!(error = %e, "saved residual model not used: starting from the nominal model");
-                None
-            }
-            _ => None,
+        let settings = detector::ResidualSettings {
+            threshold: s.residual_threshold,
+            ticks: s.residual_ticks,
+            gyro_noise_rad_s: s.gyro_noise_rad_s,
+            identify: config
+                .identify
+                .enabled
+                .then_some(propguard_core::identification::IdentifySchedule {
+                    solve_every_s: config.identify.solve_every_s,
+                    until_s: config.identify.until_s,
+                }),
+            uncertainty: detector::ResidualSettings::SHIPPED.uncertainty,
         };
-        let schedule = propguard_core::identification::IdentifySchedule {
-            solve_every_s: config.identify.solve_every_s,
-            until_s: config.identify.until_s,
+        let saved = if config.identify.enabled {
+            match model_file(config).map(|f| f.load()) {
+                Some(Ok(Some(identified))) => {
+                    tracing::info!(samples = identified.samples, lag_s = identified.lag_s,
+                        delay_s = identified.delay_s, inertia_kg_m2 = ?identified.inertia_kg_m2,
+                        "residual model: the saved identification of this vehicle");
+                    Some(identified)
+                }
+                Some(Err(e)) => {
+                    tracing::error!(error = %e, "saved residual model not used: starting from the nominal model");
+                    None
+                }
+                _ => None,
+            }
+        } else {
+            None
         };
-        Ok(r.with_identification(schedule, saved)?)
+        Ok(settings.build(&config.airframe, saved)?)
     };
     let detector: Box<dyn detector::FaultDetector> = match s.detector {
         config::DetectorKind::Residual => Box::new(residual()?),

@@ -4,8 +4,8 @@
 
 use crate::detect::residual::ResidualError;
 use crate::detect::{
-    Detector, Identified, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel, Stage, VehicleTime,
-    Verdict, WindowClassifier, WindowDetector, WindowInput,
+    Detector, Identified, ModelUncertainty, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel,
+    Stage, VehicleTime, Verdict, WindowClassifier, WindowDetector, WindowInput,
 };
 
 use crate::identification::{IdentifySchedule, InFlightIdentification};
@@ -75,6 +75,8 @@ pub struct ResidualSettings {
     pub gyro_noise_rad_s: f64,
     /// In-flight identification (`None`: the nominal model only).
     pub identify: Option<IdentifySchedule>,
+    /// How wrong the model may be besides the gyro noise.
+    pub uncertainty: ModelUncertainty,
 }
 
 impl ResidualSettings {
@@ -84,16 +86,23 @@ impl ResidualSettings {
         ticks: 3,
         gyro_noise_rad_s: 0.02,
         identify: Some(SHIPPED_IDENTIFY),
+        uncertainty: ModelUncertainty::ENVELOPE,
     };
 
     /// The detector for `airframe`, starting from `saved` (an earlier
-    /// flight's identification) when given.
+    /// flight's identification) when given; a saved model is judged with
+    /// these settings' uncertainty too.
     pub fn build(
         &self,
         airframe: &Airframe,
         saved: Option<Identified>,
     ) -> Result<Residual, ResidualSetupError> {
-        let r = Residual::new(airframe, self.gyro_noise_rad_s, self.threshold, self.ticks)?;
+        let r = Residual::new(airframe, self.gyro_noise_rad_s, self.threshold, self.ticks)?
+            .with_uncertainty(self.uncertainty)?;
+        let saved = saved.map(|mut s| {
+            s.model.uncertainty = self.uncertainty;
+            s
+        });
         match self.identify {
             Some(schedule) => r.with_identification(schedule, saved),
             None => Ok(r),
@@ -138,6 +147,16 @@ impl Residual {
             identification: None,
             fresh: None,
         })
+    }
+
+    /// Judge with `uncertainty` besides the gyro noise (see
+    /// [`ModelUncertainty`]); call before [`Residual::with_identification`],
+    /// whose models inherit it.
+    pub fn with_uncertainty(mut self, uncertainty: ModelUncertainty) -> Result<Residual, ResidualError> {
+        let mut model = self.detector.model().clone();
+        model.uncertainty = uncertainty;
+        self.detector.set_model(model)?;
+        Ok(self)
     }
 
     /// Identify the model in flight on `schedule`. With `saved` (an earlier
@@ -483,5 +502,16 @@ mod tests {
         // 100 ms without a row (10 periods): the window starts over.
         assert_eq!(evaluated(&mut d, &[140, 150, 160]), [false, false, true]);
         assert_eq!(d.window_restarts(), 1);
+    }
+}
+
+#[cfg(test)]
+mod settings_tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_detector_judges_with_the_envelope_uncertainty() {
+        let r = ResidualSettings::SHIPPED.build(&Airframe::paper(), None).unwrap();
+        assert_eq!(r.model().uncertainty, ModelUncertainty::ENVELOPE);
     }
 }

@@ -40,6 +40,10 @@ pub(crate) struct SystemArgs {
     /// The daemon's `supervisor.gyro_noise_rad_s` (default: as shipped).
     #[arg(long)]
     gyro_noise_rad_s: Option<f64>,
+    /// The residual model's uncertainty: motor_relative,inertia_relative,timing_s
+    /// (default: as shipped, `ModelUncertainty::ENVELOPE`).
+    #[arg(long, value_delimiter = ',')]
+    uncertainty: Vec<f64>,
     /// Also write every flight (JSON lines) and the summary here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -73,8 +77,21 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
     let settings = propguard_core::detector::ResidualSettings {
         threshold: args.residual_threshold.unwrap_or(shipped.threshold),
         gyro_noise_rad_s: args.gyro_noise_rad_s.unwrap_or(shipped.gyro_noise_rad_s),
+        uncertainty: match args.uncertainty[..] {
+            [motor_relative, inertia_relative, timing_s] => propguard_core::detect::ModelUncertainty {
+                motor_relative,
+                inertia_relative,
+                timing_s,
+            },
+            [] => shipped.uncertainty,
+            _ => anyhow::bail!("--uncertainty takes three numbers: motor_relative,inertia_relative,timing_s"),
+        },
         ..shipped
     };
+    settings
+        .uncertainty
+        .validate()
+        .map_err(|e| anyhow::anyhow!("--uncertainty: {e}"))?;
     anyhow::ensure!(
         settings.threshold.is_finite() && settings.threshold >= 1.0,
         "--residual-threshold must be ≥ 1, as the daemon's config"

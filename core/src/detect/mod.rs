@@ -48,7 +48,7 @@ mod testplant;
 pub use align::{AlignConfig, AlignmentReport, CommandSample, GyroSample};
 pub use debounce::{DebounceConfig, Debouncer};
 pub use identify::{Identified, Identifier, IdentifyConfig, IdentifyError, PriorStd};
-pub use model::{AxisModel, ResidualModel};
+pub use model::{AxisModel, ModelUncertainty, ResidualModel};
 pub use residual::{Evidence, ResidualConfig, ResidualDetector, ResidualInput};
 pub use verdict::{Fault, Stage, VehicleTime, Verdict};
 pub use window::{FeatureLayout, WindowClassifier, WindowDetector, WindowEvidence, WindowInput};

@@ -103,6 +103,72 @@ pub struct ResidualModel {
     pub residual_std_rad_s2: [f64; 3],
     /// Gyro interval the standard deviations refer to (s); they scale with 1/interval.
     pub nominal_interval_s: f64,
+    /// How wrong the model may be besides the gyro noise (default none: the
+    /// healthy residual is the noise alone).
+    #[serde(default)]
+    pub uncertainty: ModelUncertainty,
+}
+
+/// How far the real vehicle may differ from the model, as a standard
+/// deviation of the predicted angular acceleration that adds (in squares)
+/// to the gyro noise's, per axis and interval. A model fitted to one exact
+/// vehicle needs none; the nominal model of a preset flown on a vehicle of
+/// the envelope ([`crate::envelope`]) does: an unknown command latency makes
+/// every command step look like a lost motor, a thrust mismatch or an
+/// offset centre of mass like a partly lost one, an inertia error turns the
+/// spin's coupling into a torque nobody commanded. Large only while the
+/// prediction is large or changing, it leaves a hovering vehicle judged as
+/// sharply as before.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelUncertainty {
+    /// Relative error of each motor's torque: `× Σᵢ |cᵢ|` (rad/s²).
+    pub motor_relative: f64,
+    /// Relative error of the inertia: `× (|Σᵢ cᵢ| + |coupling·ω_b·ω_c|)`.
+    pub inertia_relative: f64,
+    /// Timing error of the commands (s): `× |d(Σᵢ cᵢ)/dt|`.
+    pub timing_s: f64,
+}
+
+impl ModelUncertainty {
+    /// For the envelope of DESIGN.md (motors ±5 %, centre of mass ≤ 1 cm,
+    /// inertia ±25 %, lag 20–60 ms and latency 0–20 ms): chosen with `eval
+    /// system --uncertainty` on calibration seed 8001 for no false verdict
+    /// at the least latency (docs/envelope.md); the motor term is below the
+    /// mismatch because the debounce already tolerates a steady bias.
+    pub const ENVELOPE: ModelUncertainty = ModelUncertainty {
+        motor_relative: 0.03,
+        inertia_relative: 0.35,
+        timing_s: 0.02,
+    };
+
+    /// Check the numbers.
+    pub fn validate(&self) -> Result<(), ModelError> {
+        for (field, value, max) in [
+            ("uncertainty.motor_relative", self.motor_relative, 1.0),
+            ("uncertainty.inertia_relative", self.inertia_relative, 1.0),
+            ("uncertainty.timing_s", self.timing_s, 0.5),
+        ] {
+            if !(value.is_finite() && (0.0..=max).contains(&value)) {
+                return Err(ModelError {
+                    field,
+                    value,
+                    reason: "must be finite, ≥ 0 and at most 1 (0.5 s for timing)",
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The variance it adds on one axis (rad²/s⁴): `motor_abs = Σᵢ |cᵢ|`,
+    /// `motor_net = Σᵢ cᵢ`, `coupling` the rigid-body term, `motor_rate`
+    /// the change of `motor_net` per second.
+    pub fn variance(&self, motor_abs: f64, motor_net: f64, coupling: f64, motor_rate: f64) -> f64 {
+        let m = self.motor_relative * motor_abs;
+        let i = self.inertia_relative * (motor_net.abs() + coupling.abs());
+        let t = self.timing_s * motor_rate;
+        m * m + i * i + t * t
+    }
 }
 
 impl ResidualModel {
@@ -135,6 +201,7 @@ impl ResidualModel {
             ],
             residual_std_rad_s2: [std; 3],
             nominal_interval_s: interval_s,
+            uncertainty: ModelUncertainty::default(),
         }
     }
 
@@ -184,6 +251,7 @@ impl ResidualModel {
         for s in self.residual_std_rad_s2 {
             positive("residual_std_rad_s2", s)?;
         }
+        self.uncertainty.validate()?;
         for row in &self.torque_per_thrust_m {
             for v in row {
                 finite("torque_per_thrust_m", *v)?;

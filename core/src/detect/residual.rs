@@ -125,6 +125,9 @@ pub struct ResidualDetector {
     debouncer: Debouncer,
     last: Option<Evidence>,
     verdict: Verdict,
+    /// The motors' predicted angular acceleration of the last evaluated
+    /// interval (for the timing uncertainty), `None` after a gap.
+    last_motor_accel: Option<[f64; 3]>,
 }
 
 /// Bad settings.
@@ -181,6 +184,7 @@ impl ResidualDetector {
             debouncer,
             last: None,
             verdict,
+            last_motor_accel: None,
         })
     }
 
@@ -232,6 +236,7 @@ impl ResidualDetector {
     fn clear_window(&mut self) {
         self.filled = 0;
         self.next_slot = 0;
+        self.last_motor_accel = None;
         self.debouncer.clear_run();
     }
 
@@ -295,15 +300,30 @@ impl ResidualDetector {
             * self
                 .aligner
                 .std_scale(iv.t0_us - settle_us, iv.t1_us, m.command_delay_us());
-        let inv_std: [f64; 3] = std::array::from_fn(|a| 1.0 / (m.residual_std_rad_s2[a] * scale));
+        let shares: [[f64; 3]; MOTOR_COUNT] = std::array::from_fn(|k| x.share(m, k));
+        let mut motor_net = [0.0; 3];
+        let mut motor_abs = [0.0; 3];
+        for k in working.working() {
+            for a in 0..3 {
+                motor_net[a] += shares[k.index()][a];
+                motor_abs[a] += shares[k.index()][a].abs();
+            }
+        }
+        let last_motor = self.last_motor_accel.replace(motor_net);
+        let u = &m.uncertainty;
+        let inv_std: [f64; 3] = std::array::from_fn(|a| {
+            let noise = m.residual_std_rad_s2[a] * scale;
+            let rate = last_motor.map_or(0.0, |l| (motor_net[a] - l[a]).abs() / dt);
+            let coupling = m.axes[a].coupling * x.body[a][0];
+            1.0 / (noise * noise + u.variance(motor_abs[a], motor_net[a], coupling, rate)).sqrt()
+        });
         let mut entry = Entry::default();
         for a in 0..3 {
             entry.r[a] = (measured[a] - predicted[a]) * inv_std[a];
         }
         for k in working.working() {
-            let share = x.share(m, k.index());
             for a in 0..3 {
-                entry.g[k.index()][a] = -share[a] * inv_std[a];
+                entry.g[k.index()][a] = -shares[k.index()][a] * inv_std[a];
             }
         }
         self.window[self.next_slot] = entry;
