@@ -16,7 +16,8 @@
 //!   `h = Σ J_r·Ωᵢ·spinᵢ·ẑ` is the rotors' angular momentum and
 //!   `Ωᵢ = √(Tᵢ/k_f)` their speed (a lost propeller carries none).
 //! - ground at z = 0: touching it faster than the landing speed, or tilted
-//!   past the landing tilt, is a crash; slower, the vehicle rests on it.
+//!   past the landing tilt, is a crash; slower, the vehicle rests on it. A
+//!   state that is no longer finite is a crash too.
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use propguard_core::frame::GRAVITY_M_S2;
@@ -248,6 +249,17 @@ pub fn step(
     s.rate_body_rad_s += w_dot * dt;
     s.attitude *= UnitQuaternion::from_scaled_axis(s.rate_body_rad_s * dt);
 
+    let finite = |v: &Vector3<f64>| v.iter().all(|x| x.is_finite());
+    if !(finite(&s.rate_body_rad_s) && finite(&s.velocity_ned_m_s) && finite(&s.position_ned_m)) {
+        // A state that left the numbers (a spin-up without bound) is a lost
+        // vehicle, never one that flies on because NaN touches no ground.
+        *contact = Contact::Crashed {
+            t_s,
+            speed_m_s: f64::INFINITY,
+            tilt_rad: f64::NAN,
+        };
+        return;
+    }
     if s.position_ned_m.z >= 0.0 {
         touch_ground(p, s, contact, t_s);
     }

@@ -38,6 +38,10 @@ pub const ALIVE_BONUS: f32 = 0.01;
 pub const CRASH_PENALTY: f32 = -1.0;
 /// Distance from the target that ends an episode (m).
 pub const OUT_OF_BOUNDS_M: f64 = 20.0;
+/// A vehicle spinning faster than this (rad/s) is lost: an episode ends in
+/// failure there (the two-motor spin is ≈ 26 rad/s; an unbounded spin-up of
+/// an envelope vehicle would otherwise run to a non-finite reward).
+pub const MAX_RATE_RAD_S: f64 = 100.0;
 
 /// Weights of the reward's costs (the paper's by default).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -387,7 +391,8 @@ impl RecoveryEnv {
             let b = self.batch.body(i);
             let err = b.position_ned_m - self.target;
             let failed = touched_down(self.batch.contact[i], &mut self.airborne_once[i])
-                || err.norm() > OUT_OF_BOUNDS_M;
+                || err.norm() > OUT_OF_BOUNDS_M
+                || b.rate_body_rad_s.norm() > MAX_RATE_RAD_S;
             let reward = if failed {
                 CRASH_PENALTY
             } else {
