@@ -40,6 +40,9 @@ enum Command {
     /// Evaluation campaigns; each prints JSON last and writes it to --out.
     #[command(subcommand)]
     Eval(EvalCommand),
+    /// Write the vehicle of run INDEX of a campaign seeded SEED (`--vehicle
+    /// envelope` draws) as an airframe TOML, e.g. for `propguard-sitl --airframe`.
+    VehicleDraw(VehicleDrawArgs),
     /// LSTM fault detectors: datasets and training.
     #[command(subcommand)]
     Detector(DetectorCommand),
@@ -66,6 +69,41 @@ enum EvalCommand {
     /// The complete system in process: the daemon's core with its shipped
     /// settings through single and double losses, on `--vehicle`.
     System(system_cli::SystemArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct VehicleDrawArgs {
+    /// The airframe whose envelope is drawn from.
+    #[arg(long, default_value = "paper")]
+    airframe: String,
+    /// The campaign's seed.
+    #[arg(long)]
+    seed: u64,
+    /// The run.
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+    /// Where to write the TOML (default: standard output).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn vehicle_draw(args: &VehicleDrawArgs) -> anyhow::Result<()> {
+    let believed = Airframe::resolve(&args.airframe).map_err(|e| anyhow::anyhow!("--airframe: {e}"))?;
+    let (vehicle, draw) =
+        propguard_train::vehicle::VehicleSpec::Envelope.vehicle(&believed, args.seed, args.index)?;
+    let text = format!(
+        "# Run {} of a campaign seeded {} over the envelope of `{}` (propguard-train vehicle-draw).\n# Drawn: {}\n{}",
+        args.index,
+        args.seed,
+        args.airframe,
+        serde_json::to_string(&draw)?,
+        toml::to_string(&vehicle)?
+    );
+    match &args.out {
+        Some(path) => std::fs::write(path, text).with_context(|| format!("--out {}", path.display()))?,
+        None => print!("{text}"),
+    }
+    Ok(())
 }
 
 #[derive(Debug, clap::Args)]
@@ -507,6 +545,7 @@ fn main() -> anyhow::Result<()> {
             println!("wrote {}", args.out.display());
             Ok(())
         }
+        Command::VehicleDraw(args) => vehicle_draw(&args),
         Command::Eval(EvalCommand::FailureRate(args)) => eval_failure_rate(&args),
         Command::Eval(EvalCommand::Tracking(args)) => eval_tracking(&args),
         Command::Eval(EvalCommand::System(args)) => system_cli::eval_system(&args),

@@ -43,7 +43,7 @@ use crate::fly::{telemetry_at, vehicle_time};
 pub const DETECT_WITHIN_S: f64 = 1.0;
 /// The position error after recovery is measured from this long after the last loss (s).
 pub const SETTLE_S: f64 = 3.0;
-/// Flight time after the last loss (s).
+/// Flight time after the last loss by default (s).
 pub const AFTER_LAST_LOSS_S: f64 = 12.0;
 /// The flight controller's timeout of an override it no longer receives (s),
 /// as the SITL's.
@@ -86,33 +86,88 @@ pub struct SystemFlight {
     /// Largest distance from the held target from [`SETTLE_S`] after the
     /// last loss to the end (m); NaN if it crashed before.
     pub max_error_after_recovery_m: f64,
+    /// Vehicle time flown (s): to the end, or to the crash.
+    pub flown_s: f64,
 }
 
-/// The campaign's plan: flight `i` from `seed`.
+/// What a campaign flies.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SystemPlan {
+    /// Flights.
+    pub flights: usize,
+    /// Share of flights that lose the opposite motor 3–8 s after the first.
+    pub double_share: f64,
+    /// The first loss, uniform in this window (s).
+    pub first_loss_s: (f64, f64),
+    /// Flight time after the last loss (s).
+    pub after_last_loss_s: f64,
+    /// Seed of the vehicles, losses, wind, noise and setpoints.
+    pub seed: u64,
+}
+
+impl Default for SystemPlan {
+    /// 40 flights, half with a double loss, the first at 5–40 s, 12 s after the last, seed 7001.
+    fn default() -> Self {
+        SystemPlan {
+            flights: 40,
+            double_share: 0.5,
+            first_loss_s: (5.0, 40.0),
+            after_last_loss_s: AFTER_LAST_LOSS_S,
+            seed: 7001,
+        }
+    }
+}
+
+impl SystemPlan {
+    /// Check the numbers.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let (a, b) = self.first_loss_s;
+        anyhow::ensure!(self.flights > 0, "--flights must be > 0");
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&self.double_share),
+            "--double-share is a share, 0..=1, not {}",
+            self.double_share
+        );
+        anyhow::ensure!(
+            a.is_finite() && b.is_finite() && 1.0 <= a && a < b && b <= 86_400.0,
+            "--first-loss-s takes FROM,TO seconds with 1 ≤ FROM < TO ≤ 86400, not {a},{b}"
+        );
+        anyhow::ensure!(
+            self.after_last_loss_s.is_finite() && (0.0..=86_400.0).contains(&self.after_last_loss_s),
+            "--after-loss-s takes seconds in 0..=86400, not {}",
+            self.after_last_loss_s
+        );
+        Ok(())
+    }
+}
+
+/// The campaign's flights: flight `i` from `plan.seed`.
 pub fn specs(
     believed: &Airframe,
     vehicle: &crate::vehicle::VehicleSpec,
-    flights: usize,
-    double_share: f64,
-    seed: u64,
+    plan: &SystemPlan,
 ) -> anyhow::Result<Vec<SystemSpec>> {
-    let vehicles = vehicle.vehicles(believed, seed, flights)?;
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5157_E3F1_1E55);
+    plan.validate()?;
+    let vehicles = vehicle.vehicles(believed, plan.seed, plan.flights)?;
+    let mut rng = ChaCha8Rng::seed_from_u64(plan.seed ^ 0x5157_E3F1_1E55);
+    let (from_s, to_s) = plan.first_loss_s;
     Ok(vehicles
         .into_iter()
         .enumerate()
         .map(|(index, (airframe, draw))| {
-            let t1 = rng.gen_range(5.0..40.0);
+            let t1 = rng.gen_range(from_s..to_s);
             let motor = Motor::ALL[rng.gen_range(0..MOTOR_COUNT)];
-            let second_s = rng.gen_bool(double_share).then(|| t1 + rng.gen_range(3.0..8.0));
+            let second_s = rng
+                .gen_bool(plan.double_share)
+                .then(|| t1 + rng.gen_range(3.0..8.0));
             let last = second_s.unwrap_or(t1);
             SystemSpec {
                 index,
-                seed: propguard_sitl::BatchSim::vehicle_seed(seed, index),
+                seed: propguard_sitl::BatchSim::vehicle_seed(plan.seed, index),
                 draw,
                 first: (t1, motor.number()),
                 second_s,
-                duration_s: last + AFTER_LAST_LOSS_S,
+                duration_s: last + plan.after_last_loss_s,
                 vehicle: airframe,
             }
         })
@@ -171,6 +226,7 @@ pub fn fly(
         first_latency_s: None,
         second_latency_s: None,
         max_error_after_recovery_m: f64::NAN,
+        flown_s: 0.0,
     };
     let mut engaged_target: Option<Vector3<f64>> = None;
     let last_loss_s = spec.second_s.unwrap_or(spec.first.0);
@@ -242,6 +298,7 @@ pub fn fly(
     if !out.crashed {
         out.max_error_after_recovery_m = max_err;
     }
+    out.flown_s = sim.time_s();
     Ok(out)
 }
 
@@ -268,6 +325,14 @@ pub struct SystemSummary {
     pub false_verdicts_4to3: usize,
     /// Flights with at least one false verdict.
     pub false_verdict_flights: usize,
+    /// Hours flown on four motors (before the first loss).
+    pub hours_4to3: f64,
+    /// Hours flown on three motors (from the first loss to the second, the crash or the end).
+    pub hours_3to2: f64,
+    /// False verdicts per hour at 4→3.
+    pub false_verdicts_per_hour_4to3: f64,
+    /// False verdicts per hour at 3→2.
+    pub false_verdicts_per_hour_3to2: f64,
     /// First losses not named within 1 s.
     pub first_misses: usize,
     /// First-loss detection latency over the named ones (s).
@@ -313,7 +378,30 @@ pub fn summarize(
     } else {
         (Vec::new(), Vec::new())
     };
+    let hours_4to3: f64 = flights.iter().map(|f| f.spec.first.0.min(f.flown_s)).sum::<f64>() / 3600.0;
+    let hours_3to2: f64 = flights
+        .iter()
+        .map(|f| {
+            let end = f.spec.second_s.unwrap_or(f.flown_s).min(f.flown_s);
+            (end - f.spec.first.0).max(0.0)
+        })
+        .sum::<f64>()
+        / 3600.0;
+    let false_4to3: usize = flights
+        .iter()
+        .map(|f| {
+            f.false_verdicts
+                .iter()
+                .filter(|(t, _)| *t < f.spec.first.0)
+                .count()
+        })
+        .sum();
+    let false_all: usize = flights.iter().map(|f| f.false_verdicts.len()).sum();
     SystemSummary {
+        hours_4to3,
+        hours_3to2,
+        false_verdicts_per_hour_4to3: false_4to3 as f64 / hours_4to3.max(1e-12),
+        false_verdicts_per_hour_3to2: (false_all - false_4to3) as f64 / hours_3to2.max(1e-12),
         vehicle: vehicle.label(),
         airframe: believed.name.clone(),
         flights: flights.len(),
@@ -321,16 +409,8 @@ pub fn summarize(
         single_loss_crashes: single.iter().filter(|f| f.crashed).count(),
         double_loss_flights: double.len(),
         double_loss_crashes: double.iter().filter(|f| f.crashed).count(),
-        false_verdicts: flights.iter().map(|f| f.false_verdicts.len()).sum(),
-        false_verdicts_4to3: flights
-            .iter()
-            .map(|f| {
-                f.false_verdicts
-                    .iter()
-                    .filter(|(t, _)| *t < f.spec.first.0)
-                    .count()
-            })
-            .sum(),
+        false_verdicts: false_all,
+        false_verdicts_4to3: false_4to3,
         false_verdict_flights: flights.iter().filter(|f| !f.false_verdicts.is_empty()).count(),
         first_misses: flights.iter().filter(|f| f.first_latency_s.is_none()).count(),
         first_latency_s: Spread::of(flights.iter().filter_map(|f| f.first_latency_s)),

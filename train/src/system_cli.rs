@@ -22,6 +22,12 @@ pub(crate) struct SystemArgs {
     /// Share of flights that also lose the opposite motor 3–8 s after the first.
     #[arg(long, default_value_t = 0.5)]
     double_share: f64,
+    /// The first loss, uniform in FROM,TO seconds of flight (long: hours on four motors).
+    #[arg(long, value_delimiter = ',', default_values_t = [5.0, 40.0])]
+    first_loss_s: Vec<f64>,
+    /// Flight time after the last loss (s; long: hours on three motors).
+    #[arg(long, default_value_t = propguard_train::system::AFTER_LAST_LOSS_S)]
+    after_loss_s: f64,
     /// Airframe the decision core believes (the daemon's `airframe`).
     #[arg(long, default_value = "paper")]
     airframe: String,
@@ -58,12 +64,17 @@ fn policy(path: &std::path::Path) -> anyhow::Result<TrainedPolicy> {
 
 pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
     use rayon::prelude::*;
-    anyhow::ensure!(args.flights > 0, "--flights must be > 0");
-    anyhow::ensure!(
-        (0.0..=1.0).contains(&args.double_share),
-        "--double-share is a share, 0..=1, not {}",
-        args.double_share
-    );
+    let [from_s, to_s] = args.first_loss_s[..] else {
+        anyhow::bail!("--first-loss-s takes two numbers, FROM,TO");
+    };
+    let plan = system::SystemPlan {
+        flights: args.flights,
+        double_share: args.double_share,
+        first_loss_s: (from_s, to_s),
+        after_last_loss_s: args.after_loss_s,
+        seed: args.seed,
+    };
+    plan.validate()?;
     let believed = Airframe::resolve(&args.airframe).map_err(|e| anyhow::anyhow!("--airframe: {e}"))?;
     let vehicle = VehicleSpec::parse(&args.vehicle)?;
     let three = policy(&args.policy_3)?;
@@ -100,7 +111,7 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
         settings.gyro_noise_rad_s.is_finite() && (1e-4..=1.0).contains(&settings.gyro_noise_rad_s),
         "--gyro-noise-rad-s must be in [1e-4, 1], as the daemon's config"
     );
-    let specs = system::specs(&believed, &vehicle, args.flights, args.double_share, args.seed)?;
+    let specs = system::specs(&believed, &vehicle, &plan)?;
     let bar = if args.quiet {
         ProgressBar::hidden()
     } else {
@@ -128,11 +139,13 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
     let json = serde_json::to_string(&summary)?;
     let s = &summary;
     println!(
-        "{} flights, vehicle {} (core believes {}): crashed {}/{} single, {}/{} double; {} false verdicts ({} at 4→3) in {} flights; \
+        "{} flights, vehicle {} (core believes {}): crashed {}/{} single, {}/{} double; {} false verdicts ({} at 4→3) in {} flights ({:.2} h on 4 motors, {:.2} h on 3); \
          first loss named median {:.0} ms (max {:.0}), {} missed; second loss median {:.0} ms, {} missed; \
          max error after a single loss median {:.2} m, max {:.2} m",
         s.flights, s.vehicle, s.airframe, s.single_loss_crashes, s.single_loss_flights, s.double_loss_crashes,
         s.double_loss_flights, s.false_verdicts, s.false_verdicts_4to3, s.false_verdict_flights,
+        s.hours_4to3,
+        s.hours_3to2,
         1e3 * s.first_latency_s.median, 1e3 * s.first_latency_s.max, s.first_misses,
         1e3 * s.second_latency_s.median, s.second_misses,
         s.max_error_after_single_loss_m.median, s.max_error_after_single_loss_m.max,

@@ -34,7 +34,12 @@ fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
         two: Some(Box::new(two.clone())),
         ..Policies::default()
     };
-    let specs = system::specs(&paper, &VehicleSpec::Nominal, 6, 0.5, 7101).expect("specs");
+    let plan = system::SystemPlan {
+        flights: 6,
+        seed: 7101,
+        ..Default::default()
+    };
+    let specs = system::specs(&paper, &VehicleSpec::Nominal, &plan).expect("specs");
     let flights: Vec<_> = specs
         .iter()
         .map(|s| system::fly(&paper, &ResidualSettings::SHIPPED, s, &policies).expect("flight"))

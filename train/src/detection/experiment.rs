@@ -9,7 +9,7 @@
 use propguard_core::detect::AlignConfig;
 
 /// The keys of `--experiment`, in the order of its help.
-pub const KEYS: [&str; 7] = [
+pub const KEYS: [&str; 8] = [
     "bridge_ms",
     "bridged_std_scale",
     "identify_yaw",
@@ -17,6 +17,7 @@ pub const KEYS: [&str; 7] = [
     "efficiency_spread",
     "threshold_margin",
     "lstm_margin",
+    "model_uncertainty",
 ];
 
 /// What the experiment switches set; [`Default`] is a run without `--experiment`.
@@ -36,6 +37,9 @@ pub struct Experiments {
     pub threshold_margin: f64,
     /// Fusion: the LSTM's agreement threshold = largest healthy calibration log-odds + this.
     pub lstm_margin: f64,
+    /// The residual model judges with the shipped model uncertainty
+    /// (`ResidualSettings::SHIPPED.uncertainty`), as the daemon does.
+    pub model_uncertainty: bool,
 }
 
 impl Default for Experiments {
@@ -48,6 +52,7 @@ impl Default for Experiments {
             efficiency_spread: 0.05,
             threshold_margin: 1.25,
             lstm_margin: 1.0,
+            model_uncertainty: true,
         }
     }
 }
@@ -69,6 +74,8 @@ pub enum Setting {
     ThresholdMargin(f64),
     /// `lstm_margin`.
     LstmMargin(f64),
+    /// `model_uncertainty`.
+    ModelUncertainty(bool),
 }
 
 impl Setting {
@@ -82,6 +89,7 @@ impl Setting {
             Setting::EfficiencySpread(_) => "efficiency_spread",
             Setting::ThresholdMargin(_) => "threshold_margin",
             Setting::LstmMargin(_) => "lstm_margin",
+            Setting::ModelUncertainty(_) => "model_uncertainty",
         }
     }
 }
@@ -125,6 +133,7 @@ pub fn parse_setting(s: &str) -> Result<Setting, String> {
             .map(Setting::EfficiencySpread),
         "threshold_margin" => number(key, value, |v| v >= 1.0, "a factor ≥ 1").map(Setting::ThresholdMargin),
         "lstm_margin" => number(key, value, |v| v >= 0.0, "log-odds ≥ 0").map(Setting::LstmMargin),
+        "model_uncertainty" => boolean(key, value).map(Setting::ModelUncertainty),
         _ => Err(format!("unknown key `{key}`; known keys: {}", known())),
     }
 }
@@ -147,6 +156,7 @@ impl Experiments {
                 Setting::EfficiencySpread(v) => x.efficiency_spread = v,
                 Setting::ThresholdMargin(v) => x.threshold_margin = v,
                 Setting::LstmMargin(v) => x.lstm_margin = v,
+                Setting::ModelUncertainty(v) => x.model_uncertainty = v,
             }
         }
         Ok(x)
@@ -188,6 +198,11 @@ pub fn help() -> String {
             "fusion: the LSTM's agreement threshold = largest healthy calibration log-odds \
              + this (≥ 0)",
         ),
+        (
+            format!("model_uncertainty={}", d.model_uncertainty),
+            "false: judge with the gyro noise alone, not the shipped model uncertainty \
+             (the detector before 2026-12-23)",
+        ),
     ];
     let mut text = String::from(
         "Experiment switch KEY=VALUE, repeatable (each key at most once); without it, the \
@@ -227,6 +242,7 @@ mod tests {
             "efficiency_spread=0",
             "threshold_margin=1.5",
             " lstm_margin = 0.5 ",
+            "model_uncertainty=false",
         ]
         .iter()
         .map(|s| parse_setting(s).unwrap())
@@ -244,6 +260,7 @@ mod tests {
                 efficiency_spread: 0.0,
                 threshold_margin: 1.5,
                 lstm_margin: 0.5,
+                model_uncertainty: false,
             }
         );
     }
@@ -274,6 +291,7 @@ mod tests {
             "threshold_margin=0.9",
             "lstm_margin=-0.1",
             "lstm_margin=x",
+            "model_uncertainty=0",
         ] {
             let e = parse_setting(bad).unwrap_err();
             let key = bad.split('=').next().unwrap();

@@ -108,6 +108,11 @@ pub struct Scenario {
     /// `inertia_scale` and `true_lag_s` (training data for detectors that
     /// must not take an unfamiliar vehicle for a fault).
     pub vehicle_spread: Option<VehicleSpread>,
+    /// The vehicle flown before the scalings above (`eval detection
+    /// --vehicle`): the nominal airframe, one drawn per flight from its
+    /// envelope (calibration flights draw their own from the calibration
+    /// seed), or a file.
+    pub vehicle: crate::vehicle::VehicleSpec,
     /// The setpoints the built-in FC is given in flight.
     pub setpoints: Setpoints,
     /// How a policy pilot's target is shaped (the daemon's ramp and trim;
@@ -256,7 +261,12 @@ impl Scenario {
     /// and lag mismatch (and the flight's own draw from the vehicle spread)
     /// and the maximum thrust raised by the efficiency spread.
     pub fn true_airframe(&self, seed: u64) -> Airframe {
-        let mut a = self.nominal.clone();
+        // A draw that fails leaves the nominal vehicle; the envelope was
+        // checked when the campaign started (`check_vehicle`).
+        let mut a = self
+            .vehicle
+            .vehicle(&self.nominal, seed, 0)
+            .map_or_else(|_| self.nominal.clone(), |(v, _)| v);
         a.inertia_kg_m2 = a.inertia_kg_m2.map(|i| i * self.inertia_scale);
         if let Some(l) = self.true_lag_s {
             a.motor_time_constant_s = l;
@@ -272,6 +282,11 @@ impl Scenario {
         }
         a.motor_max_thrust_n *= 1.0 + self.efficiency_spread;
         a
+    }
+
+    /// Whether `--vehicle` can be drawn from (an error names the bad envelope).
+    pub fn check_vehicle(&self) -> anyhow::Result<()> {
+        self.vehicle.vehicle(&self.nominal, 0, 0).map(|_| ())
     }
 
     /// The flight specs of a set: `failures` failure flights and enough

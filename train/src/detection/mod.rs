@@ -35,8 +35,12 @@
 //! 0.5 s), `--misalign-ticks N` (command stamps N ticks late; negative
 //! early), `--sample-loss P` (gyro and command samples lost, in bursts),
 //! `--inertia-scale`, `--lag-s` (the real vehicle differs from the
-//! airframe), `--experiment efficiency_spread=F` (±5 % per motor by
-//! default). The other switches of measurements that no default run needs
+//! airframe), `--vehicle envelope|FILE` (a vehicle per flight from the
+//! envelope, the calibration flights' own drawn from the calibration seed),
+//! `--experiment efficiency_spread=F` (±5 % per motor by default). The
+//! residual model judges with the daemon's shipped model uncertainty
+//! (`--experiment model_uncertainty=false`: without). The daemon's own
+//! threshold and debounce, never recalibrated, are `eval system`'s. The other switches of measurements that no default run needs
 //! are keys of `--experiment KEY=VALUE` too ([`experiment`]).
 
 pub mod campaign;
@@ -183,9 +187,15 @@ pub struct DetectionArgs {
     /// Policy ONNX for --regime policy (default onnx/policy_4.onnx or onnx/policy_3.onnx).
     #[arg(long)]
     pub policy: Option<PathBuf>,
-    /// Airframe preset or TOML file.
+    /// Airframe preset or TOML file: what the detector, FC and policy believe.
     #[arg(long, default_value = "paper")]
     pub airframe: String,
+    /// Vehicle the simulator flies: `nominal` (the airframe), `envelope`
+    /// (one drawn per flight; the calibration flights draw theirs from the
+    /// calibration seed, so the threshold is never chosen on the vehicles
+    /// evaluated) or a preset / TOML file.
+    #[arg(long, default_value = "nominal")]
+    pub vehicle: String,
     /// Also write the JSON here (and a PNG beside it).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -370,9 +380,11 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         healthy_flight_s: 60.0,
         paper_step: args.paper_step,
         vehicle_spread: None,
+        vehicle: crate::vehicle::VehicleSpec::parse(&args.vehicle)?,
         setpoints: args.setpoints,
         target_shaping: args.shaping.shaping(),
     };
+    scenario.check_vehicle()?;
     let quiet = args.quiet;
     if args.detector == DetectorArg::Lstm {
         return run_lstm_eval(args, &x, &scenario, calibration_seed, started);
@@ -381,6 +393,9 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     // 1. The model.
     let mut nominal = ResidualModel::from_airframe(&airframe, 0.02, 0.01);
     nominal.rotor_terms = x.rotor_terms;
+    if x.model_uncertainty {
+        nominal.uncertainty = propguard_core::detector::ResidualSettings::SHIPPED.uncertainty;
+    }
     let (model, identification) = match args.model {
         ModelArg::Nominal => (nominal.clone(), serde_json::json!({"model": "nominal"})),
         ModelArg::Identified => {
@@ -633,6 +648,7 @@ fn summarize(
             "sample_loss": scenario.sample_loss,
             "bridge_ms": experiments.bridge_ms,
             "bridged_std_scale": experiments.bridged_std_scale,
+            "vehicle": scenario.vehicle.label(),
             "inertia_scale": scenario.inertia_scale,
             "lag_s": scenario.true_lag_s,
             "efficiency_spread": scenario.efficiency_spread,

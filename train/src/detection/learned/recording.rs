@@ -116,6 +116,7 @@ pub fn default_scenario(
         healthy_flight_s: 60.0,
         paper_step: false,
         vehicle_spread: None,
+        vehicle: crate::vehicle::VehicleSpec::Nominal,
         setpoints: flights::Setpoints::Steps,
         target_shaping: propguard_core::shown_target::TargetShaping::DEFAULT,
     }
@@ -135,6 +136,7 @@ pub fn run_dataset(args: &DatasetArgs, command_line: &str) -> anyhow::Result<()>
     let spread = vehicle_spread(args, airframe.motor_time_constant_s)?;
     let scenario = flights::Scenario {
         vehicle_spread: spread,
+        vehicle: crate::vehicle::VehicleSpec::Nominal,
         setpoints: args.setpoints,
         target_shaping: args.shaping.shaping(),
         ..default_scenario(airframe, stage, pilot)
