@@ -11,6 +11,10 @@
 #   NO_DAEMON=1 scripts/demo-daemon.sh     # the same flight without PropGuard (crashes)
 #   AIRFRAME=airframes/ardupilot_quadx.toml MODELS=onnx/ardupilot_quadx scripts/demo-daemon.sh
 #                                          # another vehicle and its policies
+#   VEHICLE=FILE.toml NOISE=1 scripts/demo-daemon.sh
+#                                          # the SITL flies FILE (the daemon still believes
+#                                          # AIRFRAME) in sensor noise and 2 m/s gusts
+# FAIL_AT (s, default 10), DOUBLE_AFTER (s, default 5), SEED, OUT (folder), PLOT=0.
 #
 # Files: out/demo-daemon/{truth.csv,flight.png,sitl.json,daemon.log,record.jsonl}.
 set -euo pipefail
@@ -21,11 +25,17 @@ SPEED=${SPEED:-5}
 LOCKSTEP_MS=${LOCKSTEP_MS:-200}
 MOTOR=${MOTOR:-1}
 AIRFRAME=${AIRFRAME:-paper}
+VEHICLE=${VEHICLE:-$AIRFRAME}
+FAIL_AT=${FAIL_AT:-10}
+DOUBLE_AFTER=${DOUBLE_AFTER:-5}
+SEED=${SEED:-1}
+disturbances=()
+if [[ -n "${NOISE:-}" ]]; then disturbances=(--noise --wind default); fi
 MODELS=${MODELS:-onnx}
 DURATION=${DURATION:-30}
 PORT=${PORT:-14540}
 GCS_PORT=${GCS_PORT:-14550}
-out=out/demo-daemon
+out=${OUT:-out/demo-daemon}
 mkdir -p "$out"
 
 cargo build --release -p propguard-sitl --bin propguard-sitl -p propguard --bin propguard \
@@ -50,7 +60,7 @@ pids=()
 cleanup() { for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done; }
 trap cleanup EXIT
 
-target/release/propguard-sitl --airframe "$AIRFRAME" --listen "udp:127.0.0.1:$PORT" --also-listen "udp:127.0.0.1:$GCS_PORT" --speed "$SPEED" --lockstep-ms "$LOCKSTEP_MS" \
+target/release/propguard-sitl --airframe "$VEHICLE" --seed "$SEED" "${disturbances[@]}" --listen "udp:127.0.0.1:$PORT" --also-listen "udp:127.0.0.1:$GCS_PORT" --speed "$SPEED" --lockstep-ms "$LOCKSTEP_MS" \
   --allow-failure-injection --log "$out/truth.csv" --duration-s "$DURATION" --exit-on-crash \
   > "$out/sitl.json" 2> "$out/sitl.log" &
 sitl=$!
@@ -63,10 +73,11 @@ if [[ -z "${NO_DAEMON:-}" ]]; then
 fi
 
 # The ground station has its own link (like PX4: 14540 offboard, 14550 GCS).
-MAVLINK20=1 "$py" - "$GCS_PORT" "$MOTOR" "$SPEED" "${DOUBLE:-}" <<'PY'
+MAVLINK20=1 "$py" - "$GCS_PORT" "$MOTOR" "$SPEED" "${DOUBLE:-}" "$FAIL_AT" "$DOUBLE_AFTER" <<'PY'
 import sys, time
 from pymavlink import mavutil
 port, motor, speed, double = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), bool(sys.argv[4])
+fail_at, double_after = float(sys.argv[5]), float(sys.argv[6])
 m = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190)
 
 def say():
@@ -93,10 +104,14 @@ say()
 assert command(mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0, "arm refused"
 assert command(mavutil.mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0) == 0, "takeoff refused"
 print("mission: armed, taking off to 5 m", file=sys.stderr)
+silent = 0
 while True:
     time.sleep(0.2 / speed)
     v = vehicle()
-    if v and v[0] >= 10.0 and v[1] > 4.5:
+    silent = 0 if v else silent + 1
+    if silent >= 10:
+        sys.exit("mission: the vehicle stopped answering before the failure")
+    if v and v[0] >= fail_at and v[1] > 4.5:
         break
 def fail(k):
     m.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_INJECT_FAILURE, 0,
@@ -106,11 +121,16 @@ def fail(k):
 fail(motor)
 print(f"mission: motor {motor} failed at t = {v[0]:.2f} s", file=sys.stderr)
 if double:
-    first = v[0]
+    first, silent = v[0], 0
     while True:
         time.sleep(0.2 / speed)
         v = vehicle()
-        if v and v[0] >= first + 5.0:
+        silent = 0 if v else silent + 1
+        if silent >= 3:
+            # The SITL has stopped (the vehicle crashed, --exit-on-crash).
+            print("mission: the vehicle no longer answers; no second failure", file=sys.stderr)
+            sys.exit(0)
+        if v and v[0] >= first + double_after:
             break
     opposite = {1: 2, 2: 1, 3: 4, 4: 3}[motor]
     fail(opposite)
@@ -173,5 +193,7 @@ print(json.dumps({"faults": [{"t_s": t, "motor": k} for t, k in losses],
                   "latencies_s": latencies,
                   "max_error_after_m": max(errs) if errs else None, "survived": not summary["crashed"]}))
 PY
-target/release/propguard-train flight-plot --truth "$out/truth.csv" --out "$out/flight.png" >&2 \
-  || echo "no plot (see above); the numbers stand" >&2
+if [[ "${PLOT:-1}" != 0 ]]; then
+  target/release/propguard-train flight-plot --truth "$out/truth.csv" --out "$out/flight.png" >&2 \
+    || echo "no plot (see above); the numbers stand" >&2
+fi
