@@ -78,7 +78,7 @@ print(f"{s['flights']} envelope vehicles through MAVLink: crashed {s['single_los
       f"after a single loss, {s['double_loss_crashes']}/{s['double_loss_flights']} after a double; "
       f"{s['false_faults']} false faults; first loss named in {len(lat)} "
       f"(median {1e3 * (s['first_latency_s']['median'] or float('nan')):.0f} ms); "
-      f"max error after a single loss median {s['max_error_after_single_loss_m']['median']} m, "
-      f"max {s['max_error_after_single_loss_m']['max']} m")
+      f"max error after a single loss median {s['max_error_after_single_loss_m']['median'] or float('nan'):.2f} m, "
+      f"max {s['max_error_after_single_loss_m']['max'] or float('nan'):.2f} m")
 print(json.dumps(s))
 PY

@@ -39,8 +39,8 @@ use serde::Serialize;
 use crate::env::default_target;
 use crate::fly::{telemetry_at, vehicle_time};
 
-/// A verdict later than this after a loss is a miss (s).
-pub const DETECT_WITHIN_S: f64 = 1.0;
+/// A verdict later than this after a loss is a miss (s): the detection campaigns' rule.
+pub use crate::detection::flights::DETECT_WITHIN_S;
 /// The position error after recovery is measured from this long after the last loss (s).
 pub const SETTLE_S: f64 = 3.0;
 /// Flight time after the last loss by default (s).
