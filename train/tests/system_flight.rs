@@ -56,3 +56,61 @@ fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
     assert!(summary.first_latency_s.max < 0.1, "{summary:?}");
     assert!(summary.max_error_after_single_loss_m.max < 2.0, "{summary:?}");
 }
+
+/// The protection against false verdicts on a vehicle that is not the preset:
+/// 20 % more mass and inertia and a 10 ms command latency, the core believing
+/// `paper`. As shipped it names no healthy motor and keeps every single-loss
+/// vehicle up; judged with the gyro noise alone (the detector before the
+/// model uncertainty) it switches healthy motors off in most flights.
+#[test]
+fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detector() {
+    let paper = Airframe::paper();
+    let mut heavy = paper.clone();
+    heavy.mass_kg *= 1.2;
+    heavy.inertia_kg_m2 = heavy.inertia_kg_m2.map(|i| i * 1.2);
+    heavy.command_latency_s = 0.01;
+    let vehicle = VehicleSpec::Fixed {
+        name: "heavy".into(),
+        airframe: Box::new(heavy),
+    };
+    let (three, two) = (policy("policy_3.onnx"), policy("policy_2.onnx"));
+    let policies = || Policies {
+        three: Some(Box::new(three.clone())),
+        two: Some(Box::new(two.clone())),
+        ..Policies::default()
+    };
+    let plan = system::SystemPlan {
+        flights: 8,
+        double_share: 0.0,
+        seed: 7401,
+        ..Default::default()
+    };
+    let specs = system::specs(&paper, &vehicle, &plan).expect("specs");
+    let fly_all = |settings: &ResidualSettings| {
+        let flights: Vec<_> = specs
+            .iter()
+            .map(|s| system::fly(&paper, settings, s, &policies).expect("flight"))
+            .collect();
+        system::summarize(&paper, &vehicle, &flights)
+    };
+    let shipped = fly_all(&ResidualSettings::SHIPPED);
+    eprintln!("shipped: {}", serde_json::to_string(&shipped).unwrap());
+    assert_eq!(shipped.false_verdicts, 0, "{shipped:?}");
+    assert_eq!(
+        (shipped.first_misses, shipped.single_loss_crashes),
+        (0, 0),
+        "{shipped:?}"
+    );
+    let bare = fly_all(&ResidualSettings {
+        uncertainty: Default::default(),
+        ..ResidualSettings::SHIPPED
+    });
+    eprintln!(
+        "without the model uncertainty: {}",
+        serde_json::to_string(&bare).unwrap()
+    );
+    assert!(
+        bare.false_verdicts >= 4,
+        "the case no longer tests the protection: {bare:?}"
+    );
+}
