@@ -309,11 +309,7 @@ impl Airframe {
             e.validate().map_err(|e| AirframeError::Envelope(Box::new(e)))?;
         }
         let weight_n = self.mass_kg * crate::frame::GRAVITY_M_S2;
-        let lift_n: f64 = self
-            .motor_thrust_scale
-            .iter()
-            .map(|s| s * self.motor_max_thrust_n)
-            .sum();
+        let lift_n: f64 = self.motor_max_thrusts_n().iter().sum();
         if lift_n <= weight_n {
             return Err(AirframeError::Invalid {
                 field: "motor_max_thrust_n",
