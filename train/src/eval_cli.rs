@@ -11,7 +11,7 @@ use propguard_core::Airframe;
 use propguard_train::plot::{Panel, Series};
 use propguard_train::vehicle::VehicleSpec;
 
-use crate::plot_or_warn;
+use crate::{plot_grid_or_warn, plot_or_warn};
 
 #[derive(Debug, clap::Args)]
 pub(crate) struct TrackingArgs {
@@ -280,20 +280,17 @@ pub(crate) fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
         };
         plot_or_warn(&out.with_extension("png"), &[panel]);
         if !r.by_parameter.is_empty() {
-            let path = out.with_extension("by-parameter.png");
             let title = format!(
                 "failure rate, {} motors (failed {:?}), {} vehicles",
                 r.motors, r.failed, r.runs
             );
-            if let Err(e) = propguard_train::vehicle::plot_breakdown(
-                &path,
+            let panels = propguard_train::vehicle::breakdown_panels(
                 &title,
                 "failure rate (%)",
                 100.0,
                 &r.by_parameter,
-            ) {
-                eprintln!("warning: no plot {}: {e:#}", path.display());
-            }
+            );
+            plot_grid_or_warn(&out.with_extension("by-parameter.png"), &panels, 3);
         }
     }
     println!("{json}");

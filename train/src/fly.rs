@@ -191,13 +191,10 @@ impl CoreFlight {
         f
     }
 
-    /// One control period: feed `telemetry` (one tick's samples, attitude
-    /// last), tick, and return the command that acts from now to the next
-    /// tick: the answer to the previous tick (the first tick's own answer at
-    /// the very start), or `None` while the supervisor has commanded nothing.
-    /// A tick without a command (stale state) leaves the last one held, as
-    /// the SITL holds an override until its timeout.
-    pub fn step(&mut self, telemetry: &[Telemetry]) -> (Option<[f64; MOTOR_COUNT]>, TickOutput) {
+    /// Feed `telemetry` (one tick's samples, attitude last) and tick: the
+    /// supervisor's answer, its events kept in [`CoreFlight::events`]. No
+    /// tick (and an empty answer) while the samples carry no vehicle time.
+    pub fn tick(&mut self, telemetry: &[Telemetry]) -> TickOutput {
         let mut now = None;
         for s in telemetry {
             now = self.supervisor.push(s).or(now);
@@ -207,6 +204,17 @@ impl CoreFlight {
             None => TickOutput::default(),
         };
         self.events.extend(out.events.iter().cloned());
+        out
+    }
+
+    /// One control period: feed `telemetry` (one tick's samples, attitude
+    /// last), tick, and return the command that acts from now to the next
+    /// tick: the answer to the previous tick (the first tick's own answer at
+    /// the very start), or `None` while the supervisor has commanded nothing.
+    /// A tick without a command (stale state) leaves the last one held, as
+    /// the SITL holds an override until its timeout.
+    pub fn step(&mut self, telemetry: &[Telemetry]) -> (Option<[f64; MOTOR_COUNT]>, TickOutput) {
+        let out = self.tick(telemetry);
         let answer = out.command.map(|c| c.map(f64::from));
         let acting = self.held.or(answer);
         if answer.is_some() {

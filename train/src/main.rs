@@ -433,7 +433,12 @@ fn model_meta(args: &ModelMetaArgs) -> anyhow::Result<()> {
 
 /// Plots are for people: a missing font is a warning, the numbers still come out.
 fn plot_or_warn(path: &std::path::Path, panels: &[Panel]) {
-    match line_plots(path, panels) {
+    plot_grid_or_warn(path, panels, 1);
+}
+
+/// [`plot_or_warn`] with `columns` panels to a row.
+fn plot_grid_or_warn(path: &std::path::Path, panels: &[Panel], columns: usize) {
+    match propguard_train::plot::grid_plots(path, panels, columns) {
         Ok(()) => eprintln!("plot: {}", path.display()),
         Err(e) => eprintln!("warning: no plot {}: {e}", path.display()),
     }

@@ -27,7 +27,7 @@ use propguard_core::envelope::VehicleDraw;
 use propguard_core::motors::{Motor, MOTOR_COUNT};
 use propguard_core::policy::Policies;
 use propguard_core::state::Telemetry;
-use propguard_core::supervisor::{Event, Supervisor, SupervisorParams};
+use propguard_core::supervisor::{Event, SupervisorParams};
 use propguard_core::Airframe;
 use propguard_sitl::disturbance::{SensorNoise, WindConfig};
 use propguard_sitl::fc::{Autopilot, PositionSetpoint};
@@ -37,7 +37,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 use crate::env::default_target;
-use crate::fly::{telemetry_at, vehicle_time};
+use crate::fly::{telemetry_at, vehicle_time, CoreFlight, TrainedPolicy};
 
 /// A verdict later than this after a loss is a miss (s): the detection campaigns' rule.
 pub use crate::detection::flights::DETECT_WITHIN_S;
@@ -174,6 +174,16 @@ pub fn specs(
         .collect())
 }
 
+/// The core's policies for `eval system`: three and two motors, a fresh
+/// instance of each per flight.
+pub fn policies(three: TrainedPolicy, two: TrainedPolicy) -> impl Fn() -> Policies + Sync {
+    move || Policies {
+        three: Some(Box::new(three.clone())),
+        two: Some(Box::new(two.clone())),
+        ..Policies::default()
+    }
+}
+
 /// Fly one flight with the daemon's core believing `believed`, its residual
 /// detector built from `settings` (the daemon's: [`ResidualSettings::SHIPPED`]);
 /// `policies` makes the core's policies (three and two motors).
@@ -210,8 +220,8 @@ pub fn fly(
     };
     fc.engage_in_flight(setpoint)?;
     let detector = settings.build(believed, None)?;
-    let mut core = Supervisor::new(
-        believed.clone(),
+    let mut core = CoreFlight::new(
+        believed,
         SupervisorParams::default(),
         Box::new(detector),
         policies(),
@@ -257,32 +267,27 @@ pub fn fly(
             command: acting.map(|c| f64::from(propguard_sitl::physics::sanitize_command(c) as f32)),
             stopped: [false; MOTOR_COUNT],
         };
-        let mut now = None;
-        for s in [status, target, position, outputs, attitude] {
-            now = core.push(&s).or(now);
+        // Unlike `CoreFlight::step`, the FC flies until the first answer, and
+        // the motor outputs the core reads are the ones acting this period.
+        let tick = core.tick(&[status, target, position, outputs, attitude]);
+        if let Some(c) = tick.command {
+            held = Some((c.map(f64::from), t_s));
         }
-        if let Some(now) = now {
-            let tick = core.tick(now);
-            if let Some(c) = tick.command {
-                held = Some((c.map(f64::from), t_s));
-            }
-            for e in &tick.events {
-                match e {
-                    Event::Fault { motor, .. } => {
-                        let health = sim.health();
-                        if health.is_working(*motor) {
-                            out.false_verdicts.push((t_s, motor.number()));
-                        } else if *motor == first && out.first_latency_s.is_none() {
-                            out.first_latency_s = Some(t_s - spec.first.0).filter(|l| *l <= DETECT_WITHIN_S);
-                        } else if let Some(t2) = spec.second_s.filter(|_| *motor == first.opposite()) {
-                            out.second_latency_s = Some(t_s - t2).filter(|l| *l <= DETECT_WITHIN_S);
-                        }
+        for e in &tick.events {
+            match e {
+                Event::Fault { motor, .. } => {
+                    if sim.health().is_working(*motor) {
+                        out.false_verdicts.push((t_s, motor.number()));
+                    } else if *motor == first && out.first_latency_s.is_none() {
+                        out.first_latency_s = Some(t_s - spec.first.0).filter(|l| *l <= DETECT_WITHIN_S);
+                    } else if let Some(t2) = spec.second_s.filter(|_| *motor == first.opposite()) {
+                        out.second_latency_s = Some(t_s - t2).filter(|l| *l <= DETECT_WITHIN_S);
                     }
-                    Event::Engaged { target_ned_m, .. } => {
-                        engaged_target = Some(Vector3::from(*target_ned_m));
-                    }
-                    _ => {}
                 }
+                Event::Engaged { target_ned_m, .. } => {
+                    engaged_target = Some(Vector3::from(*target_ned_m));
+                }
+                _ => {}
             }
         }
         sim.step(&acting);

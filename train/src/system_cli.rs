@@ -4,7 +4,6 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use propguard_core::policy::Policies;
 use propguard_core::Airframe;
 use propguard_train::fly::TrainedPolicy;
 use propguard_train::onnx::PolicyFile;
@@ -77,13 +76,7 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
     plan.validate()?;
     let believed = Airframe::resolve(&args.airframe).map_err(|e| anyhow::anyhow!("--airframe: {e}"))?;
     let vehicle = VehicleSpec::parse(&args.vehicle)?;
-    let three = policy(&args.policy_3)?;
-    let two = policy(&args.policy_2)?;
-    let policies = || Policies {
-        three: Some(Box::new(three.clone())),
-        two: Some(Box::new(two.clone())),
-        ..Policies::default()
-    };
+    let policies = system::policies(policy(&args.policy_3)?, policy(&args.policy_2)?);
     let shipped = propguard_core::detector::ResidualSettings::SHIPPED;
     let settings = propguard_core::detector::ResidualSettings {
         threshold: args.residual_threshold.unwrap_or(shipped.threshold),
@@ -153,17 +146,14 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
     if let Some(out) = &args.out {
         std::fs::write(out, format!("{lines}{json}\n"))?;
         if !s.crashes_by_parameter.is_empty() {
-            let path = out.with_extension("by-parameter.png");
             let title = format!("crash rate, {} flights", s.flights);
-            if let Err(e) = propguard_train::vehicle::plot_breakdown(
-                &path,
+            let panels = propguard_train::vehicle::breakdown_panels(
                 &title,
                 "crashes (%)",
                 100.0,
                 &s.crashes_by_parameter,
-            ) {
-                eprintln!("warning: no plot {}: {e:#}", path.display());
-            }
+            );
+            crate::plot_grid_or_warn(&out.with_extension("by-parameter.png"), &panels, 3);
         }
     }
     println!("{json}");

@@ -168,16 +168,16 @@ pub fn breakdown(
         .collect()
 }
 
-/// A PNG of `by_parameter`: one small panel per parameter, the rate (× `scale`,
+/// The panels of a PNG of `by_parameter` (three to a row,
+/// [`crate::plot::grid_plots`]): one per parameter, the rate (× `scale`,
 /// labelled `y_label`) against the bin centre.
-pub fn plot_breakdown(
-    path: &std::path::Path,
+pub fn breakdown_panels(
     title: &str,
     y_label: &str,
     scale: f64,
     by_parameter: &[ParameterBins],
-) -> anyhow::Result<()> {
-    let panels: Vec<crate::plot::Panel> = by_parameter
+) -> Vec<crate::plot::Panel> {
+    by_parameter
         .iter()
         .map(|p| crate::plot::Panel {
             title: p.parameter.to_string(),
@@ -193,8 +193,7 @@ pub fn plot_breakdown(
                     .collect(),
             }],
         })
-        .collect();
-    crate::plot::grid_plots(path, &panels, 3)
+        .collect()
 }
 
 #[cfg(test)]

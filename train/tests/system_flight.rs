@@ -6,7 +6,6 @@
 use std::sync::Arc;
 
 use propguard_core::detector::ResidualSettings;
-use propguard_core::policy::Policies;
 use propguard_core::Airframe;
 use propguard_train::fly::TrainedPolicy;
 use propguard_train::onnx::PolicyFile;
@@ -28,12 +27,7 @@ fn policy(name: &str) -> TrainedPolicy {
 #[test]
 fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
     let paper = Airframe::paper();
-    let (three, two) = (policy("policy_3.onnx"), policy("policy_2.onnx"));
-    let policies = || Policies {
-        three: Some(Box::new(three.clone())),
-        two: Some(Box::new(two.clone())),
-        ..Policies::default()
-    };
+    let policies = system::policies(policy("policy_3.onnx"), policy("policy_2.onnx"));
     let plan = system::SystemPlan {
         flights: 6,
         seed: 7101,
@@ -73,12 +67,7 @@ fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detecto
         name: "heavy".into(),
         airframe: Box::new(heavy),
     };
-    let (three, two) = (policy("policy_3.onnx"), policy("policy_2.onnx"));
-    let policies = || Policies {
-        three: Some(Box::new(three.clone())),
-        two: Some(Box::new(two.clone())),
-        ..Policies::default()
-    };
+    let policies = system::policies(policy("policy_3.onnx"), policy("policy_2.onnx"));
     let plan = system::SystemPlan {
         flights: 8,
         double_share: 0.0,
