@@ -49,6 +49,7 @@ pub mod experiment;
 pub mod flights;
 pub mod fused;
 pub mod learned;
+mod report;
 pub mod tail;
 
 use std::path::PathBuf;
@@ -63,6 +64,7 @@ use serde::Serialize;
 use campaign::{Choice, Scored, Stats};
 use experiment::Experiments;
 use flights::{LossKind, Pilot, Scenario, StageKind};
+use report::{plot, print_summary, write_result};
 
 /// `--stage`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -480,47 +482,6 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     write_result(args, &result, &scored)
 }
 
-fn print_summary(name: &str, result: &DetectionResult) {
-    let latency = if result.flights == 0 {
-        "no failure flights".to_string()
-    } else {
-        format!(
-            "latency median {:.1} ms, p95 {:.1} ms, max {:.1} ms over {}/{} failures",
-            1e3 * result.latency_s.median,
-            1e3 * result.latency_s.p95,
-            1e3 * result.latency_s.max,
-            result.detected,
-            result.flights,
-        )
-    };
-    println!(
-        "{name} detector {} ({}): {latency}; {} misses, {} wrong motor; {} false alarms in {:.2} healthy h \
-         ({:.3}/h); threshold {:.1} held {} ticks",
-        result.stage,
-        result.regime,
-        result.misses,
-        result.wrong_motor,
-        result.false_alarms,
-        result.healthy_hours,
-        result.false_alarms_per_hour,
-        result.threshold,
-        result.debounce_ticks,
-    );
-}
-
-fn write_result(args: &DetectionArgs, result: &DetectionResult, scored: &[Scored]) -> anyhow::Result<()> {
-    let json = serde_json::to_string(result)?;
-    if let Some(out) = &args.out {
-        if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::create_dir_all(dir)?;
-        }
-        std::fs::write(out, format!("{json}\n")).with_context(|| format!("{}", out.display()))?;
-        plot(&out.with_extension("png"), scored, result.detector);
-    }
-    println!("{json}");
-    Ok(())
-}
-
 #[allow(clippy::too_many_arguments)]
 fn summarize(
     detector: &'static str,
@@ -660,37 +621,6 @@ fn summarize(
         alignment,
         calibration: choice,
         wall_s: started.elapsed().as_secs_f64(),
-    }
-}
-
-/// Detected fraction against latency (a CDF), beside the JSON.
-fn plot(path: &std::path::Path, scored: &[Scored], detector: &str) {
-    let mut l: Vec<f64> = scored
-        .iter()
-        .filter_map(|s| match s.failure {
-            Some((m, Some((n, l)))) if m == n => Some(1e3 * l),
-            _ => None,
-        })
-        .collect();
-    let failures = scored.iter().filter(|s| s.failure.is_some()).count().max(1);
-    l.sort_by(f64::total_cmp);
-    let points: Vec<(f64, f64)> = l
-        .iter()
-        .enumerate()
-        .map(|(i, &v)| (v, (i + 1) as f64 / failures as f64))
-        .collect();
-    let panel = crate::plot::Panel {
-        title: format!("{detector} detector: failures detected within a latency"),
-        x_label: "latency (ms)".into(),
-        y_label: "fraction of failures".into(),
-        series: vec![crate::plot::Series {
-            name: "detected".into(),
-            points,
-        }],
-    };
-    match crate::plot::line_plots(path, &[panel]) {
-        Ok(()) => eprintln!("plot: {}", path.display()),
-        Err(e) => eprintln!("warning: no plot {}: {e}", path.display()),
     }
 }
 
