@@ -354,11 +354,11 @@ fn a_vehicle_spread_gives_each_flight_its_own_vehicle_within_the_ranges() {
     };
     let nominal = Airframe::paper();
     assert_eq!(
-        plain.true_airframe(7).inertia_kg_m2,
+        plain.true_airframe(7).unwrap().inertia_kg_m2,
         nominal.inertia_kg_m2,
         "no spread: the nominal inertia"
     );
-    let vehicles: Vec<Airframe> = (0..200).map(|seed| spread.true_airframe(seed)).collect();
+    let vehicles: Vec<Airframe> = (0..200).map(|seed| spread.true_airframe(seed).unwrap()).collect();
     let scales: Vec<f64> = vehicles
         .iter()
         .map(|a| a.inertia_kg_m2[0] / nominal.inertia_kg_m2[0])
@@ -376,7 +376,7 @@ fn a_vehicle_spread_gives_each_flight_its_own_vehicle_within_the_ranges() {
         .fold((f64::MAX, f64::MIN), |(l, h), &s| (l.min(s), h.max(s)));
     assert!(lo < 0.9 && hi > 1.15, "the range is covered: {lo}..{hi}");
     assert_eq!(
-        spread.true_airframe(3).inertia_kg_m2,
+        spread.true_airframe(3).unwrap().inertia_kg_m2,
         vehicles[3].inertia_kg_m2,
         "a flight's vehicle is its seed's"
     );

@@ -259,14 +259,10 @@ pub struct Tick {
 impl Scenario {
     /// The real vehicle of the flight with `seed`: nominal with the inertia
     /// and lag mismatch (and the flight's own draw from the vehicle spread)
-    /// and the maximum thrust raised by the efficiency spread.
-    pub fn true_airframe(&self, seed: u64) -> Airframe {
-        // A draw that fails leaves the nominal vehicle; the envelope was
-        // checked when the campaign started (`check_vehicle`).
-        let mut a = self
-            .vehicle
-            .vehicle(&self.nominal, seed, 0)
-            .map_or_else(|_| self.nominal.clone(), |(v, _)| v);
+    /// and the maximum thrust raised by the efficiency spread, all applied to
+    /// the `--vehicle` of the seed. An envelope that yields no valid vehicle is an error.
+    pub fn true_airframe(&self, seed: u64) -> anyhow::Result<Airframe> {
+        let (mut a, _) = self.vehicle.vehicle(&self.nominal, seed, 0)?;
         a.inertia_kg_m2 = a.inertia_kg_m2.map(|i| i * self.inertia_scale);
         if let Some(l) = self.true_lag_s {
             a.motor_time_constant_s = l;
@@ -281,12 +277,7 @@ impl Scenario {
             a.motor_time_constant_s = rng.gen_range(lo..=hi);
         }
         a.motor_max_thrust_n *= 1.0 + self.efficiency_spread;
-        a
-    }
-
-    /// Whether `--vehicle` can be drawn from (an error names the bad envelope).
-    pub fn check_vehicle(&self) -> anyhow::Result<()> {
-        self.vehicle.vehicle(&self.nominal, 0, 0).map(|_| ())
+        Ok(a)
     }
 
     /// The flight specs of a set: `failures` failure flights and enough
@@ -352,7 +343,7 @@ impl Scenario {
         mut observe: impl FnMut(&Tick) -> bool,
     ) -> anyhow::Result<()> {
         let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0xF11E);
-        let truth = self.true_airframe(spec.seed);
+        let truth = self.true_airframe(spec.seed)?;
         let spread = self.efficiency_spread;
         let mut failures: Vec<Failure> = Motor::ALL
             .iter()

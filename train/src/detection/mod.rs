@@ -386,7 +386,6 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         setpoints: args.setpoints,
         target_shaping: args.shaping.shaping(),
     };
-    scenario.check_vehicle()?;
     let quiet = args.quiet;
     if args.detector == DetectorArg::Lstm {
         return run_lstm_eval(args, &x, &scenario, calibration_seed, started);
