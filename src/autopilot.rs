@@ -133,6 +133,30 @@ impl MotorCurve {
         Ok(curve)
     }
 
+    /// As recorded in the engagement file: PWM min, PWM max, spin min, spin max, expo.
+    pub fn to_array(self) -> [f64; 5] {
+        [
+            self.pwm_min_us,
+            self.pwm_max_us,
+            self.spin_min,
+            self.spin_max,
+            self.expo,
+        ]
+    }
+
+    /// From [`MotorCurve::to_array`], checked like one read from the parameters.
+    pub fn from_array(a: [f64; 5]) -> Result<MotorCurve, MotorCurveError> {
+        let curve = MotorCurve {
+            pwm_min_us: a[0],
+            pwm_max_us: a[1],
+            spin_min: a[2],
+            spin_max: a[3],
+            expo: a[4],
+        };
+        curve.validate()?;
+        Ok(curve)
+    }
+
     fn validate(&self) -> Result<(), MotorCurveError> {
         let ok = (500.0..2500.0).contains(&self.pwm_min_us)
             && self.pwm_max_us > self.pwm_min_us + 100.0

@@ -433,6 +433,29 @@ impl Default for IdentifyConfig {
     }
 }
 
+/// `[resume]`: the engagement record that lets a restarted daemon fly on
+/// (`propguard_core::resume`).
+#[derive(Debug, Clone, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ResumeConfig {
+    /// Where each engagement is recorded, and read at start (none: a
+    /// restarted daemon starts afresh). Best on tmpfs (`/run/propguard`,
+    /// the unit's `RuntimeDirectory=`): it is written before the first
+    /// command, so a slow disk would delay the takeover.
+    pub file: Option<PathBuf>,
+    /// A record last written longer ago than this (wall time) is stale.
+    pub max_age_ms: u64,
+}
+
+impl Default for ResumeConfig {
+    fn default() -> Self {
+        ResumeConfig {
+            file: None,
+            max_age_ms: 5000,
+        }
+    }
+}
+
 /// `[log]`.
 #[derive(Debug, Clone, Deserialize, Serialize)]
 #[serde(deny_unknown_fields, default)]
@@ -466,6 +489,8 @@ pub struct FileConfig {
     pub supervisor: SupervisorConfig,
     /// `[identify]`.
     pub identify: IdentifyConfig,
+    /// `[resume]`.
+    pub resume: ResumeConfig,
     /// `[log]`.
     pub log: LogConfig,
 }
@@ -487,6 +512,8 @@ pub struct Config {
     pub supervisor: SupervisorConfig,
     /// `[identify]`.
     pub identify: IdentifyConfig,
+    /// `[resume]`.
+    pub resume: ResumeConfig,
     /// `[log]`.
     pub log: LogConfig,
 }
@@ -675,17 +702,24 @@ impl FileConfig {
                 ),
             ));
         }
-        if let Some(f) = &self.identify.file {
+        for (field, file) in [
+            ("identify.file", &self.identify.file),
+            ("resume.file", &self.resume.file),
+        ] {
+            let Some(f) = file else { continue };
             let parent = f
                 .parent()
                 .filter(|p| !p.as_os_str().is_empty())
                 .unwrap_or(Path::new("."));
             if !parent.is_dir() || f.is_dir() {
                 return Err(ConfigError::new(
-                    "identify.file",
+                    field,
                     format!("{}: not a file in an existing folder", f.display()),
                 ));
             }
+        }
+        if !(100..=60_000).contains(&self.resume.max_age_ms) {
+            return Err(ConfigError::new("resume.max_age_ms", "must be 100..=60000"));
         }
         Ok(Config {
             airframe,
@@ -695,6 +729,7 @@ impl FileConfig {
             models: self.models,
             supervisor: self.supervisor,
             identify: self.identify,
+            resume: self.resume,
             log: self.log,
         })
     }

@@ -42,12 +42,14 @@ use std::io::Write;
 use std::time::Duration;
 
 use propguard_core::detect::{Identified, VehicleTime};
+use propguard_core::resume::SavedEngagement;
 use propguard_core::supervisor::{Event, Supervisor};
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
 
 use crate::actuator::ActuatorBackend;
 use crate::autopilot::Autopilot;
+use crate::engagement_file::{unix_ms_now, EngagementFile};
 use crate::link::{LinkCounts, MavLink, Transport};
 use crate::model_file::ModelFile;
 use crate::notify::Notifier;
@@ -96,6 +98,10 @@ pub struct LoopConfig {
     pub pwm_range_us: (f64, f64),
     /// Where an identified residual model is saved (none: not kept).
     pub model_file: Option<ModelFile>,
+    /// Where each engagement is recorded (none: not kept).
+    pub engagement_file: Option<EngagementFile>,
+    /// ArduPilot's motor curve from the previous process's engagement record.
+    pub motor_curve: Option<crate::autopilot::MotorCurve>,
 }
 
 /// Run the loop until `shutdown`: the [`Session`] decides, this loop moves
@@ -111,12 +117,14 @@ pub async fn run_loop<T: Transport>(
 ) -> std::io::Result<RunReport> {
     let watchdog = notifier.as_ref().and_then(Notifier::watchdog_interval);
     let model_file = config.model_file.clone();
+    let engagement_file = config.engagement_file.clone();
     let mut session = Session::new(core, actuator, config, link.autopilot(), watchdog, Instant::now());
     let mut io = Io {
         link,
         record,
         notifier,
         model_file,
+        engagement_file,
         commands_sent: 0,
     };
     let mut out = Vec::new();
@@ -147,6 +155,7 @@ struct Io<T: Transport> {
     record: Record,
     notifier: Option<Notifier>,
     model_file: Option<ModelFile>,
+    engagement_file: Option<EngagementFile>,
     commands_sent: u64,
 }
 
@@ -177,6 +186,28 @@ impl<T: Transport> Io<T> {
                 Output::Record(line) => {
                     if let Some(r) = self.record.as_mut() {
                         let _ = writeln!(r, "{line}");
+                    }
+                }
+                Output::SaveEngagement {
+                    engagement,
+                    autopilot,
+                    motor_curve,
+                } => {
+                    if let Some(f) = self.engagement_file.as_ref() {
+                        let mut saved =
+                            SavedEngagement::new(&engagement, &f.airframe, f.autopilot_ids, unix_ms_now());
+                        saved.autopilot = autopilot.map(|a| a.name().to_string());
+                        saved.motor_curve = motor_curve.map(|c| c.to_array());
+                        if let Err(e) = f.save(&saved) {
+                            tracing::warn!(path = %f.path.display(), error = %e, "engagement record not written");
+                        }
+                    }
+                }
+                Output::ClearEngagement => {
+                    if let Some(f) = self.engagement_file.as_ref() {
+                        if let Err(e) = f.clear() {
+                            tracing::warn!(path = %f.path.display(), error = %e, "engagement record not removed");
+                        }
                     }
                 }
                 Output::Save(identified) => {
@@ -236,6 +267,21 @@ pub fn log_event(e: &Event) {
             t_s = t.as_secs_f64(),
             reason = reason.as_str(),
             "stopped overriding: the autopilot has the motors"
+        ),
+        Event::Resumed { t, health, gap_s } => tracing::warn!(
+            event = "resumed",
+            t_s = t.as_secs_f64(),
+            motors = health.working_count(),
+            health_mask = health.mask(),
+            gap_ms = gap_s * 1e3,
+            "restarted while engaged: flying {} motors again",
+            health.working_count()
+        ),
+        Event::ResumeRefused { t, reason } => tracing::warn!(
+            event = "resume_refused",
+            t_s = t.as_secs_f64(),
+            reason = %reason,
+            "engagement record not resumed: {reason}"
         ),
         Event::Stale { t, what } => tracing::warn!(
             event = "stale",

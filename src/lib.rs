@@ -14,6 +14,7 @@ pub mod cli;
 pub mod config;
 pub mod daemon;
 pub mod detector_model;
+pub mod engagement_file;
 pub mod link;
 pub mod model_file;
 pub mod notify;
@@ -235,6 +236,65 @@ pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
     })
 }
 
+/// Where this daemon records its engagements, if anywhere.
+pub fn engagement_file(config: &Config) -> Option<engagement_file::EngagementFile> {
+    let l = &config.link;
+    Some(engagement_file::EngagementFile {
+        path: config.resume.file.clone()?,
+        airframe: config.airframe.name.clone(),
+        autopilot_ids: [l.autopilot_system_id, l.autopilot_component_id],
+        max_age: Duration::from_millis(config.resume.max_age_ms),
+    })
+}
+
+/// The engagement a previous process recorded in `file`, with the autopilot
+/// and ArduPilot motor curve it knew, if it may be flown on; a record that
+/// may not is reported and removed.
+fn resume_from(
+    file: &engagement_file::EngagementFile,
+) -> Option<(
+    propguard_core::resume::Engagement,
+    Option<autopilot::Autopilot>,
+    Option<autopilot::MotorCurve>,
+)> {
+    let refuse = |reason: &dyn std::fmt::Display| {
+        tracing::warn!(event = "resume_refused", reason = %reason, "engagement record not resumed: {reason}");
+        if let Err(e) = file.clear() {
+            tracing::warn!(path = %file.path.display(), error = %e, "engagement record not removed");
+        }
+    };
+    let saved = match file.load(engagement_file::unix_ms_now()) {
+        Ok(Some(saved)) => saved,
+        Ok(None) => return None,
+        Err(e) => {
+            refuse(&e);
+            return None;
+        }
+    };
+    let autopilot = match saved.autopilot.as_deref().map(config::parse_autopilot) {
+        None => None,
+        Some(Ok(a)) => a,
+        Some(Err(e)) => {
+            refuse(&format!("{}: autopilot {e}", file.path.display()));
+            return None;
+        }
+    };
+    let curve = match saved.motor_curve.map(autopilot::MotorCurve::from_array) {
+        None => None,
+        Some(Ok(c)) => Some(c),
+        Some(Err(e)) => {
+            refuse(&format!("{}: {e}", file.path.display()));
+            return None;
+        }
+    };
+    // Parsed: its fields are in range.
+    let engagement = saved.engagement().ok()?;
+    tracing::warn!(event = "resume_pending", path = %file.path.display(), health_mask = engagement.health.mask(),
+        recorded_t_s = engagement.t.as_secs_f64(), age_ms = engagement_file::unix_ms_now().saturating_sub(saved.written_unix_ms),
+        "a previous process was flying this vehicle: resuming at the first fresh telemetry");
+    Some((engagement, autopilot, curve))
+}
+
 /// The LSTM detectors of `models.dir`: 4→3, and with `three_to_two` the
 /// 3→2 one (`detector = "lstm"` is refused at config validation without
 /// `detector_3to2.onnx`: it would fly with no 3→2 detection at all).
@@ -335,7 +395,7 @@ pub async fn serve<T: link::Transport>(
 /// The loop of [`run`] and [`serve`] with its supervisor built.
 async fn serve_supervisor<T: link::Transport>(
     config: &Config,
-    core: Supervisor,
+    mut core: Supervisor,
     transport: T,
     notifier: Option<notify::Notifier>,
     shutdown: CancellationToken,
@@ -365,13 +425,21 @@ async fn serve_supervisor<T: link::Transport>(
         ))),
         None => None,
     };
+    let engagement_file = engagement_file(config);
+    let resumed = engagement_file.as_ref().and_then(resume_from);
+    if let Some((engagement, ..)) = &resumed {
+        core.resume(*engagement);
+    }
+    let (recorded_autopilot, motor_curve) = resumed.map_or((None, None), |r| (r.1, r.2));
     let loop_config = daemon::LoopConfig {
         stream_hz: l.stream_hz,
         reclaim_after: Duration::from_millis(l.reclaim_after_ms),
         link_timeout: Duration::from_millis(l.link_timeout_ms),
-        autopilot: l.autopilot,
+        autopilot: l.autopilot.or(recorded_autopilot),
         pwm_range_us: (l.pwm_min_us, l.pwm_max_us),
         model_file: model_file(config),
+        engagement_file,
+        motor_curve,
     };
     let report = daemon::run_loop(
         mav,

@@ -13,6 +13,7 @@ use std::time::Duration;
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::MessageData;
 use propguard_core::detect::{Identified, VehicleTime};
+use propguard_core::resume::Engagement;
 use propguard_core::supervisor::{Event, Mode, Supervisor};
 use tokio::time::Instant;
 
@@ -53,7 +54,21 @@ pub enum Output {
     Record(serde_json::Value),
     /// Save this identified residual model (`identify.file`).
     Save(Identified),
+    /// Record this engagement (`resume.file`), before anything after it is sent.
+    SaveEngagement {
+        /// What the core flies.
+        engagement: Engagement,
+        /// The autopilot, if known.
+        autopilot: Option<Autopilot>,
+        /// ArduPilot's motor curve, once read.
+        motor_curve: Option<MotorCurve>,
+    },
+    /// Remove the engagement record: the motors are handed back for good.
+    ClearEngagement,
 }
+
+/// Vehicle time between two writes of the engagement record while engaged (s).
+const SAVE_ENGAGEMENT_EVERY_S: f64 = 0.2;
 
 /// The daemon's protocol state between the link and the decision core.
 #[derive(Debug)]
@@ -80,6 +95,8 @@ pub struct Session {
     outputs: OutputDecoder,
     params: std::collections::BTreeMap<String, f64>,
     curve_error_said: bool,
+    /// Vehicle time of the last engagement record written.
+    engagement_saved: Option<VehicleTime>,
 }
 
 impl Session {
@@ -94,7 +111,13 @@ impl Session {
         now: Instant,
     ) -> Session {
         let known = config.autopilot;
-        let outputs = OutputDecoder::new(config.pwm_range_us);
+        let mut outputs = OutputDecoder::new(config.pwm_range_us);
+        let mut actuator = actuator;
+        if let Some(curve) = config.motor_curve {
+            // From the engagement record of the daemon before this one: command at once.
+            outputs.units = Some(OutputUnits::ArduPilot(curve));
+            actuator = Box::new(ArduPilotBridge::new(curve));
+        }
         Session {
             core,
             actuator,
@@ -120,6 +143,7 @@ impl Session {
             outputs,
             params: Default::default(),
             curve_error_said: false,
+            engagement_saved: None,
             config,
         }
     }
@@ -349,6 +373,23 @@ impl Session {
             out.push(Output::Save(identified.clone()));
             self.report.identified = Some(identified);
         }
+        if let Some(engagement) = tick.engagement {
+            let new = tick.events.iter().any(|e| matches!(e, Event::Engaged { .. }));
+            let due = self
+                .engagement_saved
+                .is_none_or(|t| now.secs_since(t) >= SAVE_ENGAGEMENT_EVERY_S);
+            if new || due {
+                out.push(Output::SaveEngagement {
+                    engagement,
+                    autopilot: self.autopilot_known,
+                    motor_curve: match self.outputs.units {
+                        Some(OutputUnits::ArduPilot(curve)) => Some(curve),
+                        _ => None,
+                    },
+                });
+                self.engagement_saved = Some(now);
+            }
+        }
         if let Some(c) = tick.command {
             match self.actuator.message(&c, self.autopilot, now.as_us()) {
                 Some(m) => out.push(Output::Command(m)),
@@ -372,6 +413,10 @@ impl Session {
     /// Log, record, announce (STATUSTEXT) and keep each event.
     fn emit(&mut self, events: Vec<Event>, out: &mut Vec<Output>) {
         for e in events {
+            if matches!(e, Event::Released { .. } | Event::ResumeRefused { .. }) {
+                out.push(Output::ClearEngagement);
+                self.engagement_saved = None;
+            }
             log_event(&e);
             out.push(Output::Record(serde_json::json!({"event": format!("{e:?}")})));
             let (severity, text) = e.statustext();
@@ -427,6 +472,8 @@ mod tests {
             autopilot: Some(Autopilot::Px4),
             pwm_range_us: (1000.0, 2000.0),
             model_file: None,
+            engagement_file: None,
+            motor_curve: None,
         };
         Session::new(
             core,

@@ -278,6 +278,8 @@ fn loop_config() -> LoopConfig {
         autopilot: Some(Autopilot::Px4),
         pwm_range_us: (1000.0, 2000.0),
         model_file: None,
+        engagement_file: None,
+        motor_curve: None,
     }
 }
 

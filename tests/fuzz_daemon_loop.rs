@@ -437,6 +437,8 @@ fn target_daemon_loop(cases: u32, random: bool) -> Outcome {
             autopilot: Some(Autopilot::Px4),
             pwm_range_us: (1000.0, 2000.0),
             model_file: None,
+            engagement_file: None,
+            motor_curve: None,
         };
         let report = rt().block_on(async {
             tokio::time::timeout(

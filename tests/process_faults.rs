@@ -16,140 +16,30 @@
 mod common;
 #[path = "common/flight.rs"]
 mod flight;
+#[path = "common/process.rs"]
+mod process;
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::Duration;
+use std::path::PathBuf;
 
-use mavlink::dialects::ardupilotmega::MavMessage;
+use process::{events, finish, runtime, signal, start_daemon, tempdir, Mission};
 use propguard_core::motors::Motor;
-use propguard_core::Airframe;
-use propguard_sitl::server::client::{status_text, GroundStation};
-use propguard_sitl::server::{LinkAddress, ServerConfig, ServerThread, Speed, Summary};
-use propguard_sitl::{Failure, SimConfig};
+use propguard_sitl::server::Summary;
+use propguard_sitl::Failure;
 
 const SPEED: f64 = 2.0;
 
-fn sitl(failures: Vec<Failure>, duration_s: f64) -> ServerThread {
-    let mut sim = SimConfig::new(Airframe::paper());
-    sim.failures = failures;
-    let mut config = ServerConfig::new(LinkAddress::Listen(([127, 0, 0, 1], 0).into()), sim);
-    config.speed = Speed::Factor(SPEED);
-    config.lockstep = Some(Duration::from_millis(50));
-    config.duration_s = Some(duration_s);
-    config
-        .extra_links
-        .push(LinkAddress::Listen(([127, 0, 0, 1], 0).into()));
-    ServerThread::spawn(config).expect("sitl")
-}
-
-/// Start `propguard run` against `sitl`; its log (JSON lines) goes to `log`.
-fn start_daemon(sitl: std::net::SocketAddr, dir: &Path, name: &str) -> (Child, PathBuf) {
-    let config = dir.join(format!("{name}.toml"));
-    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("onnx");
-    std::fs::write(
-        &config,
-        format!(
-            "[link]\nconnect = \"udp:{sitl}\"\nreclaim_after_ms = 3\n[models]\ndir = {:?}\n[log]\nformat = \"json\"\n",
-            models.display().to_string()
-        ),
+fn sitl(failures: Vec<Failure>, duration_s: f64) -> propguard_sitl::server::ServerThread {
+    process::sitl(
+        SPEED,
+        Some(std::time::Duration::from_millis(50)),
+        failures,
+        duration_s,
     )
-    .unwrap();
-    let log = dir.join(format!("{name}.log"));
-    let child = Command::new(env!("CARGO_BIN_EXE_propguard"))
-        .args(["run", "--config"])
-        .arg(&config)
-        .stdout(Stdio::null())
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .expect("propguard starts");
-    (child, log)
-}
-
-fn signal(child: &Child, sig: &str) {
-    let ok = Command::new("kill")
-        .args([&format!("-{sig}"), &child.id().to_string()])
-        .status()
-        .expect("kill runs")
-        .success();
-    assert!(ok, "kill -{sig} failed");
-}
-
-/// Events (`fields.event`) in a daemon's JSON log.
-fn events(log: &Path) -> Vec<String> {
-    std::fs::read_to_string(log)
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .filter_map(|v| v["fields"]["event"].as_str().map(str::to_string))
-        .collect()
-}
-
-struct Mission {
-    gcs: GroundStation,
-    /// Every STATUSTEXT seen: (vehicle time of the newest telemetry, text).
-    texts: Vec<(f64, String)>,
-    t_s: f64,
-}
-
-impl Mission {
-    async fn take_off(addr: std::net::SocketAddr) -> Mission {
-        let mut gcs = GroundStation::connect(addr).await.expect("gcs");
-        flight::arm_and_take_off(&mut gcs).await;
-        Mission {
-            gcs,
-            texts: Vec::new(),
-            t_s: 0.0,
-        }
-    }
-
-    /// Read until vehicle time `t_s`, keeping the texts.
-    async fn until(&mut self, t_s: f64) {
-        let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(t_s / SPEED * 3.0 + 20.0);
-        while self.t_s < t_s {
-            assert!(
-                tokio::time::Instant::now() < deadline,
-                "vehicle time stuck at {} s",
-                self.t_s
-            );
-            let Some(m) = self
-                .gcs
-                .wait_for(Duration::from_millis(500), |m| Some(m.clone()))
-                .await
-            else {
-                let _ = self.gcs.heartbeat().await;
-                continue;
-            };
-            match &m {
-                MavMessage::LOCAL_POSITION_NED(d) => self.t_s = f64::from(d.time_boot_ms) / 1e3,
-                _ => {
-                    if let Some((_, text)) = status_text(&m) {
-                        self.texts.push((self.t_s, text));
-                    }
-                }
-            }
-        }
-    }
-
-    fn text(&self, part: &str) -> Option<&(f64, String)> {
-        self.texts.iter().find(|(_, t)| t.contains(part))
-    }
-}
-
-fn runtime() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
 }
 
 fn override_timeout_ms(text: &str) -> Option<f64> {
     let inner = text.split('(').nth(1)?.split(" ms").next()?;
     inner.trim().parse().ok()
-}
-
-fn finish(server: ServerThread) -> Summary {
-    server.stop().expect("sitl summary")
 }
 
 /// `motor` fails at 10 s, the daemon takes over, and gets `sig` at 12 s:
@@ -172,7 +62,7 @@ fn signal_while_engaged(motor: Motor, sig: &str) -> Signalled {
     let server = sitl(vec![failure], 30.0);
     let (mut daemon, log) = start_daemon(server.local_addr(), &dir, "daemon");
     let mission = runtime().block_on(async {
-        let mut m = Mission::take_off(server.local_addrs()[1]).await;
+        let mut m = Mission::take_off(server.local_addrs()[1], SPEED).await;
         m.until(12.0).await;
         signal(&daemon, sig);
         m.until(14.0).await;
@@ -234,7 +124,7 @@ fn a_daemon_restarted_after_sigkill_monitors_again_without_a_takeover() {
     let (mut first, first_log) = start_daemon(server.local_addr(), &dir, "first");
     let mut second = None;
     let mission = runtime().block_on(async {
-        let mut m = Mission::take_off(server.local_addrs()[1]).await;
+        let mut m = Mission::take_off(server.local_addrs()[1], SPEED).await;
         m.until(10.0).await;
         signal(&first, "KILL");
         m.until(12.0).await;
@@ -293,10 +183,4 @@ fn sigterm_while_engaged_releases_says_so_and_exits_cleanly() {
     assert!(age_ms <= 110.0 + 1e-9, "handback after {age_ms} ms");
     assert_eq!(summary.vehicle.overrides.timeouts, 1);
     let _ = std::fs::remove_dir_all(dir);
-}
-
-fn tempdir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("propguard-process-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
 }

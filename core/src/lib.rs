@@ -24,6 +24,7 @@ pub mod identification;
 pub mod motors;
 pub mod observation;
 pub mod policy;
+pub mod resume;
 pub mod shown_target;
 pub mod state;
 pub mod supervisor;

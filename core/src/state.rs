@@ -142,8 +142,8 @@ pub struct StateAssembler {
     pub pending_gyro: Option<(VehicleTime, [f64; 3])>,
     /// The autopilot's latest position target.
     pub position_target: Option<Vector3<f64>>,
-    /// Armed, as last reported.
-    pub armed: bool,
+    /// Armed, as last reported (None: never reported).
+    pub armed: Option<bool>,
     /// In the air, as last reported (None: never reported).
     pub in_air: Option<bool>,
     /// Samples dropped for NaN/inf.
@@ -164,7 +164,7 @@ impl StateAssembler {
             stopped_since: [None; MOTOR_COUNT],
             pending_gyro: None,
             position_target: None,
-            armed: false,
+            armed: None,
             in_air: None,
             rejected_non_finite: 0,
             rejected_bad_time: 0,
@@ -220,8 +220,8 @@ impl StateAssembler {
                 self.position_target = Some(Vector3::from(position_ned_m));
             }
             Telemetry::Status { armed, in_air } => {
-                if let Some(a) = armed {
-                    self.armed = a;
+                if armed.is_some() {
+                    self.armed = armed;
                 }
                 if in_air.is_some() {
                     self.in_air = in_air;
@@ -253,7 +253,13 @@ impl StateAssembler {
     /// Whether the vehicle is in the air: armed, reported in the air (when
     /// the autopilot reports it), and above `min_height_m`.
     pub fn airborne(&self, state: &VehicleState, min_height_m: f64) -> bool {
-        self.armed && self.in_air.unwrap_or(true) && -state.position_ned_m.z > min_height_m
+        self.armed == Some(true) && self.in_air.unwrap_or(true) && -state.position_ned_m.z > min_height_m
+    }
+
+    /// Whether the vehicle may be in the air: above `min_height_m` and not
+    /// reported disarmed or landed (a daemon just started has heard neither).
+    pub fn not_known_landed(&self, state: &VehicleState, min_height_m: f64) -> bool {
+        self.armed != Some(false) && self.in_air != Some(false) && -state.position_ned_m.z > min_height_m
     }
 }
 

@@ -28,6 +28,7 @@ use crate::detector::{DetectorInput, FaultDetector};
 use crate::motors::{Motor, MotorHealth, MOTOR_COUNT};
 use crate::observation::ObservationV1;
 use crate::policy::{self, Policies, StepError};
+use crate::resume::{Engagement, ResumeRefusal};
 use crate::shown_target::{ShownTarget, TargetShaping};
 use crate::state::{Staleness, StateAssembler, Telemetry, VehicleState};
 use crate::Airframe;
@@ -229,6 +230,22 @@ pub enum Event {
         /// Why.
         reason: String,
     },
+    /// A restarted daemon took the motors back from a previous process's record.
+    Resumed {
+        /// When.
+        t: VehicleTime,
+        /// Motors flown.
+        health: MotorHealth,
+        /// Vehicle time since the record (s).
+        gap_s: f64,
+    },
+    /// A previous process's record was not resumed.
+    ResumeRefused {
+        /// When.
+        t: VehicleTime,
+        /// Why.
+        reason: ResumeRefusal,
+    },
     /// State went stale while engaged: no command until it is fresh again.
     Stale {
         /// When.
@@ -260,6 +277,15 @@ impl Event {
             ),
             Event::Unserved { health, .. } => (2, format!("PropGuard: no policy for {health}")),
             Event::Released { reason, .. } => (2, format!("PropGuard: released motors: {reason}")),
+            Event::Resumed { health, gap_s, .. } => (
+                2,
+                format!(
+                    "PropGuard: restarted, flying {} motors again ({health}, {:.0} ms)",
+                    health.working_count(),
+                    gap_s * 1e3
+                ),
+            ),
+            Event::ResumeRefused { reason, .. } => (4, format!("PropGuard: record not resumed: {reason}")),
             Event::Stale { what, .. } => (4, format!("PropGuard: stale {what:?}, not commanding")),
         }
     }
@@ -276,6 +302,8 @@ pub struct TickOutput {
     pub verdict: Option<Verdict>,
     /// A residual model identified in flight and now in use (to log and save).
     pub identified: Option<Identified>,
+    /// While flying a lost motor: what a restarted daemon needs to fly on.
+    pub engagement: Option<Engagement>,
 }
 
 /// The decision core: the one object the daemon and every evaluation step.
@@ -299,6 +327,10 @@ pub struct Supervisor {
     landed: bool,
     /// [`Supervisor::assume_lost`]: engage at the next fresh tick.
     engage_pending: bool,
+    /// [`Supervisor::resume`]: checked and flown at the next fresh tick.
+    resume_pending: Option<Engagement>,
+    /// The first motor confirmed lost.
+    first_failed: Option<Motor>,
     /// Confirmed faults so far.
     pub faults: Vec<Event>,
     /// Ticks run.
@@ -329,6 +361,8 @@ impl Supervisor {
             stale_reported: false,
             landed: false,
             engage_pending: false,
+            resume_pending: None,
+            first_failed: None,
             faults: Vec::new(),
             ticks: 0,
             stale_ticks: 0,
@@ -364,10 +398,42 @@ impl Supervisor {
         if let Some(first) = health.failed().next() {
             if self.health == MotorHealth::ALL_WORKING {
                 self.detector.enter_three_to_two(first);
+                self.first_failed = Some(first);
             }
         }
         self.health = health;
         self.engage_pending = true;
+    }
+
+    /// Fly on from `engagement`, a previous process's record: at the next
+    /// fresh tick the state is checked against it ([`Engagement::check`])
+    /// and the core engages at once with its lost motors and target
+    /// ([`Event::Resumed`]), or goes on monitoring ([`Event::ResumeRefused`]).
+    pub fn resume(&mut self, engagement: Engagement) {
+        self.resume_pending = Some(engagement);
+    }
+
+    /// The record's checks, and the engagement if they pass.
+    fn try_resume(&mut self, e: Engagement, state: &VehicleState, airborne: bool, events: &mut Vec<Event>) {
+        let checked = if self.config.engage == EngageMode::Never {
+            Err(ResumeRefusal::EngageNever)
+        } else {
+            e.check(state, airborne)
+        };
+        if let Err(reason) = checked {
+            events.push(Event::ResumeRefused { t: state.t, reason });
+            return;
+        }
+        self.detector.enter_three_to_two(e.first_failed);
+        self.first_failed = Some(e.first_failed);
+        self.health = e.health;
+        events.push(Event::Resumed {
+            t: state.t,
+            health: e.health,
+            gap_s: state.t.secs_since(e.t),
+        });
+        let target = (Vector3::from(e.target_ned_m), e.target_since);
+        self.engage_with(e.health, state, Some(target), events);
     }
 
     /// Take one telemetry sample; returns the vehicle time of a new attitude (time to tick).
@@ -428,6 +494,11 @@ impl Supervisor {
             ))
             .filter(ObservationV1::is_finite),
         };
+        if let Some(e) = self.resume_pending.take() {
+            // A process just started has not heard the autopilot's armed and landed state yet.
+            let may_fly = self.assembler.not_known_landed(&state, MIN_DETECT_HEIGHT_M);
+            self.try_resume(e, &state, may_fly, &mut out.events);
+        }
         let verdict = self.detector.update(&input, now);
         out.verdict = Some(verdict);
         out.identified = self.detector.take_identified();
@@ -461,6 +532,7 @@ impl Supervisor {
                 Err(reason) => out.events.extend(self.release(now, &reason.to_string())),
             }
         }
+        out.engagement = self.engagement(&state).filter(|_| out.command.is_some());
         self.faults.extend(
             out.events
                 .iter()
@@ -521,6 +593,7 @@ impl Supervisor {
         });
         if self.health == MotorHealth::ALL_WORKING {
             self.detector.enter_three_to_two(motor);
+            self.first_failed = Some(motor);
         }
         self.health = self.health.with_failed(motor);
         if self.config.engage != EngageMode::Never {
@@ -528,15 +601,43 @@ impl Supervisor {
         }
     }
 
+    /// What a restarted daemon needs to fly on from `state`, while flying a lost motor.
+    fn engagement(&self, state: &VehicleState) -> Option<Engagement> {
+        let Mode::Engaged { health, .. } = self.mode else {
+            return None;
+        };
+        let (first_failed, (target, since)) = (self.first_failed?, self.target?);
+        (health != MotorHealth::ALL_WORKING).then_some(Engagement {
+            health,
+            first_failed,
+            target_ned_m: target.into(),
+            target_since: since,
+            t: state.t,
+            rate_body_rad_s: state.rate_body_rad_s.into(),
+            position_ned_m: state.position_ned_m.into(),
+        })
+    }
+
     fn engage(&mut self, health: MotorHealth, state: &VehicleState, events: &mut Vec<Event>) {
+        self.engage_with(health, state, None, events);
+    }
+
+    /// Engage `health`, holding `target` (NED m, since when) if given, else a new one.
+    fn engage_with(
+        &mut self,
+        health: MotorHealth,
+        state: &VehicleState,
+        target: Option<(Vector3<f64>, VehicleTime)>,
+        events: &mut Vec<Event>,
+    ) {
         let map = self
             .policies
             .get_mut(health.working_count())
             .map(|p| p.info().action_map(&self.airframe, health));
         match map {
             Some(Ok(map)) => {
-                let target = self.choose_target(state, true);
-                self.target = Some((target, state.t));
+                let (target, since) = target.unwrap_or((self.choose_target(state, true), state.t));
+                self.target = Some((target, since));
                 // A new policy: a new sag to trim, and its target as it is.
                 self.shown = (
                     ShownTarget::new(&self.config.shaping, health.working_count()),

@@ -633,3 +633,106 @@ fn the_target_trim_shows_the_policy_its_integrated_height_error_and_is_off_at_ze
         "the shift grows monotonically"
     );
 }
+
+/// Hover telemetry at `ms`, 5 m up, spinning at `yaw_rate_rad_s`.
+fn feed_spinning(c: &mut Supervisor, ms: u64, yaw_rate_rad_s: f64) -> VehicleTime {
+    let t = VehicleTime::from_ms(ms);
+    let tick = c.push(&Telemetry::Attitude {
+        t,
+        q_wxyz: [1.0, 0.0, 0.0, 0.0],
+        rate_body_rad_s: [0.0, 0.0, yaw_rate_rad_s],
+    });
+    c.push(&Telemetry::Position {
+        t,
+        position_ned_m: [0.0, 0.0, -5.0],
+        velocity_ned_m_s: [0.0; 3],
+    });
+    tick.unwrap()
+}
+
+#[test]
+fn a_restarted_core_flies_on_from_the_record_on_its_first_fresh_tick() {
+    let script = vec![
+        (VehicleTime::from_ms(1000), Fault::MotorLost(Motor::M3)),
+        (VehicleTime::from_ms(1500), Fault::OppositeLost(Motor::M4)),
+    ];
+    let (mut first, _) = core(EngageMode::OnFault, script, 0.0);
+    let mut record = None;
+    for ms in (10..=1800).step_by(10) {
+        let t = feed_spinning(&mut first, ms, -12.0);
+        let out = first.tick(t);
+        assert_eq!(out.engagement.is_some(), ms >= 1000, "at {ms} ms");
+        record = out.engagement.or(record);
+    }
+    let record = record.expect("recorded while engaged");
+    let pair = MotorHealth::ALL_WORKING
+        .with_failed(Motor::M3)
+        .with_failed(Motor::M4);
+    assert_eq!((record.health, record.first_failed), (pair, Motor::M3));
+    assert_eq!(record.t, VehicleTime::from_ms(1800));
+    // The process dies; a new one (no detector verdicts at all) resumes.
+    let (mut second, _) = core(EngageMode::OnFault, vec![], 0.0);
+    second.resume(record);
+    let out = {
+        let t = feed_spinning(&mut second, 1950, -11.0);
+        second.tick(t)
+    };
+    let cmd = out.command.expect("commands on the first fresh tick");
+    assert!(
+        cmd[Motor::M3.index()] == 0.0 && cmd[Motor::M4.index()] == 0.0,
+        "{cmd:?}"
+    );
+    match &out.events[..] {
+        [Event::Resumed { health, gap_s, .. }, Event::Engaged { target_ned_m, .. }] => {
+            assert_eq!(*health, pair);
+            assert!((gap_s - 0.15).abs() < 1e-9, "{gap_s}");
+            assert_eq!(
+                *target_ned_m, record.target_ned_m,
+                "the recorded target, not a new one"
+            );
+        }
+        e => panic!("{e:?}"),
+    }
+    assert!(matches!(second.mode(), Mode::Engaged { health, .. } if health == pair));
+}
+
+#[test]
+fn a_record_the_telemetry_contradicts_or_engage_never_is_not_resumed() {
+    let (mut first, _) = core(
+        EngageMode::OnFault,
+        vec![(VehicleTime::from_ms(1000), Fault::MotorLost(Motor::M2))],
+        0.0,
+    );
+    let mut record = None;
+    for ms in (10..=1500).step_by(10) {
+        let t = feed_spinning(&mut first, ms, 8.0);
+        record = first.tick(t).engagement.or(record);
+    }
+    let record = record.unwrap();
+    for (engage, yaw_rate, expected) in [
+        (EngageMode::OnFault, 0.0, "SpinGone"),
+        (EngageMode::Never, 8.0, "EngageNever"),
+    ] {
+        let (mut second, _) = core(engage, vec![], 0.0);
+        second.resume(record);
+        let out = {
+            let t = feed_spinning(&mut second, 1600, yaw_rate);
+            second.tick(t)
+        };
+        assert!(out.command.is_none());
+        match &out.events[..] {
+            [Event::ResumeRefused { reason, .. }] => {
+                assert!(format!("{reason:?}").starts_with(expected), "{reason:?}")
+            }
+            e => panic!("{e:?}"),
+        }
+        assert_eq!(second.mode(), Mode::Monitoring);
+        // Refused once: the next ticks only monitor.
+        assert!({
+            let t = feed_spinning(&mut second, 1610, yaw_rate);
+            second.tick(t)
+        }
+        .events
+        .is_empty());
+    }
+}

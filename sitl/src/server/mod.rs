@@ -237,6 +237,7 @@ impl Summary {
                 "ignored_group": o.ignored_group,
                 "clamped": o.clamped,
                 "timeouts": o.timeouts,
+                "gaps": v.override_gaps,
             },
         })
     }

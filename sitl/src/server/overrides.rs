@@ -67,7 +67,15 @@ pub struct ActuatorOverride {
     last: Option<(f64, [f64; MOTOR_COUNT])>,
     active: bool,
     counts: OverrideCounts,
+    gaps: Vec<[f64; 2]>,
 }
+
+/// A pause between two accepted overrides longer than this (s) is kept in
+/// [`ActuatorOverride::gaps`]: more than two missed 100 Hz commands.
+pub const GAP_KEPT_S: f64 = 0.025;
+
+/// At most this many gaps are kept.
+const MAX_GAPS: usize = 1000;
 
 impl ActuatorOverride {
     /// No override yet; overrides expire after `timeout_s`.
@@ -77,6 +85,7 @@ impl ActuatorOverride {
             last: None,
             active: false,
             counts: OverrideCounts::default(),
+            gaps: Vec::new(),
         }
     }
 
@@ -112,6 +121,11 @@ impl ActuatorOverride {
             self.counts.clamped += 1;
         }
         self.counts.accepted += 1;
+        if let Some((t, _)) = self.last {
+            if now_s - t > GAP_KEPT_S && self.gaps.len() < MAX_GAPS {
+                self.gaps.push([t, now_s - t]);
+            }
+        }
         self.last = Some((now_s, clamped));
         let started = !self.active;
         self.active = true;
@@ -151,6 +165,13 @@ impl ActuatorOverride {
     pub fn counts(&self) -> OverrideCounts {
         self.counts
     }
+
+    /// Each pause longer than [`GAP_KEPT_S`] between two accepted overrides
+    /// (vehicle time of the last override before it, its length; s): a
+    /// daemon that died and came back shows here how long it was gone.
+    pub fn gaps(&self) -> &[[f64; 2]] {
+        &self.gaps
+    }
 }
 
 #[cfg(test)]
@@ -181,6 +202,22 @@ mod tests {
         assert_eq!(o.poll(1.2), (None, None));
         let c = o.counts();
         assert_eq!((c.accepted, c.clamped, c.timeouts), (2, 1, 1));
+    }
+
+    #[test]
+    fn keeps_each_pause_longer_than_two_missed_commands() {
+        let mut o = ActuatorOverride::new(0.1);
+        let c = controls([0.5; 4]);
+        for t in [1.0, 1.01, 1.02, 1.18, 1.19, 1.22] {
+            o.offer(t, 0, &c, true).unwrap();
+        }
+        let gaps = o.gaps();
+        assert_eq!(gaps.len(), 2, "{gaps:?}");
+        assert!(
+            (gaps[0][0] - 1.02).abs() < 1e-9 && (gaps[0][1] - 0.16).abs() < 1e-9,
+            "{gaps:?}"
+        );
+        assert!((gaps[1][1] - 0.03).abs() < 1e-9, "{gaps:?}");
     }
 
     #[test]

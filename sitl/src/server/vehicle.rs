@@ -79,7 +79,7 @@ pub struct VehicleCounts {
 }
 
 /// What the vehicle reports at the end of a run.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct VehicleReport {
     /// Vehicle time (s).
     pub t_s: f64,
@@ -93,6 +93,8 @@ pub struct VehicleReport {
     pub position_ned_m: [f64; 3],
     /// Override counters.
     pub overrides: OverrideCounts,
+    /// Pauses between overrides ([`ActuatorOverride::gaps`]).
+    pub override_gaps: Vec<[f64; 2]>,
     /// Message-handling counters.
     pub counts: VehicleCounts,
     /// Control periods run.
@@ -207,6 +209,7 @@ impl Vehicle {
             mode: self.fc.mode(),
             position_ned_m: [p.x, p.y, p.z],
             overrides: self.actuator.counts(),
+            override_gaps: self.actuator.gaps().to_vec(),
             counts: self.counts,
             control_steps: self.control_steps,
         }
