@@ -18,6 +18,7 @@ pub mod engagement_file;
 pub mod link;
 pub mod model_file;
 pub mod notify;
+pub mod ort_runtime;
 pub mod policy;
 pub mod protocol;
 pub mod session;

@@ -1,5 +1,5 @@
 //! Recovery policies: ONNX MLPs run through ONNX Runtime (`ort`, loaded
-//! dynamically from the pinned onnxruntime 1.32.0 wheel or `ORT_DYLIB_PATH`).
+//! dynamically: [`crate::ort_runtime`] says from where).
 //!
 //! Contract of a policy file (written by `propguard-train export`): input
 //! `obs [N,18]` (layout v1, physical units; normalization is in the graph),
@@ -12,7 +12,6 @@
 //! expects, with an error naming the field — before any MAVLink traffic.
 
 use std::path::{Path, PathBuf};
-use std::sync::OnceLock;
 
 use propguard_core::control::AttitudeError;
 use propguard_core::motors::MotorHealth;
@@ -24,7 +23,7 @@ use propguard_core::Airframe;
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
     /// ONNX Runtime could not be loaded.
-    #[error("ONNX Runtime `{path}`: {reason} (set ORT_DYLIB_PATH or models.ort_lib; scripts/ort-path.sh prints it)")]
+    #[error("ONNX Runtime `{path}`: {reason} (set models.ort_lib or ORT_DYLIB_PATH; scripts/ort-path.sh prints the repository's)")]
     Runtime {
         /// The library tried.
         path: PathBuf,
@@ -59,46 +58,7 @@ pub enum ModelError {
     Inference(#[from] InferenceError),
 }
 
-static RUNTIME: OnceLock<Result<ort::environment::Environment, RuntimeError>> = OnceLock::new();
-
-/// Why ONNX Runtime could not be loaded (kept once per process).
-#[derive(Debug, Clone, thiserror::Error)]
-pub enum RuntimeError {
-    /// The library file is not there.
-    #[error("{0} does not exist")]
-    Missing(PathBuf),
-    /// ONNX Runtime refused it.
-    #[error("{0}")]
-    Ort(String),
-}
-
-/// Load ONNX Runtime once per process from `lib`, or `ORT_DYLIB_PATH`.
-pub fn init_runtime(lib: Option<&Path>) -> Result<ort::environment::Environment, ModelError> {
-    if let Some(Ok(env)) = RUNTIME.get() {
-        return Ok(env.clone());
-    }
-    let path = lib
-        .map(Path::to_path_buf)
-        .or_else(|| std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from))
-        .ok_or_else(|| ModelError::Runtime {
-            path: PathBuf::new(),
-            reason: "no library given".into(),
-        })?;
-    let result = RUNTIME.get_or_init(|| {
-        if !path.is_file() {
-            return Err(RuntimeError::Missing(path.clone()));
-        }
-        let builder = ort::init_from(&path).map_err(|e| RuntimeError::Ort(e.to_string()))?;
-        builder
-            .with_name("propguard")
-            .build()
-            .map_err(|e| RuntimeError::Ort(e.to_string()))
-    });
-    result.clone().map_err(|e| ModelError::Runtime {
-        path,
-        reason: e.to_string(),
-    })
-}
+pub use crate::ort_runtime::init_runtime;
 
 /// `path` as an ONNX Runtime session on one thread.
 pub(crate) fn open_session(path: &Path) -> Result<ort::session::Session, ModelError> {
