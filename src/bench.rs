@@ -27,7 +27,7 @@ pub struct BenchArgs {
     /// Folder of the ONNX policies.
     #[arg(long, default_value = "onnx")]
     pub models: PathBuf,
-    /// ONNX Runtime shared library (default ORT_DYLIB_PATH).
+    /// ONNX Runtime shared library (default: ORT_DYLIB_PATH, else next to the binary, the package, the repository venv)
     #[arg(long)]
     pub ort_lib: Option<PathBuf>,
     /// Write the JSON here too.
@@ -112,7 +112,7 @@ fn per_model(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
             }),
         )?;
     }
-    Ok(serde_json::json!({"inference_us": out, "runs": runs}))
+    Ok(serde_json::json!({"inference_us": out, "runs": runs, "onnx_runtime": runtime_json()}))
 }
 
 /// Resident set size of this process (MB), from /proc.
@@ -182,7 +182,16 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
         "detector": format!("{:?}", args.detector).to_lowercase(),
         "identify": !args.no_identify,
         "rss_mb": rss_mb(),
+        "onnx_runtime": runtime_json(),
     }))
+}
+
+/// The ONNX Runtime library loaded, and which rule found it.
+fn runtime_json() -> serde_json::Value {
+    crate::ort_runtime::loaded().map_or(
+        serde_json::Value::Null,
+        |f| serde_json::json!({"path": f.path.display().to_string(), "from": f.source.as_str()}),
+    )
 }
 
 /// `propguard bench`: run and print the JSON as the last line of stdout.

@@ -55,7 +55,7 @@ pub struct RunArgs {
     /// Folder of the ONNX policies (overrides models.dir).
     #[arg(long, value_name = "DIR")]
     pub models: Option<PathBuf>,
-    /// ONNX Runtime shared library (overrides models.ort_lib; default ORT_DYLIB_PATH).
+    /// ONNX Runtime shared library (overrides models.ort_lib; default: ORT_DYLIB_PATH, else found beside the binary)
     #[arg(long, value_name = "FILE")]
     pub ort_lib: Option<PathBuf>,
     /// Airframe preset or TOML file (overrides airframe).

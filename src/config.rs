@@ -173,7 +173,7 @@ pub struct ModelsConfig {
     pub policy_3: Option<PathBuf>,
     /// 2-motor policy file.
     pub policy_2: Option<PathBuf>,
-    /// ONNX Runtime shared library (else `ORT_DYLIB_PATH`).
+    /// ONNX Runtime shared library (else `ORT_DYLIB_PATH`, else found beside the binary: `ort_runtime`).
     pub ort_lib: Option<PathBuf>,
 }
 
@@ -834,7 +834,7 @@ mod tests {
         let text =
             std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/systemd/propguard.toml")).unwrap();
         let f = FileConfig::parse(&text).unwrap();
-        assert_eq!(f.models.dir, PathBuf::from("/opt/propguard/onnx"));
+        assert_eq!(f.models.dir, PathBuf::from("/usr/share/propguard/onnx"));
         assert_eq!(f.supervisor.predict_ms, 10);
         // The example sets no shaping gain: the policies' own are flown.
         assert!(f.supervisor.shaping_overrides().iter().all(|(_, v)| v.is_none()));

@@ -217,18 +217,20 @@ fn apply(text: &str, edits: &[Edit]) -> String {
     chars.into_iter().collect()
 }
 
-/// The committed example, pointed at the committed models, without its
-/// deployment's signing key (a file on the companion computer).
+/// The committed example, pointed at the committed models and at files
+/// in the working folder instead of the companion computer's.
 fn example_config() -> String {
     let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("systemd/propguard.toml"))
         .expect("systemd/propguard.toml");
-    let text = text.replace("\"/opt/propguard/onnx\"", "\"onnx\"").replace(
-        "\"/var/lib/propguard/identified-model.json\"",
-        "\"identified-model.json\"",
-    );
-    assert!(text.contains("\nsigning_key = ") && text.contains("\nrequire_signing = true"));
-    text.replace("\nsigning_key = ", "\n# signing_key = ")
-        .replace("\nrequire_signing = true", "\nrequire_signing = false")
+    let text = text
+        .replace("\"/usr/share/propguard/onnx\"", "\"onnx\"")
+        .replace(
+            "\"/var/lib/propguard/identified-model.json\"",
+            "\"identified-model.json\"",
+        )
+        .replace("\"/run/propguard/engagement.json\"", "\"engagement.json\"");
+    assert!(text.contains("\n# signing_key = ") && text.contains("\nrequire_signing = false"));
+    text
 }
 
 /// Every field an error may name.

@@ -38,7 +38,7 @@ fn the_unit_file_verifies() {
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let unit = std::fs::read_to_string(root.join("systemd/propguard.service")).unwrap();
-    let unit = unit.replace("/usr/local/bin/propguard", env!("CARGO_BIN_EXE_propguard"));
+    let unit = unit.replace("/usr/bin/propguard", env!("CARGO_BIN_EXE_propguard"));
     let dir = std::env::temp_dir().join(format!("propguard-unit-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let path = dir.join("propguard.service");
