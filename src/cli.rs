@@ -25,6 +25,20 @@ pub enum Command {
     Run(RunArgs),
     /// Measure the decision-core tick (incl. policy inference); prints JSON.
     Bench(crate::bench::BenchArgs),
+    /// Run the decision core, detect-only, over a recorded flight (a MAVLink
+    /// .tlog) and print every verdict it would have given; JSON lines, then a
+    /// line for people. `--record FILE` writes each tick's decision.
+    Replay(ReplayArgs),
+}
+
+/// Flags of `propguard replay`: the log, and the daemon's own flags (its config).
+#[derive(Debug, Clone, Args)]
+pub struct ReplayArgs {
+    /// The flight log (.tlog, as MAVProxy, QGroundControl and pymavlink write it).
+    pub log: PathBuf,
+    /// The daemon's configuration, as `propguard run` takes it.
+    #[command(flatten)]
+    pub run: RunArgs,
 }
 
 /// Flags of `propguard run`.

@@ -18,5 +18,11 @@ fn main() -> anyhow::Result<()> {
             })
         }
         Command::Bench(args) => propguard::bench::main(&args),
+        Command::Replay(args) => {
+            let config = args.run.to_config()?;
+            // Detect-only: no policy is loaded (nor ONNX Runtime, for the residual detector).
+            propguard::cli::init_tracing(config.log.format);
+            propguard::replay::main(&config, &args.log, config.log.record.as_deref())
+        }
     }
 }

@@ -1,0 +1,115 @@
+//! `propguard replay` against the live daemon: a ground station records the
+//! SITL's telemetry as a tlog while the daemon flies (noise, gusts, a motor
+//! lost at 10 s); replayed detect-only through the same decision core, the
+//! log must give the daemon's live verdict, on the same tick. A healthy
+//! flight's log must give none.
+
+mod common;
+#[path = "common/flight.rs"]
+mod flight;
+
+use std::time::Duration;
+
+use mavlink::dialects::ardupilotmega::MavMessage;
+use propguard::config::{DetectorKind, EngageMode, FileConfig};
+use propguard::replay::{read_tlog, replay, write_tlog};
+use propguard_core::motors::Motor;
+use propguard_sitl::server::client::vehicle_time_s;
+use propguard_sitl::Failure;
+
+/// Fly with the daemon, record the ground station's link; (tlog, live verdicts).
+fn fly_and_record(failures: Vec<Failure>, until_s: f64, seed: u64) -> (Vec<u8>, Vec<(f64, Motor)>) {
+    let server = flight::sitl(
+        seed,
+        4.0,
+        Some(Duration::from_millis(1000)),
+        until_s + 2.0,
+        failures,
+    );
+    let (stop, daemon) = flight::daemon(server.local_addr(), DetectorKind::Residual);
+    let start = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64;
+    let t0 = std::time::Instant::now();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .unwrap();
+    let logged = rt.block_on(async {
+        let mut gcs = flight::take_off(server.local_addrs()[1]).await;
+        let mut logged: Vec<(u64, MavMessage)> = Vec::new();
+        let mut t_s = 0.0;
+        while t_s < until_s {
+            let Some(m) = gcs.next(Duration::from_millis(500)).await else {
+                let _ = gcs.heartbeat().await;
+                continue;
+            };
+            if let Some(t) = vehicle_time_s(&m) {
+                t_s = f64::max(t_s, t);
+            }
+            logged.push((start + t0.elapsed().as_micros() as u64, m));
+        }
+        logged
+    });
+    stop.cancel();
+    let report = daemon.join().expect("daemon");
+    let _ = server.stop();
+    (write_tlog(&logged, (1, 1)), flight::faults(&report))
+}
+
+fn config() -> propguard::Config {
+    let mut f = FileConfig::default();
+    f.supervisor.engage = EngageMode::Never;
+    f.models.dir = flight::models_dir();
+    f.validate().expect("config")
+}
+
+#[test]
+fn a_replayed_tlog_names_the_motor_on_the_tick_the_live_daemon_did() {
+    if !common::ort_dylib_set() {
+        return;
+    }
+    let failure = Failure {
+        t_s: 10.0,
+        motor: Motor::M3,
+        thrust_scale: 0.0,
+    };
+    let (tlog, live) = fly_and_record(vec![failure], 16.0, 11);
+    let (messages, bad) = read_tlog(&tlog).unwrap();
+    assert_eq!(bad, 0);
+    let r = replay(&config(), &messages).expect("replay");
+    let replayed: Vec<(f64, u8)> = r.faults().iter().map(|f| (f.0, f.1)).collect();
+    eprintln!(
+        "live {live:?}; replayed {replayed:?}; stream {:?} Hz, {} ticks",
+        r.report.stream_hz, r.report.ticks
+    );
+    let (live_t, live_motor) = *live.first().expect("the live daemon named the loss");
+    assert_eq!(live_motor, Motor::M3);
+    let (t, motor) = *replayed.first().expect("the replay named the loss");
+    assert_eq!(motor, 3, "{replayed:?}");
+    assert!((t - live_t).abs() <= 0.01 + 1e-9, "replay {t} s, live {live_t} s");
+    assert_eq!(replayed.len(), live.len(), "live {live:?}, replayed {replayed:?}");
+}
+
+#[test]
+fn a_replayed_healthy_tlog_gives_no_verdict() {
+    if !common::ort_dylib_set() {
+        return;
+    }
+    let (tlog, live) = fly_and_record(Vec::new(), 40.0, 12);
+    let (messages, _) = read_tlog(&tlog).unwrap();
+    let r = replay(&config(), &messages).expect("replay");
+    eprintln!(
+        "live {live:?}; replayed {:?}; {} ticks",
+        r.faults(),
+        r.report.ticks
+    );
+    assert!(live.is_empty());
+    assert!(
+        r.report.ticks > 3000,
+        "{} ticks: the log did not hold the 100 Hz streams",
+        r.report.ticks
+    );
+    assert!(r.faults().is_empty(), "false alarms: {:?}", r.faults());
+}
