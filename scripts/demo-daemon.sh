@@ -16,7 +16,8 @@
 #                                          # AIRFRAME) in sensor noise and 2 m/s gusts
 # FAIL_AT (s, default 10), DOUBLE_AFTER (s, default 5), SEED, OUT (folder), PLOT=0.
 #
-# Files: out/demo-daemon/{truth.csv,flight.png,sitl.json,daemon.log,record.jsonl}.
+# Files: out/demo-daemon/{truth.csv,flight.png,sitl.json,daemon.log,record.mcap,record.png}
+# (record.mcap: the daemon's record, opens in Foxglove).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SPEED=${SPEED:-5}
@@ -53,7 +54,7 @@ reclaim_after_ms = 3
 dir = "$MODELS"
 [log]
 format = "json"
-record = "$out/record.jsonl"
+record = "$out/record.mcap"
 EOF
 
 pids=()
@@ -196,4 +197,6 @@ PY
 if [[ "${PLOT:-1}" != 0 ]]; then
   target/release/propguard-train flight-plot --truth "$out/truth.csv" --out "$out/flight.png" >&2 \
     || echo "no plot (see above); the numbers stand" >&2
+  target/release/propguard-train flight-plot --record "$out/record.mcap" --threshold 40 --out "$out/record.png" >&2 \
+    || echo "no record plot (see above)" >&2
 fi

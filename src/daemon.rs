@@ -38,7 +38,6 @@
 //!   after its override timeout (there is nothing better to do on a
 //!   deliberate stop: the process is going away).
 
-use std::io::Write;
 use std::time::Duration;
 
 use propguard_core::detect::{Identified, VehicleTime};
@@ -81,7 +80,7 @@ pub struct RunReport {
 }
 
 /// Where the decision record goes.
-pub type Record = Option<Box<dyn Write + Send>>;
+pub type Record = Option<crate::record::Recorder>;
 
 /// Settings of the loop (from the config's `[link]`).
 #[derive(Debug, Clone)]
@@ -102,6 +101,8 @@ pub struct LoopConfig {
     pub engagement_file: Option<EngagementFile>,
     /// ArduPilot's motor curve from the previous process's engagement record.
     pub motor_curve: Option<crate::autopilot::MotorCurve>,
+    /// Record telemetry samples and motor commands too (an MCAP record).
+    pub record_all_topics: bool,
 }
 
 /// Run the loop until `shutdown`: the [`Session`] decides, this loop moves
@@ -144,7 +145,9 @@ pub async fn run_loop<T: Transport>(
     report.link = io.link.counts;
     report.commands_sent = io.commands_sent;
     if let Some(r) = io.record.as_mut() {
-        let _ = r.flush();
+        if let Err(e) = r.finish() {
+            tracing::warn!(error = %e, "the record was not finished");
+        }
     }
     Ok(report)
 }
@@ -183,9 +186,10 @@ impl<T: Transport> Io<T> {
                         };
                     }
                 }
-                Output::Record(line) => {
+                // A record that cannot be written is not the daemon's failure: ignored.
+                Output::Record(topic, t_us, line) => {
                     if let Some(r) = self.record.as_mut() {
-                        let _ = writeln!(r, "{line}");
+                        let _ = r.write(topic, t_us, &line);
                     }
                 }
                 Output::SaveEngagement {

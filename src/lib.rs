@@ -21,6 +21,7 @@ pub mod notify;
 pub mod ort_runtime;
 pub mod policy;
 pub mod protocol;
+pub mod record;
 pub mod replay;
 pub mod session;
 
@@ -419,12 +420,10 @@ async fn serve_supervisor<T: link::Transport>(
     .with_signing(config.signing_key.as_ref())
     .with_rate_limit(l.max_inbound_per_s);
     let record: daemon::Record = match &config.log.record {
-        Some(p) => Some(Box::new(std::io::BufWriter::new(
-            std::fs::File::create(p).map_err(|source| RunError::Record {
-                path: p.clone(),
-                source,
-            })?,
-        ))),
+        Some(p) => Some(record::Recorder::create(p).map_err(|source| RunError::Record {
+            path: p.clone(),
+            source,
+        })?),
         None => None,
     };
     let engagement_file = engagement_file(config);
@@ -442,6 +441,7 @@ async fn serve_supervisor<T: link::Transport>(
         model_file: model_file(config),
         engagement_file,
         motor_curve,
+        record_all_topics: record.as_ref().is_some_and(record::Recorder::wants_all_topics),
     };
     let report = daemon::run_loop(
         mav,

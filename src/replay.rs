@@ -185,6 +185,7 @@ pub fn replay(config: &Config, messages: &[LoggedMessage]) -> Result<Replay, cra
         model_file: None,
         engagement_file: None,
         motor_curve: None,
+        record_all_topics: false,
     };
     let start = tokio::time::Instant::now();
     let t0 = messages.first().map_or(0, |m| m.t_us);
@@ -201,7 +202,7 @@ pub fn replay(config: &Config, messages: &[LoggedMessage]) -> Result<Replay, cra
     let mut record = Vec::new();
     let mut keep = |out: &mut Vec<Output>| {
         record.extend(out.drain(..).filter_map(|o| match o {
-            Output::Record(line) if line.get("t_s").is_some() => Some(line),
+            Output::Record(crate::record::Topic::Tick, _, line) => Some(line),
             _ => None,
         }))
     };

@@ -21,6 +21,7 @@ use crate::actuator::{ActuatorBackend, ArduPilotBridge};
 use crate::autopilot::{self, Autopilot, MotorCurve, OutputDecoder, OutputUnits};
 use crate::daemon::{log_event, LoopConfig, RunReport};
 use crate::protocol;
+use crate::record::Topic;
 
 /// Streams the core needs at full rate (with the autopilot's motor outputs).
 const FAST_STREAMS: [u32; 2] = [
@@ -50,8 +51,8 @@ pub enum Output {
     Command(MavMessage),
     /// Tell systemd.
     Notify(Notice),
-    /// Write this line to the decision record.
-    Record(serde_json::Value),
+    /// Write this to the record, on this topic, at this vehicle time (µs).
+    Record(Topic, u64, serde_json::Value),
     /// Save this identified residual model (`identify.file`).
     Save(Identified),
     /// Record this engagement (`resume.file`), before anything after it is sent.
@@ -253,6 +254,14 @@ impl Session {
             return;
         };
         self.last_telemetry = now;
+        if self.config.record_all_topics {
+            let t = sample.time().unwrap_or(self.report.last_t);
+            out.push(Output::Record(
+                Topic::Telemetry,
+                t.as_us(),
+                telemetry_json(&sample, t),
+            ));
+        }
         if self.link_lost {
             self.link_lost = false;
             if was_ready {
@@ -392,21 +401,31 @@ impl Session {
         }
         if let Some(c) = tick.command {
             match self.actuator.message(&c, self.autopilot, now.as_us()) {
-                Some(m) => out.push(Output::Command(m)),
+                Some(m) => {
+                    if self.config.record_all_topics {
+                        let line = serde_json::json!({"t_s": now.as_secs_f64(), "cmd": c, "backend": self.actuator.name()});
+                        out.push(Output::Record(Topic::MotorCommand, now.as_us(), line));
+                    }
+                    out.push(Output::Command(m))
+                }
                 None => tick
                     .events
                     .extend(self.core.release(now, "actuator refused the command")),
             }
         }
         let v = tick.verdict;
-        out.push(Output::Record(serde_json::json!({
-            "t_s": now.as_secs_f64(),
-            "mode": self.core.mode().name(),
-            "cmd": tick.command,
-            "candidate": v.map(|v| v.candidate.to_string()),
-            "score": v.map(|v| v.score),
-            "p": v.map(|v| v.probability),
-        })));
+        out.push(Output::Record(
+            Topic::Tick,
+            now.as_us(),
+            serde_json::json!({
+                "t_s": now.as_secs_f64(),
+                "mode": self.core.mode().name(),
+                "cmd": tick.command,
+                "candidate": v.map(|v| v.candidate.to_string()),
+                "score": v.map(|v| v.score),
+                "p": v.map(|v| v.probability),
+            }),
+        ));
         self.emit(tick.events, out);
     }
 
@@ -418,7 +437,13 @@ impl Session {
                 self.engagement_saved = None;
             }
             log_event(&e);
-            out.push(Output::Record(serde_json::json!({"event": format!("{e:?}")})));
+            let t = self.report.last_t;
+            out.push(Output::Record(
+                Topic::Event,
+                t.as_us(),
+                // `vehicle_t_s`, not `t_s`: a JSON-lines reader takes `t_s` lines for ticks.
+                serde_json::json!({"vehicle_t_s": t.as_secs_f64(), "event": format!("{e:?}")}),
+            ));
             let (severity, text) = e.statustext();
             out.push(Output::Send(protocol::statustext(severity, &text)));
             self.report.events.push(e);
@@ -442,6 +467,36 @@ impl Session {
         }
         out.push(Output::Notify(Notice::Stopping("shutting down".into())));
         self.report
+    }
+}
+
+/// A telemetry sample as the record's `/propguard/telemetry` message.
+fn telemetry_json(sample: &propguard_core::state::Telemetry, t: VehicleTime) -> serde_json::Value {
+    use propguard_core::state::Telemetry as T;
+    let t_s = t.as_secs_f64();
+    match sample {
+        T::Attitude {
+            q_wxyz,
+            rate_body_rad_s,
+            ..
+        } => {
+            serde_json::json!({"t_s": t_s, "kind": "attitude", "q_wxyz": q_wxyz, "rate_body_rad_s": rate_body_rad_s})
+        }
+        T::Position {
+            position_ned_m,
+            velocity_ned_m_s,
+            ..
+        } => serde_json::json!({"t_s": t_s, "kind": "position", "position_ned_m": position_ned_m,
+            "velocity_ned_m_s": velocity_ned_m_s}),
+        T::MotorOutputs { command, stopped, .. } => {
+            serde_json::json!({"t_s": t_s, "kind": "motor_outputs", "command": command, "stopped": stopped})
+        }
+        T::PositionTarget { position_ned_m } => {
+            serde_json::json!({"t_s": t_s, "kind": "position_target", "position_ned_m": position_ned_m})
+        }
+        T::Status { armed, in_air } => {
+            serde_json::json!({"t_s": t_s, "kind": "status", "armed": armed, "in_air": in_air})
+        }
     }
 }
 
@@ -474,6 +529,7 @@ mod tests {
             model_file: None,
             engagement_file: None,
             motor_curve: None,
+            record_all_topics: false,
         };
         Session::new(
             core,
@@ -542,7 +598,7 @@ mod tests {
         // The next attitude closes the previous tick.
         s.on_receive(Some(attitude(20)), t0, &mut out);
         assert_eq!(s.core().ticks, 1);
-        let records = out.iter().filter(|o| matches!(o, Output::Record(_))).count();
+        let records = out.iter().filter(|o| matches!(o, Output::Record(..))).count();
         assert_eq!(records, 1, "one decision line per tick");
         // A receive that timed out ticks what is waiting.
         s.on_receive(None, t0, &mut out);

@@ -280,6 +280,7 @@ fn loop_config() -> LoopConfig {
         model_file: None,
         engagement_file: None,
         motor_curve: None,
+        record_all_topics: false,
     }
 }
 

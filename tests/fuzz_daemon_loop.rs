@@ -439,6 +439,7 @@ fn target_daemon_loop(cases: u32, random: bool) -> Outcome {
             model_file: None,
             engagement_file: None,
             motor_curve: None,
+            record_all_topics: false,
         };
         let report = rt().block_on(async {
             tokio::time::timeout(

@@ -2,12 +2,15 @@
 //! SITL's telemetry as a tlog while the daemon flies (noise, gusts, a motor
 //! lost at 10 s); replayed detect-only through the same decision core, the
 //! log must give the daemon's live verdict, on the same tick. A healthy
-//! flight's log must give none.
+//! flight's log must give none. The live daemon's own record of the same
+//! flight (`--record F.mcap`) must open as MCAP with every channel.
 
 mod common;
 #[path = "common/flight.rs"]
 mod flight;
 
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
@@ -17,16 +20,19 @@ use propguard_core::motors::Motor;
 use propguard_sitl::server::client::vehicle_time_s;
 use propguard_sitl::Failure;
 
-/// Fly with the daemon, record the ground station's link; (tlog, live verdicts).
-fn fly_and_record(failures: Vec<Failure>, until_s: f64, seed: u64) -> (Vec<u8>, Vec<(f64, Motor)>) {
-    let server = flight::sitl(
-        seed,
-        4.0,
-        Some(Duration::from_millis(1000)),
-        until_s + 2.0,
-        failures,
-    );
-    let (stop, daemon) = flight::daemon(server.local_addr(), DetectorKind::Residual);
+/// Fly with the daemon (its record to `record`), record the ground
+/// station's link; (tlog, live verdicts).
+fn fly_and_record(
+    failures: Vec<Failure>,
+    until_s: f64,
+    seed: u64,
+    record: Option<PathBuf>,
+) -> (Vec<u8>, Vec<(f64, Motor)>) {
+    let lockstep = Some(Duration::from_millis(1000));
+    let server = flight::sitl(seed, 4.0, lockstep, until_s + 2.0, failures);
+    let (stop, daemon) = flight::daemon_with(server.local_addr(), DetectorKind::Residual, |f| {
+        f.log.record = record;
+    });
     let start = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
@@ -75,7 +81,10 @@ fn a_replayed_tlog_names_the_motor_on_the_tick_the_live_daemon_did() {
         motor: Motor::M3,
         thrust_scale: 0.0,
     };
-    let (tlog, live) = fly_and_record(vec![failure], 16.0, 11);
+    let dir = std::env::temp_dir().join(format!("propguard-replay-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mcap_path = dir.join("flight.mcap");
+    let (tlog, live) = fly_and_record(vec![failure], 16.0, 11, Some(mcap_path.clone()));
     let (messages, bad) = read_tlog(&tlog).unwrap();
     assert_eq!(bad, 0);
     let r = replay(&config(), &messages).expect("replay");
@@ -90,6 +99,62 @@ fn a_replayed_tlog_names_the_motor_on_the_tick_the_live_daemon_did() {
     assert_eq!(motor, 3, "{replayed:?}");
     assert!((t - live_t).abs() <= 0.01 + 1e-9, "replay {t} s, live {live_t} s");
     assert_eq!(replayed.len(), live.len(), "live {live:?}, replayed {replayed:?}");
+    check_mcap_record(&mcap_path, &dir);
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+/// The live daemon's record: MCAP with a schema on every channel, the
+/// telemetry the core used, each tick, the verdict and the commands; and
+/// `flight-plot --record` draws it.
+fn check_mcap_record(path: &Path, dir: &Path) {
+    let bytes = std::fs::read(path).expect("the record was written");
+    let mut count: BTreeMap<String, usize> = BTreeMap::new();
+    let mut kinds = BTreeMap::new();
+    let mut events = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).expect("MCAP") {
+        let m = m.expect("a whole MCAP message");
+        assert_eq!(m.channel.message_encoding, "json");
+        assert_eq!(
+            m.channel.schema.as_ref().map(|s| s.encoding.as_str()),
+            Some("jsonschema")
+        );
+        let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+        *count.entry(m.channel.topic.clone()).or_default() += 1;
+        match m.channel.topic.as_str() {
+            "/propguard/telemetry" => *kinds.entry(v["kind"].as_str().unwrap().to_string()).or_insert(0) += 1,
+            "/propguard/event" => events.push(v["event"].as_str().unwrap().to_string()),
+            _ => {}
+        }
+    }
+    eprintln!("record: {count:?}; telemetry {kinds:?}; events {events:?}");
+    for topic in [
+        "/propguard/tick",
+        "/propguard/event",
+        "/propguard/telemetry",
+        "/propguard/motor_command",
+    ] {
+        assert!(count.get(topic).is_some_and(|&n| n > 0), "no {topic}: {count:?}");
+    }
+    for kind in ["attitude", "position", "motor_outputs", "status"] {
+        assert!(
+            kinds.get(kind).is_some_and(|&n| n > 0),
+            "no {kind} telemetry: {kinds:?}"
+        );
+    }
+    assert!(count["/propguard/tick"] > 1000, "{count:?}");
+    assert!(
+        events
+            .iter()
+            .any(|e| e.starts_with("Fault") && e.contains("motor: M3")),
+        "{events:?}"
+    );
+    assert!(events.iter().any(|e| e.starts_with("Engaged")), "{events:?}");
+    let png = dir.join("flight.png");
+    let verdicts =
+        propguard_train::record_plot::plot_record(path, &png, Some(40.0)).expect("flight-plot --record");
+    assert_eq!(verdicts.len(), 1, "{verdicts:?}");
+    assert!(verdicts[0].starts_with("M3 lost at 10.0"), "{verdicts:?}");
+    assert!(std::fs::metadata(&png).unwrap().len() > 10_000);
 }
 
 #[test]
@@ -97,7 +162,7 @@ fn a_replayed_healthy_tlog_gives_no_verdict() {
     if !common::ort_dylib_set() {
         return;
     }
-    let (tlog, live) = fly_and_record(Vec::new(), 40.0, 12);
+    let (tlog, live) = fly_and_record(Vec::new(), 40.0, 12, None);
     let (messages, _) = read_tlog(&tlog).unwrap();
     let r = replay(&config(), &messages).expect("replay");
     eprintln!(

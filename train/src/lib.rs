@@ -31,5 +31,6 @@ pub mod nn;
 pub mod onnx;
 pub mod plot;
 pub mod ppo;
+pub mod record_plot;
 pub mod system;
 pub mod vehicle;

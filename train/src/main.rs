@@ -123,8 +123,14 @@ struct ModelMetaArgs {
 #[derive(Debug, clap::Args)]
 struct FlightPlotArgs {
     /// The truth log (`propguard-sitl --log FILE.csv`).
+    #[arg(long, required_unless_present = "record", conflicts_with = "record")]
+    truth: Option<PathBuf>,
+    /// Or the daemon's record (`propguard run|replay --record F.mcap|F.jsonl`).
     #[arg(long)]
-    truth: PathBuf,
+    record: Option<PathBuf>,
+    /// Detector threshold drawn with the record's scores.
+    #[arg(long, requires = "record")]
+    threshold: Option<f64>,
     /// PNG to write.
     #[arg(long)]
     out: PathBuf,
@@ -545,8 +551,25 @@ fn main() -> anyhow::Result<()> {
         Command::ModelMeta(args) => model_meta(&args),
         Command::Curve(args) => curve(&args),
         Command::FlightPlot(args) => {
-            let target = [0.0, 0.0, -args.target_altitude_m];
-            propguard_train::flight_plot::plot_flight(&args.truth, &args.out, target)?;
+            match (&args.truth, &args.record) {
+                (Some(truth), _) => {
+                    let target = [0.0, 0.0, -args.target_altitude_m];
+                    propguard_train::flight_plot::plot_flight(truth, &args.out, target)?;
+                }
+                (None, Some(record)) => {
+                    let verdicts =
+                        propguard_train::record_plot::plot_record(record, &args.out, args.threshold)?;
+                    println!(
+                        "verdicts: {}",
+                        if verdicts.is_empty() {
+                            "none".into()
+                        } else {
+                            verdicts.join(", ")
+                        }
+                    );
+                }
+                (None, None) => anyhow::bail!("flight-plot needs --truth or --record"),
+            }
             println!("wrote {}", args.out.display());
             Ok(())
         }
