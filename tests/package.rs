@@ -8,6 +8,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod common;
+
 fn have(tool: &str) -> bool {
     Command::new(tool).arg("--version").output().is_ok()
 }
@@ -109,23 +111,9 @@ fn the_package_installs_a_daemon_that_finds_its_own_onnx_runtime() {
     assert!(json["tick_us"]["p50"].as_f64().is_some_and(|p| p > 0.0), "{json}");
     // The unit as installed, its binary where the package put it.
     if have("systemd-analyze") {
-        let unit = std::fs::read_to_string(root.join("lib/systemd/system/propguard.service")).unwrap();
-        let unit = unit.replace(
-            "/usr/bin/propguard",
-            &root.join("usr/bin/propguard").display().to_string(),
-        );
-        let path = dir.join("propguard.service");
-        std::fs::write(&path, unit).unwrap();
-        let out = Command::new("systemd-analyze")
-            .arg("verify")
-            .arg(&path)
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success() && out.stderr.is_empty(),
-            "systemd-analyze verify: {}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
+        common::verify_unit(
+            &root.join("lib/systemd/system/propguard.service"),
+            &root.join("usr/bin/propguard"),
         );
     } else {
         eprintln!("systemd-analyze is not installed: the installed unit is not verified");

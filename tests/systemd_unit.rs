@@ -2,6 +2,8 @@
 //! pointed at the built binary). Skipped with a message where systemd-analyze
 //! is not installed.
 
+mod common;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -37,23 +39,9 @@ fn the_unit_file_verifies() {
         return;
     }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let unit = std::fs::read_to_string(root.join("systemd/propguard.service")).unwrap();
-    let unit = unit.replace("/usr/bin/propguard", env!("CARGO_BIN_EXE_propguard"));
-    let dir = std::env::temp_dir().join(format!("propguard-unit-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("propguard.service");
-    std::fs::write(&path, unit).unwrap();
-    let out = Command::new("systemd-analyze")
-        .arg("verify")
-        .arg(&path)
-        .output()
-        .unwrap();
-    let _ = std::fs::remove_dir_all(&dir);
-    assert!(
-        out.status.success() && out.stderr.is_empty(),
-        "systemd-analyze verify: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
+    common::verify_unit(
+        &root.join("systemd/propguard.service"),
+        Path::new(env!("CARGO_BIN_EXE_propguard")),
     );
 }
 
