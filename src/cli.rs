@@ -26,15 +26,15 @@ pub enum Command {
     /// Measure the decision-core tick (incl. policy inference); prints JSON.
     Bench(crate::bench::BenchArgs),
     /// Run the decision core, detect-only, over a recorded flight (a MAVLink
-    /// .tlog) and print every verdict it would have given; JSON lines, then a
-    /// line for people. `--record FILE` writes each tick's decision.
+    /// .tlog, or a daemon's .mcap record) and print every verdict it would have
+    /// given; JSON lines, then a line for people. `--record FILE` writes each tick's decision.
     Replay(ReplayArgs),
 }
 
 /// Flags of `propguard replay`: the log, and the daemon's own flags (its config).
 #[derive(Debug, Clone, Args)]
 pub struct ReplayArgs {
-    /// The flight log (.tlog, as MAVProxy, QGroundControl and pymavlink write it).
+    /// The flight log: .tlog (as MAVProxy, QGroundControl and pymavlink write it) or .mcap (propguard run --record).
     pub log: PathBuf,
     /// The daemon's configuration, as `propguard run` takes it.
     #[command(flatten)]

@@ -1,9 +1,11 @@
-//! `propguard replay LOG.tlog`: the decision core, detect-only, over a
-//! recorded flight — would PropGuard have fired on it?
+//! `propguard replay LOG`: the decision core, detect-only, over a recorded
+//! flight — would PropGuard have fired on it?
 //!
 //! The log is a MAVLink telemetry log as MAVProxy, QGroundControl and
 //! pymavlink write it (`.tlog`: each packet after its receive time, 8 bytes,
-//! big-endian µs since the Unix epoch). Its packets from the configured
+//! big-endian µs since the Unix epoch), or a daemon's own MCAP record
+//! (`--record F.mcap`), whose `/propguard/telemetry` channel holds the
+//! samples its core took, already decoded. A tlog's packets from the configured
 //! autopilot (`link.autopilot_system_id`/`component_id`) go through the
 //! daemon's own [`Session`] — the same decoding, tick grouping and decision
 //! core as `propguard run` — with wall time taken from the log's stamps and
@@ -26,6 +28,8 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::MavlinkReader;
+use propguard_core::detect::VehicleTime;
+use propguard_core::state::Telemetry;
 use propguard_core::supervisor::Event;
 
 use crate::actuator::SetActuatorControlTarget;
@@ -165,8 +169,81 @@ impl Replay {
     }
 }
 
+/// The telemetry samples of an MCAP record's `/propguard/telemetry`
+/// channel, in order; the second value counts messages that are not samples.
+pub fn read_mcap_samples(bytes: &[u8]) -> Result<(Vec<Telemetry>, u64), String> {
+    let stream = mcap::MessageStream::new(bytes).map_err(|e| format!("not MCAP: {e}"))?;
+    let (mut samples, mut bad) = (Vec::new(), 0u64);
+    for m in stream {
+        let m = m.map_err(|e| format!("a broken MCAP record: {e}"))?;
+        if m.channel.topic != crate::record::Topic::Telemetry.name() {
+            continue;
+        }
+        match serde_json::from_slice(&m.data)
+            .ok()
+            .and_then(|v| sample_from_json(&v))
+        {
+            Some(s) => samples.push(s),
+            None => bad += 1,
+        }
+    }
+    Ok((samples, bad))
+}
+
+/// A `/propguard/telemetry` message as the sample it records.
+fn sample_from_json(v: &serde_json::Value) -> Option<Telemetry> {
+    let t = VehicleTime::from_secs_f64(v["t_s"].as_f64()?);
+    let arr = |key: &str| -> Option<Vec<f64>> { v[key].as_array()?.iter().map(|x| x.as_f64()).collect() };
+    let fixed = |key: &str| -> Option<[f64; 3]> { arr(key)?.try_into().ok() };
+    Some(match v["kind"].as_str()? {
+        "attitude" => Telemetry::Attitude {
+            t,
+            q_wxyz: arr("q_wxyz")?.try_into().ok()?,
+            rate_body_rad_s: fixed("rate_body_rad_s")?,
+        },
+        "position" => Telemetry::Position {
+            t,
+            position_ned_m: fixed("position_ned_m")?,
+            velocity_ned_m_s: fixed("velocity_ned_m_s")?,
+        },
+        "motor_outputs" => Telemetry::MotorOutputs {
+            t,
+            command: arr("command")?.try_into().ok()?,
+            stopped: v["stopped"]
+                .as_array()?
+                .iter()
+                .map(|x| x.as_bool())
+                .collect::<Option<Vec<bool>>>()?
+                .try_into()
+                .ok()?,
+        },
+        "position_target" => Telemetry::PositionTarget {
+            position_ned_m: fixed("position_ned_m")?,
+        },
+        "status" => Telemetry::Status {
+            armed: v["armed"].as_bool(),
+            in_air: v["in_air"].as_bool(),
+        },
+        _ => return None,
+    })
+}
+
+/// What a replay flies through the core.
+#[derive(Debug, Clone, Copy)]
+pub enum Recorded<'a> {
+    /// A tlog's messages (decoded by the session as the daemon decodes them).
+    Tlog(&'a [LoggedMessage]),
+    /// A record's samples (as the daemon's core took them).
+    Samples(&'a [Telemetry]),
+}
+
 /// Replay `messages` through the decision core of `config`, detect-only.
 pub fn replay(config: &Config, messages: &[LoggedMessage]) -> Result<Replay, crate::RunError> {
+    replay_recorded(config, Recorded::Tlog(messages))
+}
+
+/// Replay `recorded` through the decision core of `config`, detect-only.
+pub fn replay_recorded(config: &Config, recorded: Recorded<'_>) -> Result<Replay, crate::RunError> {
     let mut config = config.clone();
     config.supervisor.engage = EngageMode::Never;
     // A saved identification is read as the daemon would; a replay writes
@@ -188,6 +265,10 @@ pub fn replay(config: &Config, messages: &[LoggedMessage]) -> Result<Replay, cra
         record_all_topics: false,
     };
     let start = tokio::time::Instant::now();
+    let messages = match recorded {
+        Recorded::Tlog(m) => m,
+        Recorded::Samples(_) => &[],
+    };
     let t0 = messages.first().map_or(0, |m| m.t_us);
     let at = |t_us: u64| start + Duration::from_micros(t_us.saturating_sub(t0));
     let mut session = Session::new(
@@ -212,15 +293,28 @@ pub fn replay(config: &Config, messages: &[LoggedMessage]) -> Result<Replay, cra
         session.on_receive(Some(m.message.clone()), at(m.t_us), &mut out);
         keep(&mut out);
     }
+    let mut duration_s = messages.last().map_or(0.0, |m| (m.t_us - t0) as f64 * 1e-6);
+    if let Recorded::Samples(samples) = recorded {
+        for s in samples {
+            session.on_sample(*s, &mut out);
+            keep(&mut out);
+        }
+        from_autopilot = samples.len();
+        let times = || samples.iter().filter_map(Telemetry::time);
+        duration_s = match (times().min(), times().max()) {
+            (Some(a), Some(b)) => b.secs_since(a),
+            _ => 0.0,
+        };
+    }
     let end = at(messages.last().map_or(0, |m| m.t_us));
     session.on_receive(None, end, &mut out);
     keep(&mut out);
     let report = session.finish(&mut out);
     Ok(Replay {
         report,
-        messages: (messages.len(), from_autopilot),
+        messages: (messages.len().max(from_autopilot), from_autopilot),
         bad_frames: 0,
-        duration_s: messages.last().map_or(0.0, |m| (m.t_us - t0) as f64 * 1e-6),
+        duration_s,
         record,
     })
 }
@@ -234,12 +328,31 @@ pub fn main(config: &Config, log: &Path, record: Option<&Path>) -> anyhow::Resul
         source,
     };
     let bytes = std::fs::read(log).map_err(io)?;
-    let (messages, bad) = read_tlog(&bytes).map_err(|reason| ReplayError::Format {
+    let format = |reason| ReplayError::Format {
         path: log.to_path_buf(),
         reason,
-    })?;
-    let mut r = replay(config, &messages)?;
+    };
+    let is_mcap = log.extension().is_some_and(|e| e == "mcap");
+    let (messages, samples, bad) = if is_mcap {
+        let (samples, bad) = read_mcap_samples(&bytes).map_err(format)?;
+        (Vec::new(), samples, bad)
+    } else {
+        let (messages, bad) = read_tlog(&bytes).map_err(format)?;
+        (messages, Vec::new(), bad)
+    };
+    let recorded = if is_mcap {
+        Recorded::Samples(&samples)
+    } else {
+        Recorded::Tlog(&messages)
+    };
+    let mut r = replay_recorded(config, recorded)?;
     r.bad_frames = bad;
+    if is_mcap && samples.is_empty() {
+        anyhow::bail!(
+            "{}: no /propguard/telemetry samples in this record",
+            log.display()
+        );
+    }
     if r.messages.1 == 0 {
         let senders: std::collections::BTreeSet<(u8, u8)> = messages.iter().map(|m| m.sender).collect();
         anyhow::bail!(

@@ -278,6 +278,24 @@ impl Session {
             MavMessage::ACTUATOR_OUTPUT_STATUS(_) | MavMessage::SERVO_OUTPUT_RAW(_) => self.counts[2] += 1,
             _ => {}
         }
+        self.group(sample, out);
+    }
+
+    /// A telemetry sample already decoded (a replayed record's), counted
+    /// for the stream rates by its kind, then taken as [`Session::on_receive`] takes one.
+    pub fn on_sample(&mut self, sample: propguard_core::state::Telemetry, out: &mut Vec<Output>) {
+        use propguard_core::state::Telemetry as T;
+        match sample {
+            T::Attitude { .. } => self.counts[0] += 1,
+            T::Position { .. } => self.counts[1] += 1,
+            T::MotorOutputs { .. } => self.counts[2] += 1,
+            T::PositionTarget { .. } | T::Status { .. } => {}
+        }
+        self.group(sample, out);
+    }
+
+    /// Into the core, ticking once a vehicle time's samples are all in.
+    fn group(&mut self, sample: propguard_core::state::Telemetry, out: &mut Vec<Output>) {
         // A new attitude closes the previous tick's set of samples.
         if let propguard_core::state::Telemetry::Attitude { t, .. } = sample {
             if let Some(prev) = self.untick.take() {

@@ -15,7 +15,7 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use propguard::config::{DetectorKind, EngageMode, FileConfig};
-use propguard::replay::{read_tlog, replay, write_tlog};
+use propguard::replay::{read_mcap_samples, read_tlog, replay, replay_recorded, write_tlog, Recorded};
 use propguard_core::motors::Motor;
 use propguard_sitl::server::client::vehicle_time_s;
 use propguard_sitl::Failure;
@@ -100,6 +100,16 @@ fn a_replayed_tlog_names_the_motor_on_the_tick_the_live_daemon_did() {
     assert!((t - live_t).abs() <= 0.01 + 1e-9, "replay {t} s, live {live_t} s");
     assert_eq!(replayed.len(), live.len(), "live {live:?}, replayed {replayed:?}");
     check_mcap_record(&mcap_path, &dir);
+    // The record replayed: the samples the live core took give its verdict again.
+    let (samples, bad) = read_mcap_samples(&std::fs::read(&mcap_path).unwrap()).unwrap();
+    assert_eq!(bad, 0);
+    let again = replay_recorded(&config(), Recorded::Samples(&samples)).expect("replay of the record");
+    let again: Vec<(f64, u8)> = again.faults().iter().map(|f| (f.0, f.1)).collect();
+    assert_eq!(again.first().map(|f| f.1), Some(3), "{again:?}");
+    assert!(
+        (again[0].0 - live_t).abs() <= 0.01 + 1e-9,
+        "record replay {again:?}, live {live_t} s"
+    );
     let _ = std::fs::remove_dir_all(dir);
 }
 
