@@ -8,11 +8,12 @@
 #
 #   scripts/restart-campaign.sh                 # 20 kills, 20 healthy restarts, seed 3101
 #   KILLS=4 HEALTHY=2 SEED=7 scripts/restart-campaign.sh
+#   NOISE=1 scripts/restart-campaign.sh        # the kills in sensor noise and 2 m/s gusts
 #
 # PARALLEL flights at a time (default 2). About 20 s of real time per flight.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-export KILLS=${KILLS:-20} HEALTHY=${HEALTHY:-20} SEED=${SEED:-3101} PARALLEL=${PARALLEL:-2}
+export KILLS=${KILLS:-20} HEALTHY=${HEALTHY:-20} SEED=${SEED:-3101} PARALLEL=${PARALLEL:-2} NOISE=${NOISE:-0}
 export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$(scripts/ort-path.sh)}
 out=${OUT:-out/restart-campaign}
 mkdir -p "$out"

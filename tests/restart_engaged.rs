@@ -59,6 +59,8 @@ struct Kill {
     motors: usize,
     first: Motor,
     kill_at_s: f64,
+    /// Sensor noise and gusts from this seed (none: a calm, exact vehicle).
+    disturbance_seed: Option<u64>,
 }
 
 /// What came of it.
@@ -85,6 +87,7 @@ impl Outcome {
     fn json(&self) -> serde_json::Value {
         serde_json::json!({
             "motors": self.kill.motors, "first": self.kill.first.number(), "kill_at_s": self.kill.kill_at_s,
+            "disturbance_seed": self.kill.disturbance_seed,
             "survived": self.survived, "recorded_mask": self.recorded_mask, "resumed_mask": self.resumed_mask,
             "gap_ms": self.gap_ms, "other_handbacks": self.other_handbacks, "false_faults": self.second_faults, "max_error_m": self.max_error_m,
         })
@@ -104,7 +107,8 @@ fn fly_kill(kill: Kill, dir: &Path) -> Outcome {
             thrust_scale: 0.0,
         });
     }
-    let server = process::sitl(SPEED, None, failures, kill.kill_at_s + AFTER_KILL_S + 1.0);
+    let duration_s = kill.kill_at_s + AFTER_KILL_S + 1.0;
+    let server = process::sitl_disturbed(SPEED, None, failures, duration_s, kill.disturbance_seed);
     let (mut first, _) = start_daemon(server.local_addr(), dir, "first");
     let mut record = None;
     let mut second = None;
@@ -198,6 +202,7 @@ fn a_daemon_killed_while_flying_three_motors_is_restarted_and_flies_on() {
         motors: 3,
         first: Motor::M2,
         kill_at_s: 11.7,
+        disturbance_seed: None,
     });
 }
 
@@ -207,6 +212,7 @@ fn a_daemon_killed_while_flying_two_motors_is_restarted_and_flies_on() {
         motors: 2,
         first: Motor::M1,
         kill_at_s: 14.6,
+        disturbance_seed: None,
     });
 }
 
@@ -300,8 +306,8 @@ fn fly_healthy_restart(kill_at_s: f64, dir: &Path) -> serde_json::Value {
 
 /// The campaign: `KILLS` deaths while engaged (half on three
 /// motors, half on two; motor and time drawn from `SEED`) and `HEALTHY`
-/// healthy restarts, `PARALLEL` flights at a time. One JSON line per flight
-/// and a summary on stdout.
+/// healthy restarts, `PARALLEL` flights at a time; `NOISE=1`: the kills in
+/// sensor noise and 2 m/s gusts. One JSON line per flight and a summary on stdout.
 #[test]
 #[ignore = "about 10 minutes of real-time flights: scripts/restart-campaign.sh"]
 fn restart_campaign() {
@@ -315,6 +321,7 @@ fn restart_campaign() {
         env("SEED", 3101),
         env("PARALLEL", 2),
     );
+    let noise = env("NOISE", 0) != 0;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     enum Flight {
         Kill(Kill),
@@ -328,6 +335,7 @@ fn restart_campaign() {
                 motors,
                 first: Motor::ALL[rng.gen_range(0..4)],
                 kill_at_s: from + rng.gen_range(0.3..2.8),
+                disturbance_seed: noise.then(|| seed * 1000 + i),
             })
         })
         .collect();
@@ -370,7 +378,7 @@ fn restart_campaign() {
         .filter_map(|r| r["max_error_m"].as_f64())
         .fold(0.0, f64::max);
     let summary = serde_json::json!({
-        "seed": seed, "restart_sec": unit_restart_s(), "kills": kills.len(), "survived": survived,
+        "seed": seed, "noise_and_gusts": noise, "restart_sec": unit_restart_s(), "kills": kills.len(), "survived": survived,
         "resumed_right": resumed_right, "gap_ms_median": median, "gap_ms_max": max,
         "false_faults_after_restart": false_faults, "max_error_after_kill_m": max_error,
         "healthy_restarts": healthy.len(), "false_takeovers": false_takeovers,

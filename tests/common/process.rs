@@ -19,8 +19,24 @@ use super::flight;
 /// The nominal SITL at `speed` (lock-step with the daemon's overrides when
 /// `lockstep` is set) with a second port for the ground station.
 pub fn sitl(speed: f64, lockstep: Option<Duration>, failures: Vec<Failure>, duration_s: f64) -> ServerThread {
+    sitl_disturbed(speed, lockstep, failures, duration_s, None)
+}
+
+/// [`sitl`] in sensor noise and 2 m/s gusts drawn from `seed`, if given.
+pub fn sitl_disturbed(
+    speed: f64,
+    lockstep: Option<Duration>,
+    failures: Vec<Failure>,
+    duration_s: f64,
+    seed: Option<u64>,
+) -> ServerThread {
     let mut sim = SimConfig::new(Airframe::paper());
     sim.failures = failures;
+    if let Some(seed) = seed {
+        sim.seed = seed;
+        sim.noise = Some(propguard_sitl::disturbance::SensorNoise::default());
+        sim.wind = Some(propguard_sitl::disturbance::WindConfig::default());
+    }
     let mut config = ServerConfig::new(LinkAddress::Listen(([127, 0, 0, 1], 0).into()), sim);
     config.speed = Speed::Factor(speed);
     config.lockstep = lockstep;
