@@ -18,6 +18,9 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::Path;
 
+use propguard_core::detect::VehicleTime;
+use propguard_core::state::Telemetry;
+
 /// A channel of the record.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Topic {
@@ -184,9 +187,108 @@ impl Recorder {
     }
 }
 
+/// A telemetry sample as the record's `/propguard/telemetry` message.
+pub fn telemetry_json(sample: &Telemetry, t: VehicleTime) -> serde_json::Value {
+    use Telemetry as T;
+    let t_s = t.as_secs_f64();
+    match sample {
+        T::Attitude {
+            q_wxyz,
+            rate_body_rad_s,
+            ..
+        } => {
+            serde_json::json!({"t_s": t_s, "kind": "attitude", "q_wxyz": q_wxyz, "rate_body_rad_s": rate_body_rad_s})
+        }
+        T::Position {
+            position_ned_m,
+            velocity_ned_m_s,
+            ..
+        } => serde_json::json!({"t_s": t_s, "kind": "position", "position_ned_m": position_ned_m,
+            "velocity_ned_m_s": velocity_ned_m_s}),
+        T::MotorOutputs { command, stopped, .. } => {
+            serde_json::json!({"t_s": t_s, "kind": "motor_outputs", "command": command, "stopped": stopped})
+        }
+        T::PositionTarget { position_ned_m } => {
+            serde_json::json!({"t_s": t_s, "kind": "position_target", "position_ned_m": position_ned_m})
+        }
+        T::Status { armed, in_air } => {
+            serde_json::json!({"t_s": t_s, "kind": "status", "armed": armed, "in_air": in_air})
+        }
+    }
+}
+
+/// A `/propguard/telemetry` message as the sample it records ([`telemetry_json`] read back).
+pub fn telemetry_from_json(v: &serde_json::Value) -> Option<Telemetry> {
+    let t = VehicleTime::from_secs_f64(v["t_s"].as_f64()?);
+    let arr = |key: &str| -> Option<Vec<f64>> { v[key].as_array()?.iter().map(|x| x.as_f64()).collect() };
+    let fixed = |key: &str| -> Option<[f64; 3]> { arr(key)?.try_into().ok() };
+    Some(match v["kind"].as_str()? {
+        "attitude" => Telemetry::Attitude {
+            t,
+            q_wxyz: arr("q_wxyz")?.try_into().ok()?,
+            rate_body_rad_s: fixed("rate_body_rad_s")?,
+        },
+        "position" => Telemetry::Position {
+            t,
+            position_ned_m: fixed("position_ned_m")?,
+            velocity_ned_m_s: fixed("velocity_ned_m_s")?,
+        },
+        "motor_outputs" => Telemetry::MotorOutputs {
+            t,
+            command: arr("command")?.try_into().ok()?,
+            stopped: v["stopped"]
+                .as_array()?
+                .iter()
+                .map(|x| x.as_bool())
+                .collect::<Option<Vec<bool>>>()?
+                .try_into()
+                .ok()?,
+        },
+        "position_target" => Telemetry::PositionTarget {
+            position_ned_m: fixed("position_ned_m")?,
+        },
+        "status" => Telemetry::Status {
+            armed: v["armed"].as_bool(),
+            in_air: v["in_air"].as_bool(),
+        },
+        _ => return None,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_kind_of_telemetry_sample_reads_back_as_it_was_written() {
+        let t = VehicleTime::from_ms(12_340);
+        for sample in [
+            Telemetry::Attitude {
+                t,
+                q_wxyz: [1.0, 0.0, 0.0, 0.0],
+                rate_body_rad_s: [0.1, -0.2, 9.5],
+            },
+            Telemetry::Position {
+                t,
+                position_ned_m: [1.0, 2.0, -5.0],
+                velocity_ned_m_s: [0.1, 0.0, -0.2],
+            },
+            Telemetry::MotorOutputs {
+                t,
+                command: [0.5, 0.0, 0.25, 1.0],
+                stopped: [false, true, false, false],
+            },
+            Telemetry::PositionTarget {
+                position_ned_m: [0.0, 0.0, -5.0],
+            },
+            Telemetry::Status {
+                armed: Some(true),
+                in_air: None,
+            },
+        ] {
+            assert_eq!(telemetry_from_json(&telemetry_json(&sample, t)), Some(sample));
+        }
+    }
 
     #[test]
     fn an_mcap_record_holds_every_topic_with_its_schema_and_json_lines_only_ticks_and_events() {

@@ -28,7 +28,6 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use mavlink::MavlinkReader;
-use propguard_core::detect::VehicleTime;
 use propguard_core::state::Telemetry;
 use propguard_core::supervisor::Event;
 
@@ -181,51 +180,13 @@ pub fn read_mcap_samples(bytes: &[u8]) -> Result<(Vec<Telemetry>, u64), String> 
         }
         match serde_json::from_slice(&m.data)
             .ok()
-            .and_then(|v| sample_from_json(&v))
+            .and_then(|v| crate::record::telemetry_from_json(&v))
         {
             Some(s) => samples.push(s),
             None => bad += 1,
         }
     }
     Ok((samples, bad))
-}
-
-/// A `/propguard/telemetry` message as the sample it records.
-fn sample_from_json(v: &serde_json::Value) -> Option<Telemetry> {
-    let t = VehicleTime::from_secs_f64(v["t_s"].as_f64()?);
-    let arr = |key: &str| -> Option<Vec<f64>> { v[key].as_array()?.iter().map(|x| x.as_f64()).collect() };
-    let fixed = |key: &str| -> Option<[f64; 3]> { arr(key)?.try_into().ok() };
-    Some(match v["kind"].as_str()? {
-        "attitude" => Telemetry::Attitude {
-            t,
-            q_wxyz: arr("q_wxyz")?.try_into().ok()?,
-            rate_body_rad_s: fixed("rate_body_rad_s")?,
-        },
-        "position" => Telemetry::Position {
-            t,
-            position_ned_m: fixed("position_ned_m")?,
-            velocity_ned_m_s: fixed("velocity_ned_m_s")?,
-        },
-        "motor_outputs" => Telemetry::MotorOutputs {
-            t,
-            command: arr("command")?.try_into().ok()?,
-            stopped: v["stopped"]
-                .as_array()?
-                .iter()
-                .map(|x| x.as_bool())
-                .collect::<Option<Vec<bool>>>()?
-                .try_into()
-                .ok()?,
-        },
-        "position_target" => Telemetry::PositionTarget {
-            position_ned_m: fixed("position_ned_m")?,
-        },
-        "status" => Telemetry::Status {
-            armed: v["armed"].as_bool(),
-            in_air: v["in_air"].as_bool(),
-        },
-        _ => return None,
-    })
 }
 
 /// What a replay flies through the core.

@@ -259,7 +259,7 @@ impl Session {
             out.push(Output::Record(
                 Topic::Telemetry,
                 t.as_us(),
-                telemetry_json(&sample, t),
+                crate::record::telemetry_json(&sample, t),
             ));
         }
         if self.link_lost {
@@ -485,36 +485,6 @@ impl Session {
         }
         out.push(Output::Notify(Notice::Stopping("shutting down".into())));
         self.report
-    }
-}
-
-/// A telemetry sample as the record's `/propguard/telemetry` message.
-fn telemetry_json(sample: &propguard_core::state::Telemetry, t: VehicleTime) -> serde_json::Value {
-    use propguard_core::state::Telemetry as T;
-    let t_s = t.as_secs_f64();
-    match sample {
-        T::Attitude {
-            q_wxyz,
-            rate_body_rad_s,
-            ..
-        } => {
-            serde_json::json!({"t_s": t_s, "kind": "attitude", "q_wxyz": q_wxyz, "rate_body_rad_s": rate_body_rad_s})
-        }
-        T::Position {
-            position_ned_m,
-            velocity_ned_m_s,
-            ..
-        } => serde_json::json!({"t_s": t_s, "kind": "position", "position_ned_m": position_ned_m,
-            "velocity_ned_m_s": velocity_ned_m_s}),
-        T::MotorOutputs { command, stopped, .. } => {
-            serde_json::json!({"t_s": t_s, "kind": "motor_outputs", "command": command, "stopped": stopped})
-        }
-        T::PositionTarget { position_ned_m } => {
-            serde_json::json!({"t_s": t_s, "kind": "position_target", "position_ned_m": position_ned_m})
-        }
-        T::Status { armed, in_air } => {
-            serde_json::json!({"t_s": t_s, "kind": "status", "armed": armed, "in_air": in_air})
-        }
     }
 }
 
