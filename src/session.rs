@@ -112,14 +112,9 @@ impl Session {
         now: Instant,
     ) -> Session {
         let known = config.autopilot;
-        let mut outputs = OutputDecoder::new(config.pwm_range_us);
-        let mut actuator = actuator;
-        if let Some(curve) = config.motor_curve {
-            // From the engagement record of the daemon before this one: command at once.
-            outputs.units = Some(OutputUnits::ArduPilot(curve));
-            actuator = Box::new(ArduPilotBridge::new(curve));
-        }
-        Session {
+        let outputs = OutputDecoder::new(config.pwm_range_us);
+        let recorded_curve = config.motor_curve;
+        let mut session = Session {
             core,
             actuator,
             autopilot,
@@ -146,7 +141,18 @@ impl Session {
             curve_error_said: false,
             engagement_saved: None,
             config,
+        };
+        if let Some(curve) = recorded_curve {
+            // From the engagement record of the daemon before this one: command at once.
+            session.use_motor_curve(curve);
         }
+        session
+    }
+
+    /// Read ArduPilot's motor outputs and command its motors through `curve`.
+    fn use_motor_curve(&mut self, curve: MotorCurve) {
+        self.outputs.units = Some(OutputUnits::ArduPilot(curve));
+        self.actuator = Box::new(ArduPilotBridge::new(curve));
     }
 
     /// The decision core.
@@ -342,8 +348,7 @@ impl Session {
                 match MotorCurve::from_params(&self.params) {
                     Ok(curve) => {
                         tracing::info!(?curve, "ArduPilot motor curve read from its parameters");
-                        self.outputs.units = Some(OutputUnits::ArduPilot(curve));
-                        self.actuator = Box::new(ArduPilotBridge::new(curve));
+                        self.use_motor_curve(curve);
                     }
                     Err(e) if self.params.len() == MotorCurve::PARAMS.len() && !self.curve_error_said => {
                         tracing::error!("{e}: PropGuard cannot read or command this vehicle's motors");
