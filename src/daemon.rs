@@ -41,7 +41,6 @@
 use std::time::Duration;
 
 use propguard_core::detect::{Identified, VehicleTime};
-use propguard_core::resume::SavedEngagement;
 use propguard_core::supervisor::{Event, Supervisor};
 use tokio::time::Instant;
 use tokio_util::sync::CancellationToken;
@@ -198,11 +197,7 @@ impl<T: Transport> Io<T> {
                     motor_curve,
                 } => {
                     if let Some(f) = self.engagement_file.as_ref() {
-                        let mut saved =
-                            SavedEngagement::new(&engagement, &f.airframe, f.autopilot_ids, unix_ms_now());
-                        saved.autopilot = autopilot.map(|a| a.name().to_string());
-                        saved.motor_curve = motor_curve.map(|c| c.to_array());
-                        if let Err(e) = f.save(&saved) {
+                        if let Err(e) = f.save(&engagement, autopilot, motor_curve, unix_ms_now()) {
                             tracing::warn!(path = %f.path.display(), error = %e, "engagement record not written");
                         }
                     }

@@ -16,7 +16,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use propguard_core::resume::{SavedEngagement, SavedEngagementError};
+use propguard_core::resume::{Engagement, SavedEngagement, SavedEngagementError};
+
+use crate::autopilot::{Autopilot, MotorCurve};
 
 /// Where the engagement record lives, and what it must belong to.
 #[derive(Debug, Clone, PartialEq)]
@@ -29,6 +31,20 @@ pub struct EngagementFile {
     pub autopilot_ids: [u8; 2],
     /// Oldest record used (wall time since its last write).
     pub max_age: Duration,
+}
+
+/// A record this daemon may fly on: the engagement, and what the process
+/// before knew of the autopilot.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Resumable {
+    /// What it flew.
+    pub engagement: Engagement,
+    /// The autopilot, if it knew.
+    pub autopilot: Option<Autopilot>,
+    /// ArduPilot's motor curve, if it had read it.
+    pub motor_curve: Option<MotorCurve>,
+    /// Wall time since the record was written (ms).
+    pub age_ms: u64,
 }
 
 /// Why a record was not used.
@@ -68,6 +84,14 @@ pub enum EngagementFileError {
         /// How far ahead (ms).
         ahead_ms: u64,
     },
+    /// Its autopilot or motor curve is not one this daemon can use.
+    #[error("{}: {reason}", path.display())]
+    Unusable {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
     /// Another vehicle's or autopilot's.
     #[error("{}: {what} is {found}, this daemon's is {expected}", path.display())]
     Foreign {
@@ -89,7 +113,7 @@ const FUTURE_SLACK_MS: u64 = 1000;
 impl EngagementFile {
     /// The record, if there is one this daemon may fly on, at wall time
     /// `now_unix_ms`; `Ok(None)` when there is none.
-    pub fn load(&self, now_unix_ms: u64) -> Result<Option<SavedEngagement>, EngagementFileError> {
+    pub fn load(&self, now_unix_ms: u64) -> Result<Option<Resumable>, EngagementFileError> {
         let path = || self.path.clone();
         let text = match std::fs::read_to_string(&self.path) {
             Ok(t) => t,
@@ -129,11 +153,46 @@ impl EngagementFile {
                 max_ms,
             });
         }
-        Ok(Some(saved))
+        let unusable = |reason: String| EngagementFileError::Unusable { path: path(), reason };
+        let autopilot = match saved.autopilot.as_deref() {
+            None => None,
+            Some(name) => {
+                crate::config::parse_autopilot(name).map_err(|e| unusable(format!("autopilot {e}")))?
+            }
+        };
+        let motor_curve = saved
+            .motor_curve
+            .map(MotorCurve::from_array)
+            .transpose()
+            .map_err(|e| unusable(e.to_string()))?;
+        let engagement = saved
+            .engagement()
+            .map_err(|source| EngagementFileError::Record { path: path(), source })?;
+        Ok(Some(Resumable {
+            engagement,
+            autopilot,
+            motor_curve,
+            age_ms,
+        }))
+    }
+
+    /// Record `engagement`, with what is known of the autopilot, at wall
+    /// time `now_unix_ms`.
+    pub fn save(
+        &self,
+        engagement: &Engagement,
+        autopilot: Option<Autopilot>,
+        motor_curve: Option<MotorCurve>,
+        now_unix_ms: u64,
+    ) -> std::io::Result<()> {
+        let mut saved = SavedEngagement::new(engagement, &self.airframe, self.autopilot_ids, now_unix_ms);
+        saved.autopilot = autopilot.map(|a| a.name().to_string());
+        saved.motor_curve = motor_curve.map(MotorCurve::to_array);
+        self.write(&saved)
     }
 
     /// Write `saved` (a temporary file beside it, flushed, renamed over it).
-    pub fn save(&self, saved: &SavedEngagement) -> std::io::Result<()> {
+    fn write(&self, saved: &SavedEngagement) -> std::io::Result<()> {
         let tmp = temporary(&self.path);
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(saved.to_json().as_bytes())?;
@@ -183,8 +242,8 @@ mod tests {
         }
     }
 
-    fn saved(written_unix_ms: u64) -> SavedEngagement {
-        let e = Engagement {
+    fn engagement() -> Engagement {
+        Engagement {
             health: MotorHealth::ALL_WORKING.with_failed(Motor::M3),
             first_failed: Motor::M3,
             target_ned_m: [0.0, 0.0, -5.0],
@@ -192,8 +251,11 @@ mod tests {
             t: VehicleTime::from_secs_f64(16.0),
             rate_body_rad_s: [0.0, 0.0, 9.0],
             position_ned_m: [0.0, 0.0, -5.0],
-        };
-        SavedEngagement::new(&e, "paper", [1, 1], written_unix_ms)
+        }
+    }
+
+    fn saved(written_unix_ms: u64) -> SavedEngagement {
+        SavedEngagement::new(&engagement(), "paper", [1, 1], written_unix_ms)
     }
 
     fn dir(name: &str) -> PathBuf {
@@ -207,9 +269,31 @@ mod tests {
         let d = dir("roundtrip");
         let f = file(&d);
         assert!(f.load(NOW_MS).unwrap().is_none(), "no file: no record");
-        f.save(&saved(NOW_MS - 200)).unwrap();
-        assert_eq!(f.load(NOW_MS).unwrap(), Some(saved(NOW_MS - 200)));
+        let curve = MotorCurve::from_array([1100.0, 1900.0, 0.15, 0.95, 0.65]).unwrap();
+        f.save(
+            &engagement(),
+            Some(Autopilot::ArduPilot),
+            Some(curve),
+            NOW_MS - 200,
+        )
+        .unwrap();
+        let back = Resumable {
+            engagement: engagement(),
+            autopilot: Some(Autopilot::ArduPilot),
+            motor_curve: Some(curve),
+            age_ms: 200,
+        };
+        assert_eq!(f.load(NOW_MS).unwrap(), Some(back));
         assert!(!temporary(&f.path).exists(), "the temporary file was renamed");
+        f.write(&SavedEngagement {
+            autopilot: Some("betaflight".into()),
+            ..saved(NOW_MS)
+        })
+        .unwrap();
+        assert!(matches!(
+            f.load(NOW_MS),
+            Err(EngagementFileError::Unusable { .. })
+        ));
         f.clear().unwrap();
         f.clear().unwrap();
         assert!(f.load(NOW_MS).unwrap().is_none());
@@ -227,22 +311,22 @@ mod tests {
             f.load(NOW_MS),
             Err(EngagementFileError::Io { .. } | EngagementFileError::Record { .. })
         ));
-        f.save(&saved(NOW_MS - 6000)).unwrap();
+        f.write(&saved(NOW_MS - 6000)).unwrap();
         let e = f.load(NOW_MS).unwrap_err();
         assert!(
             matches!(e, EngagementFileError::Stale { age_ms: 6000, .. }),
             "{e}"
         );
-        f.save(&saved(NOW_MS + 60_000)).unwrap();
+        f.write(&saved(NOW_MS + 60_000)).unwrap();
         assert!(matches!(f.load(NOW_MS), Err(EngagementFileError::Future { .. })));
-        f.save(&SavedEngagement {
+        f.write(&SavedEngagement {
             autopilot_ids: [2, 1],
             ..saved(NOW_MS)
         })
         .unwrap();
         let e = f.load(NOW_MS).unwrap_err();
         assert!(e.to_string().contains("autopilot"), "{e}");
-        f.save(&SavedEngagement {
+        f.write(&SavedEngagement {
             airframe: "mueller2014".into(),
             ..saved(NOW_MS)
         })

@@ -250,52 +250,25 @@ pub fn engagement_file(config: &Config) -> Option<engagement_file::EngagementFil
     })
 }
 
-/// The engagement a previous process recorded in `file`, with the autopilot
-/// and ArduPilot motor curve it knew, if it may be flown on; a record that
-/// may not is reported and removed.
-fn resume_from(
-    file: &engagement_file::EngagementFile,
-) -> Option<(
-    propguard_core::resume::Engagement,
-    Option<autopilot::Autopilot>,
-    Option<autopilot::MotorCurve>,
-)> {
-    let refuse = |reason: &dyn std::fmt::Display| {
-        tracing::warn!(event = "resume_refused", reason = %reason, "engagement record not resumed: {reason}");
-        if let Err(e) = file.clear() {
-            tracing::warn!(path = %file.path.display(), error = %e, "engagement record not removed");
+/// The engagement a previous process recorded in `file`, if this daemon
+/// may fly on it; a record it may not is reported and removed.
+fn resume_from(file: &engagement_file::EngagementFile) -> Option<engagement_file::Resumable> {
+    match file.load(engagement_file::unix_ms_now()) {
+        Ok(Some(r)) => {
+            tracing::warn!(event = "resume_pending", path = %file.path.display(),
+                health_mask = r.engagement.health.mask(), recorded_t_s = r.engagement.t.as_secs_f64(),
+                age_ms = r.age_ms, "a previous process was flying this vehicle: resuming at the first fresh telemetry");
+            Some(r)
         }
-    };
-    let saved = match file.load(engagement_file::unix_ms_now()) {
-        Ok(Some(saved)) => saved,
-        Ok(None) => return None,
+        Ok(None) => None,
         Err(e) => {
-            refuse(&e);
-            return None;
+            tracing::warn!(event = "resume_refused", reason = %e, "engagement record not resumed: {e}");
+            if let Err(e) = file.clear() {
+                tracing::warn!(path = %file.path.display(), error = %e, "engagement record not removed");
+            }
+            None
         }
-    };
-    let autopilot = match saved.autopilot.as_deref().map(config::parse_autopilot) {
-        None => None,
-        Some(Ok(a)) => a,
-        Some(Err(e)) => {
-            refuse(&format!("{}: autopilot {e}", file.path.display()));
-            return None;
-        }
-    };
-    let curve = match saved.motor_curve.map(autopilot::MotorCurve::from_array) {
-        None => None,
-        Some(Ok(c)) => Some(c),
-        Some(Err(e)) => {
-            refuse(&format!("{}: {e}", file.path.display()));
-            return None;
-        }
-    };
-    // Parsed: its fields are in range.
-    let engagement = saved.engagement().ok()?;
-    tracing::warn!(event = "resume_pending", path = %file.path.display(), health_mask = engagement.health.mask(),
-        recorded_t_s = engagement.t.as_secs_f64(), age_ms = engagement_file::unix_ms_now().saturating_sub(saved.written_unix_ms),
-        "a previous process was flying this vehicle: resuming at the first fresh telemetry");
-    Some((engagement, autopilot, curve))
+    }
 }
 
 /// The LSTM detectors of `models.dir`: 4→3, and with `three_to_two` the
@@ -428,10 +401,10 @@ async fn serve_supervisor<T: link::Transport>(
     };
     let engagement_file = engagement_file(config);
     let resumed = engagement_file.as_ref().and_then(resume_from);
-    if let Some((engagement, ..)) = &resumed {
-        core.resume(*engagement);
+    if let Some(r) = &resumed {
+        core.resume(r.engagement);
     }
-    let (recorded_autopilot, motor_curve) = resumed.map_or((None, None), |r| (r.1, r.2));
+    let (recorded_autopilot, motor_curve) = resumed.map_or((None, None), |r| (r.autopilot, r.motor_curve));
     let loop_config = daemon::LoopConfig {
         stream_hz: l.stream_hz,
         reclaim_after: Duration::from_millis(l.reclaim_after_ms),
