@@ -104,6 +104,24 @@ pub struct LoopConfig {
     pub record_all_topics: bool,
 }
 
+impl LoopConfig {
+    /// The loop's settings from the config's `[link]`; nothing kept in files,
+    /// no record of telemetry.
+    pub fn new(l: &crate::config::LinkConfig) -> LoopConfig {
+        LoopConfig {
+            stream_hz: l.stream_hz,
+            reclaim_after: Duration::from_millis(l.reclaim_after_ms),
+            link_timeout: Duration::from_millis(l.link_timeout_ms),
+            autopilot: l.autopilot,
+            pwm_range_us: (l.pwm_min_us, l.pwm_max_us),
+            model_file: None,
+            engagement_file: None,
+            motor_curve: None,
+            record_all_topics: false,
+        }
+    }
+}
+
 /// Run the loop until `shutdown`: the [`Session`] decides, this loop moves
 /// bytes and timers.
 pub async fn run_loop<T: Transport>(

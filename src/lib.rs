@@ -406,15 +406,12 @@ async fn serve_supervisor<T: link::Transport>(
     }
     let (recorded_autopilot, motor_curve) = resumed.map_or((None, None), |r| (r.autopilot, r.motor_curve));
     let loop_config = daemon::LoopConfig {
-        stream_hz: l.stream_hz,
-        reclaim_after: Duration::from_millis(l.reclaim_after_ms),
-        link_timeout: Duration::from_millis(l.link_timeout_ms),
         autopilot: l.autopilot.or(recorded_autopilot),
-        pwm_range_us: (l.pwm_min_us, l.pwm_max_us),
         model_file: model_file(config),
         engagement_file,
         motor_curve,
         record_all_topics: record.as_ref().is_some_and(record::Recorder::wants_all_topics),
+        ..daemon::LoopConfig::new(l)
     };
     let report = daemon::run_loop(
         mav,

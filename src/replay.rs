@@ -208,30 +208,16 @@ pub fn replay_recorded(config: &Config, recorded: Recorded<'_>) -> Result<Replay
     let mut config = config.clone();
     config.supervisor.engage = EngageMode::Never;
     // A saved identification is read as the daemon would; a replay writes
-    // nothing into the vehicle's files (model_file: None below) and resumes nothing.
-    config.resume.file = None;
+    // nothing into the vehicle's files (no model or engagement file below).
     let core = crate::build_supervisor(&config)?;
     let l = &config.link;
     let autopilot = (l.autopilot_system_id, l.autopilot_component_id);
     let loop_config = LoopConfig {
-        stream_hz: l.stream_hz,
-        reclaim_after: Duration::from_millis(l.reclaim_after_ms),
         // No link loss in a log: a gap is a gap in the recording.
         link_timeout: Duration::from_secs(86_400),
-        autopilot: l.autopilot,
-        pwm_range_us: (l.pwm_min_us, l.pwm_max_us),
-        model_file: None,
-        engagement_file: None,
-        motor_curve: None,
-        record_all_topics: false,
+        ..LoopConfig::new(l)
     };
     let start = tokio::time::Instant::now();
-    let messages = match recorded {
-        Recorded::Tlog(m) => m,
-        Recorded::Samples(_) => &[],
-    };
-    let t0 = messages.first().map_or(0, |m| m.t_us);
-    let at = |t_us: u64| start + Duration::from_micros(t_us.saturating_sub(t0));
     let mut session = Session::new(
         core,
         Box::new(SetActuatorControlTarget),
@@ -248,32 +234,39 @@ pub fn replay_recorded(config: &Config, recorded: Recorded<'_>) -> Result<Replay
             _ => None,
         }))
     };
-    let mut from_autopilot = 0;
-    for m in messages.iter().filter(|m| m.sender == autopilot) {
-        from_autopilot += 1;
-        session.on_receive(Some(m.message.clone()), at(m.t_us), &mut out);
-        keep(&mut out);
-    }
-    let mut duration_s = messages.last().map_or(0.0, |m| (m.t_us - t0) as f64 * 1e-6);
-    if let Recorded::Samples(samples) = recorded {
-        for s in samples {
-            session.on_sample(*s, &mut out);
-            keep(&mut out);
+    let (messages, taken, duration_s, end) = match recorded {
+        Recorded::Tlog(messages) => {
+            let t0 = messages.first().map_or(0, |m| m.t_us);
+            let at = |t_us: u64| start + Duration::from_micros(t_us.saturating_sub(t0));
+            let mut taken = 0;
+            for m in messages.iter().filter(|m| m.sender == autopilot) {
+                taken += 1;
+                session.on_receive(Some(m.message.clone()), at(m.t_us), &mut out);
+                keep(&mut out);
+            }
+            let end_us = messages.last().map_or(t0, |m| m.t_us);
+            (messages.len(), taken, (end_us - t0) as f64 * 1e-6, at(end_us))
         }
-        from_autopilot = samples.len();
-        let times = || samples.iter().filter_map(Telemetry::time);
-        duration_s = match (times().min(), times().max()) {
-            (Some(a), Some(b)) => b.secs_since(a),
-            _ => 0.0,
-        };
-    }
-    let end = at(messages.last().map_or(0, |m| m.t_us));
+        Recorded::Samples(samples) => {
+            for s in samples {
+                session.on_sample(*s, &mut out);
+                keep(&mut out);
+            }
+            let times = || samples.iter().filter_map(Telemetry::time);
+            let duration_s = match (times().min(), times().max()) {
+                (Some(a), Some(b)) => b.secs_since(a),
+                _ => 0.0,
+            };
+            (samples.len(), samples.len(), duration_s, start)
+        }
+    };
+    // The end of the log, as a receive that found nothing: what waits is ticked.
     session.on_receive(None, end, &mut out);
     keep(&mut out);
     let report = session.finish(&mut out);
     Ok(Replay {
         report,
-        messages: (messages.len().max(from_autopilot), from_autopilot),
+        messages: (messages, taken),
         bad_frames: 0,
         duration_s,
         record,
