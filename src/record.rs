@@ -62,7 +62,9 @@ impl Topic {
             }
             Topic::Event => {
                 r#"{"type":"object","title":"propguard.Event","properties":{
-                "vehicle_t_s":{"type":"number"},"event":{"type":"string"}}}"#
+                "vehicle_t_s":{"type":"number"},"event":{"type":"string"},
+                "fault":{"type":"object","description":"a verdict: the motor named lost","properties":{
+                "t_s":{"type":"number"},"motor":{"type":"integer"},"detector":{"type":"string"}}}}}"#
             }
             Topic::Telemetry => {
                 r#"{"type":"object","title":"propguard.Telemetry","properties":{

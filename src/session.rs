@@ -461,12 +461,15 @@ impl Session {
             }
             log_event(&e);
             let t = self.report.last_t;
-            out.push(Output::Record(
-                Topic::Event,
-                t.as_us(),
-                // `vehicle_t_s`, not `t_s`: a JSON-lines reader takes `t_s` lines for ticks.
-                serde_json::json!({"vehicle_t_s": t.as_secs_f64(), "event": format!("{e:?}")}),
-            ));
+            // `vehicle_t_s`, not `t_s`: a JSON-lines reader takes `t_s` lines for ticks.
+            let mut line = serde_json::json!({"vehicle_t_s": t.as_secs_f64(), "event": format!("{e:?}")});
+            if let Event::Fault {
+                t, motor, detector, ..
+            } = &e
+            {
+                line["fault"] = serde_json::json!({"t_s": t.as_secs_f64(), "motor": motor.number(), "detector": detector});
+            }
+            out.push(Output::Record(Topic::Event, t.as_us(), line));
             let (severity, text) = e.statustext();
             out.push(Output::Send(protocol::statustext(severity, &text)));
             self.report.events.push(e);

@@ -66,22 +66,13 @@ pub fn plot_record(record: &Path, out: &Path, threshold: Option<f64>) -> anyhow:
     };
     let of_kind = |kind: &'static str| on("/propguard/telemetry").filter(move |v| v["kind"] == kind);
     let verdicts: Vec<String> = on("/propguard/event")
-        .filter_map(|v| v["event"].as_str())
-        .filter(|e| e.starts_with("Fault"))
-        .map(|e| {
-            let motor = e
-                .split("motor: ")
-                .nth(1)
-                .and_then(|s| s.split(',').next())
-                .unwrap_or("?");
-            let t = e
-                .split("t: VehicleTime(")
-                .nth(1)
-                .and_then(|s| s.split(')').next());
-            let t_s = t
-                .and_then(|t| t.parse::<f64>().ok())
-                .map_or(f64::NAN, |us| us * 1e-6);
-            format!("{motor} lost at {t_s:.2} s")
+        .filter_map(|v| {
+            let f = v.get("fault")?;
+            Some(format!(
+                "M{} lost at {:.2} s",
+                f["motor"].as_u64()?,
+                f["t_s"].as_f64()?
+            ))
         })
         .collect();
     let headline = if verdicts.is_empty() {
