@@ -34,7 +34,8 @@ pub enum Command {
 /// Flags of `propguard replay`: the log, and the daemon's own flags (its config).
 #[derive(Debug, Clone, Args)]
 pub struct ReplayArgs {
-    /// The flight log: .tlog (as MAVProxy, QGroundControl and pymavlink write it) or .mcap (propguard run --record).
+    /// The flight log: .tlog (as MAVProxy, QGroundControl and pymavlink write it), .ulg (PX4) or .mcap
+    /// (propguard run --record).
     pub log: PathBuf,
     /// The daemon's configuration, as `propguard run` takes it.
     #[command(flatten)]

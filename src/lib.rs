@@ -24,6 +24,7 @@ pub mod protocol;
 pub mod record;
 pub mod replay;
 pub mod session;
+pub mod ulog;
 
 use std::time::Duration;
 

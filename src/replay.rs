@@ -3,7 +3,9 @@
 //!
 //! The log is a MAVLink telemetry log as MAVProxy, QGroundControl and
 //! pymavlink write it (`.tlog`: each packet after its receive time, 8 bytes,
-//! big-endian µs since the Unix epoch), or a daemon's own MCAP record
+//! big-endian µs since the Unix epoch), a PX4 ULog (`.ulg`, read by
+//! [`crate::ulog`]; its topics become the samples the daemon would have read
+//! over MAVLink, [`read_ulog_samples`]), or a daemon's own MCAP record
 //! (`--record F.mcap`), whose `/propguard/telemetry` channel holds the
 //! samples its core took, already decoded. A tlog's packets from the configured
 //! autopilot (`link.autopilot_system_id`/`component_id`) go through the
@@ -23,6 +25,7 @@
 //! The tlog reader is written here: a tlog is a stamp and one MAVLink
 //! frame, repeated; the mavlink crate parses the frame.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -189,6 +192,234 @@ pub fn read_mcap_samples(bytes: &[u8]) -> Result<(Vec<Telemetry>, u64), String> 
     Ok((samples, bad))
 }
 
+/// What a PX4 ULog gave the replay: where each stream came from and how many
+/// samples of it, the PWM range read from the log's parameters.
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct UlogSource {
+    /// `sys_name` and `ver_hw` of the log's information.
+    pub system: String,
+    /// Samples taken from each topic.
+    pub topics: BTreeMap<String, usize>,
+    /// Body rates from `vehicle_angular_velocity`, or the attitude's own
+    /// `rollspeed`… (PX4 before 1.11); `None`: the log has none.
+    pub rates_from: Option<&'static str>,
+    /// Motor outputs from `actuator_motors` (normalized) or `actuator_outputs` (PWM).
+    pub motors_from: Option<&'static str>,
+    /// The PWM range of M1..M4 (µs), from `PWM_MAIN_MINn`/`PWM_MAIN_MIN`/`PWM_MIN`
+    /// (and MAX), else `[link]`'s.
+    pub pwm_us: Vec<(f64, f64)>,
+    /// `SDLOG_PROFILE`, if logged.
+    pub sdlog_profile: Option<f64>,
+    /// Whether the log was cut inside a message.
+    pub truncated: bool,
+}
+
+/// The telemetry samples of a PX4 ULog, in time order (what the daemon would
+/// have read over MAVLink): `vehicle_attitude` with the latest body rates,
+/// `vehicle_local_position`, `actuator_motors` (else `actuator_outputs`
+/// instance 0 in PWM), `vehicle_status` (armed) and `vehicle_land_detected`.
+/// `pwm_fallback_us` is the PWM range when the log's parameters give none.
+pub fn read_ulog_samples(
+    bytes: &[u8],
+    pwm_fallback_us: (f64, f64),
+) -> Result<(Vec<Telemetry>, UlogSource), String> {
+    use crate::autopilot::OutputUnits;
+    use propguard_core::detect::VehicleTime;
+    use propguard_core::motors::MOTOR_COUNT;
+
+    let log = crate::ulog::Ulog::read(bytes).map_err(|e| e.to_string())?;
+    let info = |k: &str| log.info.get(k).cloned().unwrap_or_default();
+    let param = |names: &[String]| {
+        names
+            .iter()
+            .filter_map(|n| log.parameters.get(n))
+            .copied()
+            .find(|v| *v > 0.0)
+    };
+    let pwm_us: Vec<(f64, f64)> = (1..=MOTOR_COUNT)
+        .map(|i| {
+            let names = |m: &str| {
+                [
+                    format!("PWM_MAIN_{m}{i}"),
+                    format!("PWM_MAIN_{m}"),
+                    format!("PWM_{m}"),
+                ]
+            };
+            (
+                param(&names("MIN")).unwrap_or(pwm_fallback_us.0),
+                param(&names("MAX")).unwrap_or(pwm_fallback_us.1),
+            )
+        })
+        .collect();
+    let mut source = UlogSource {
+        system: format!("{} {}", info("sys_name"), info("ver_hw"))
+            .trim()
+            .to_string(),
+        pwm_us: pwm_us.clone(),
+        sdlog_profile: log.parameters.get("SDLOG_PROFILE").copied(),
+        truncated: log.truncated,
+        ..UlogSource::default()
+    };
+    // (time µs, order within the file, sample); rates are kept apart.
+    let mut timed: Vec<(u64, usize, Telemetry)> = Vec::new();
+    let mut rates: Vec<(u64, [f64; 3])> = Vec::new();
+    let mut count = |topic: &str, n: usize| {
+        if n > 0 {
+            source.topics.insert(topic.to_string(), n);
+        }
+    };
+    let fields = |s: &crate::ulog::Subscription<'_>, r: &[u8], names: &[&str]| -> Option<Vec<f64>> {
+        names.iter().map(|n| s.get(r, n)).collect()
+    };
+    let angular = log.topic("vehicle_angular_velocity", 0);
+    if let Some(s) = angular {
+        for r in &s.records {
+            if let (Some(t), Some(v)) = (s.timestamp_us(r), fields(s, r, &["xyz[0]", "xyz[1]", "xyz[2]"])) {
+                rates.push((t, [v[0], v[1], v[2]]));
+            }
+        }
+        count("vehicle_angular_velocity", rates.len());
+    }
+    if let Some(s) = log.topic("vehicle_attitude", 0) {
+        let own_rates = s.layout.has("rollspeed");
+        let mut n = 0;
+        for r in &s.records {
+            let (Some(t), Some(q)) = (s.timestamp_us(r), fields(s, r, &["q[0]", "q[1]", "q[2]", "q[3]"]))
+            else {
+                continue;
+            };
+            let w = if rates.is_empty() && own_rates {
+                fields(s, r, &["rollspeed", "pitchspeed", "yawspeed"]).map(|w| [w[0], w[1], w[2]])
+            } else {
+                // The latest body rates at or before the attitude.
+                let i = rates.partition_point(|(tr, _)| *tr <= t);
+                i.checked_sub(1).map(|i| rates[i].1)
+            };
+            let Some(w) = w else { continue };
+            n += 1;
+            timed.push((
+                t,
+                timed.len(),
+                Telemetry::Attitude {
+                    t: VehicleTime::from_us(t),
+                    q_wxyz: [q[0], q[1], q[2], q[3]],
+                    rate_body_rad_s: w,
+                },
+            ));
+        }
+        count("vehicle_attitude", n);
+        source.rates_from = if !rates.is_empty() {
+            Some("vehicle_angular_velocity")
+        } else if own_rates {
+            Some("vehicle_attitude")
+        } else {
+            None
+        };
+    }
+    if let Some(s) = log.topic("vehicle_local_position", 0) {
+        let mut n = 0;
+        for r in &s.records {
+            if let (Some(t), Some(v)) = (
+                s.timestamp_us(r),
+                fields(s, r, &["x", "y", "z", "vx", "vy", "vz"]),
+            ) {
+                n += 1;
+                timed.push((
+                    t,
+                    timed.len(),
+                    Telemetry::Position {
+                        t: VehicleTime::from_us(t),
+                        position_ned_m: [v[0], v[1], v[2]],
+                        velocity_ned_m_s: [v[3], v[4], v[5]],
+                    },
+                ));
+            }
+        }
+        count("vehicle_local_position", n);
+    }
+    let normalized = log.topic("actuator_motors", 0).filter(|s| !s.records.is_empty());
+    let (motors, names, topic): (_, Vec<String>, _) = match normalized {
+        Some(s) => (
+            Some(s),
+            (0..MOTOR_COUNT).map(|i| format!("control[{i}]")).collect(),
+            "actuator_motors",
+        ),
+        None => (
+            log.topic("actuator_outputs", 0),
+            (0..MOTOR_COUNT).map(|i| format!("output[{i}]")).collect(),
+            "actuator_outputs",
+        ),
+    };
+    if let Some(s) = motors {
+        let mut n = 0;
+        for r in &s.records {
+            let names: Vec<&str> = names.iter().map(String::as_str).collect();
+            let (Some(t), Some(raw)) = (s.timestamp_us(r), fields(s, r, &names)) else {
+                continue;
+            };
+            let read: Vec<(f64, bool)> = if normalized.is_some() {
+                // NaN: the motor is disarmed (PX4's ActuatorMotors).
+                raw.iter()
+                    .map(|&v| {
+                        if v.is_nan() {
+                            (0.0, true)
+                        } else {
+                            OutputUnits::Normalized.read(v)
+                        }
+                    })
+                    .collect()
+            } else if raw.iter().all(|v| (0.0..=2500.0).contains(v)) {
+                raw.iter()
+                    .zip(&pwm_us)
+                    .map(|(&v, &(min_us, max_us))| OutputUnits::Pwm { min_us, max_us }.read(v))
+                    .collect()
+            } else {
+                continue;
+            };
+            n += 1;
+            timed.push((
+                t,
+                timed.len(),
+                Telemetry::MotorOutputs {
+                    t: VehicleTime::from_us(t),
+                    command: std::array::from_fn(|i| read[i].0),
+                    stopped: std::array::from_fn(|i| read[i].1),
+                },
+            ));
+        }
+        count(topic, n);
+        source.motors_from = (n > 0).then_some(topic);
+    }
+    for (topic, field) in [
+        ("vehicle_status", "arming_state"),
+        ("vehicle_land_detected", "landed"),
+    ] {
+        let Some(s) = log.topic(topic, 0) else { continue };
+        let mut n = 0;
+        for r in &s.records {
+            if let (Some(t), Some(v)) = (s.timestamp_us(r), s.get(r, field)) {
+                n += 1;
+                // vehicle_status.arming_state: 2 is ARMED.
+                let status = if field == "landed" {
+                    Telemetry::Status {
+                        armed: None,
+                        in_air: Some(v == 0.0),
+                    }
+                } else {
+                    Telemetry::Status {
+                        armed: Some(v == 2.0),
+                        in_air: None,
+                    }
+                };
+                timed.push((t, timed.len(), status));
+            }
+        }
+        count(topic, n);
+    }
+    timed.sort_by_key(|(t, order, _)| (*t, *order));
+    Ok((timed.into_iter().map(|(_, _, s)| s).collect(), source))
+}
+
 /// What a replay flies through the core.
 #[derive(Debug, Clone, Copy)]
 pub enum Recorded<'a> {
@@ -286,26 +517,34 @@ pub fn main(config: &Config, log: &Path, record: Option<&Path>) -> anyhow::Resul
         path: log.to_path_buf(),
         reason,
     };
-    let is_mcap = log.extension().is_some_and(|e| e == "mcap");
-    let (messages, samples, bad) = if is_mcap {
-        let (samples, bad) = read_mcap_samples(&bytes).map_err(format)?;
-        (Vec::new(), samples, bad)
-    } else {
-        let (messages, bad) = read_tlog(&bytes).map_err(format)?;
-        (messages, Vec::new(), bad)
-    };
-    let recorded = if is_mcap {
+    let extension = log.extension().and_then(|e| e.to_str()).unwrap_or("");
+    let is_samples = matches!(extension, "mcap" | "ulg");
+    let (mut messages, mut samples, mut bad, mut ulog) = (Vec::new(), Vec::new(), 0, None);
+    match extension {
+        "mcap" => (samples, bad) = read_mcap_samples(&bytes).map_err(format)?,
+        "ulg" => {
+            let l = &config.link;
+            let (s, source) = read_ulog_samples(&bytes, (l.pwm_min_us, l.pwm_max_us)).map_err(format)?;
+            (samples, ulog) = (s, Some(source));
+        }
+        _ => (messages, bad) = read_tlog(&bytes).map_err(format)?,
+    }
+    let recorded = if is_samples {
         Recorded::Samples(&samples)
     } else {
         Recorded::Tlog(&messages)
     };
     let mut r = replay_recorded(config, recorded)?;
     r.bad_frames = bad;
-    if is_mcap && samples.is_empty() {
-        anyhow::bail!(
-            "{}: no /propguard/telemetry samples in this record",
-            log.display()
-        );
+    if is_samples && samples.is_empty() {
+        match &ulog {
+            Some(u) => anyhow::bail!(
+                "{}: no vehicle_attitude, vehicle_local_position or actuator outputs in this ULog (topics read: {:?})",
+                log.display(),
+                u.topics
+            ),
+            None => anyhow::bail!("{}: no /propguard/telemetry samples in this record", log.display()),
+        }
     }
     if r.messages.1 == 0 {
         let senders: std::collections::BTreeSet<(u8, u8)> = messages.iter().map(|m| m.sender).collect();
@@ -339,6 +578,7 @@ pub fn main(config: &Config, log: &Path, record: Option<&Path>) -> anyhow::Resul
         "stream_hz": {"attitude": hz[0], "position": hz[1], "motor_outputs": hz[2]},
         "rates_enough": rates_ok, "verdicts": r.faults().len(), "detector": format!("{:?}", config.supervisor.detector).to_lowercase(),
         "autopilot": r.report.autopilot.map(|a| a.name()),
+        "ulog": ulog,
     });
     println!("{summary}");
     let verdicts: Vec<String> = r
@@ -376,6 +616,84 @@ mod tests {
     use mavlink::{Message, MessageData};
 
     use super::*;
+
+    fn fixture(name: &str) -> Vec<u8> {
+        std::fs::read(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("tests/data/px4")
+                .join(name),
+        )
+        .unwrap()
+    }
+
+    /// Two real PX4 logs (from pyulog's tests): what is read of them is
+    /// what pyulog reads (its counts and values, taken with pyulog 1.3.0).
+    #[test]
+    fn a_real_ulog_reads_as_pyulog_reads_it() {
+        let (samples, source) =
+            read_ulog_samples(&fixture("sample_log_small.ulg"), (1000.0, 2000.0)).unwrap();
+        let want: BTreeMap<String, usize> = [
+            ("actuator_outputs", 65),
+            ("vehicle_angular_velocity", 1812),
+            // 1298 logged; the first comes before the first body rates.
+            ("vehicle_attitude", 1297),
+            ("vehicle_land_detected", 11),
+            ("vehicle_local_position", 636),
+            ("vehicle_status", 14),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+        assert_eq!(source.topics, want);
+        assert_eq!(source.system, "PX4 CUBEPILOT_CUBEORANGE");
+        assert_eq!(
+            source.pwm_us,
+            vec![(950.0, 2000.0); 4],
+            "PWM_MIN/PWM_MAX of the log"
+        );
+        assert_eq!(source.sdlog_profile, Some(11.0));
+        let position = samples.iter().find_map(|s| match s {
+            Telemetry::Position {
+                t, position_ned_m, ..
+            } => Some((t.as_us(), position_ned_m[2])),
+            _ => None,
+        });
+        let (t_us, z) = position.unwrap();
+        assert_eq!(t_us, 20_321_827);
+        assert!((z - -1.167656).abs() < 1e-6, "{z}");
+        // actuator_outputs[10]: 1596, 1491, 950, 1508 µs over 950..2000.
+        let outputs: Vec<_> = samples
+            .iter()
+            .filter_map(|s| match s {
+                Telemetry::MotorOutputs { t, command, stopped } => Some((t.as_us(), *command, *stopped)),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(outputs[10].0, 21_328_963);
+        for (got, pwm) in outputs[10].1.iter().zip([1596.0, 1491.0, 950.0, 1508.0]) {
+            assert!((got - (pwm - 950.0) / 1050.0).abs() < 1e-12, "{:?}", outputs[10]);
+        }
+        assert_eq!(outputs[10].2, [false; 4]);
+        let times: Vec<u64> = samples
+            .iter()
+            .filter_map(|s| s.time())
+            .map(|t| t.as_us())
+            .collect();
+        assert!(times.windows(2).all(|w| w[0] <= w[1]), "samples in time order");
+
+        // Appended data (the B message's offsets), never armed.
+        let (_, source) =
+            read_ulog_samples(&fixture("sample_appended_multiple.ulg"), (1000.0, 2000.0)).unwrap();
+        let counts: Vec<usize> = source.topics.values().copied().collect();
+        assert_eq!(counts, vec![95, 306, 1, 95, 43], "{:?}", source.topics);
+        assert_eq!(source.rates_from, Some("vehicle_attitude"));
+    }
+
+    #[test]
+    fn a_file_that_is_not_a_ulog_is_refused() {
+        let e = read_ulog_samples(b"ULog but not really", (1000.0, 2000.0)).unwrap_err();
+        assert!(e.contains("not a ULog"), "{e}");
+    }
 
     #[test]
     fn a_tlog_reads_back_and_a_file_that_is_not_one_is_refused() {

@@ -8,6 +8,8 @@
 mod common;
 #[path = "common/flight.rs"]
 mod flight;
+#[path = "common/ulog.rs"]
+mod ulog;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -15,7 +17,10 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::MavMessage;
 use propguard::config::{DetectorKind, EngageMode, FileConfig};
-use propguard::replay::{read_mcap_samples, read_tlog, replay, replay_recorded, write_tlog, Recorded};
+use propguard::replay::{
+    read_mcap_samples, read_tlog, read_ulog_samples, replay, replay_recorded, write_tlog, LoggedMessage,
+    Recorded,
+};
 use propguard_core::motors::Motor;
 use propguard_sitl::server::client::vehicle_time_s;
 use propguard_sitl::Failure;
@@ -100,6 +105,21 @@ fn a_replayed_tlog_names_the_motor_on_the_tick_the_live_daemon_did() {
     assert!((t - live_t).abs() <= 0.01 + 1e-9, "replay {t} s, live {live_t} s");
     assert_eq!(replayed.len(), live.len(), "live {live:?}, replayed {replayed:?}");
     check_mcap_record(&mcap_path, &dir);
+    // The same flight as PX4 would log it (ULog): the same verdict.
+    let ulog = dir.join("flight.ulg");
+    std::fs::write(&ulog, ulog::write_ulog(&decoded(&messages))).unwrap();
+    let (samples, source) = read_ulog_samples(&std::fs::read(&ulog).unwrap(), (1000.0, 2000.0)).unwrap();
+    assert_eq!(source.motors_from, Some("actuator_motors"));
+    assert_eq!(source.rates_from, Some("vehicle_angular_velocity"));
+    let as_ulog = replay_recorded(&config(), Recorded::Samples(&samples)).expect("replay of the ULog");
+    let as_ulog: Vec<(f64, u8)> = as_ulog.faults().iter().map(|f| (f.0, f.1)).collect();
+    eprintln!("ULog replayed {as_ulog:?} ({:?})", source.topics);
+    assert_eq!(as_ulog.first().map(|f| f.1), Some(3), "{as_ulog:?}");
+    assert!(
+        (as_ulog[0].0 - live_t).abs() <= 0.01 + 1e-9,
+        "ULog replay {as_ulog:?}, live {live_t} s"
+    );
+    assert_eq!(as_ulog.len(), live.len(), "live {live:?}, ULog {as_ulog:?}");
     // The record replayed: the samples the live core took give its verdict again.
     let (samples, bad) = read_mcap_samples(&std::fs::read(&mcap_path).unwrap()).unwrap();
     assert_eq!(bad, 0);
@@ -111,6 +131,16 @@ fn a_replayed_tlog_names_the_motor_on_the_tick_the_live_daemon_did() {
         "record replay {again:?}, live {live_t} s"
     );
     let _ = std::fs::remove_dir_all(dir);
+}
+
+/// The autopilot's telemetry in a tlog, decoded as the daemon decodes it.
+fn decoded(messages: &[LoggedMessage]) -> Vec<propguard_core::state::Telemetry> {
+    let mut decoder = propguard::autopilot::OutputDecoder::new((1000.0, 2000.0));
+    messages
+        .iter()
+        .filter(|m| m.sender == (1, 1))
+        .filter_map(|m| decoder.telemetry(&m.message))
+        .collect()
 }
 
 /// The live daemon's record: MCAP with a schema on every channel, the
