@@ -6,7 +6,9 @@
 //!   is built), one channel per [`Topic`], JSON messages with a JSON Schema
 //!   each, stamped with vehicle time, so Foxglove opens it as it is: every
 //!   telemetry sample the core used, each tick's decision (mode, motor
-//!   command, the detector's candidate, score and probability), every
+//!   command, the detector's candidate, score and probability, and each
+//!   detector's score and threshold by name: `fused` also the residual's
+//!   and the LSTM's), every
 //!   event (verdicts, engagements, releases, resumes), every motor command
 //!   sent;
 //! - anything else: JSON lines, one per tick and one per event (as before
@@ -58,7 +60,10 @@ impl Topic {
                 "cmd":{"type":["array","null"],"items":{"type":"number"},"description":"M1..M4 normalized thrust, null: the autopilot flies"},
                 "candidate":{"type":["string","null"]},
                 "score":{"type":["number","null"],"description":"the detector's score"},
-                "p":{"type":["number","null"],"description":"the detector's probability"}}}"#
+                "p":{"type":["number","null"],"description":"the detector's probability"},
+                "detectors":{"type":"object","description":"each detector's evaluation this tick, by name (fused: also residual and lstm)",
+                "additionalProperties":{"type":"object","properties":{"candidate":{"type":"string"},"score":{"type":"number"},
+                "threshold":{"type":["number","null"]},"evaluated":{"type":"boolean"}}}}}}"#
             }
             Topic::Event => {
                 r#"{"type":"object","title":"propguard.Event","properties":{

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::MessageData;
-use propguard_core::detect::{Identified, VehicleTime};
+use propguard_core::detect::{Identified, VehicleTime, Verdict};
 use propguard_core::resume::Engagement;
 use propguard_core::supervisor::{Event, Mode, Supervisor};
 use tokio::time::Instant;
@@ -437,18 +437,28 @@ impl Session {
             }
         }
         let v = tick.verdict;
-        out.push(Output::Record(
-            Topic::Tick,
-            now.as_us(),
-            serde_json::json!({
-                "t_s": now.as_secs_f64(),
-                "mode": self.core.mode().name(),
-                "cmd": tick.command,
-                "candidate": v.map(|v| v.candidate.to_string()),
-                "score": v.map(|v| v.score),
-                "p": v.map(|v| v.probability),
-            }),
-        ));
+        let mut line = serde_json::json!({
+            "t_s": now.as_secs_f64(),
+            "mode": self.core.mode().name(),
+            "cmd": tick.command,
+            "candidate": v.map(|v| v.candidate.to_string()),
+            "score": v.map(|v| v.score),
+            "p": v.map(|v| v.probability),
+        });
+        if let Some(v) = v {
+            let (name, parts) = self.core.detector_parts();
+            let score = |v: &Verdict| {
+                serde_json::json!({"candidate": v.candidate.to_string(), "score": v.score,
+                    "threshold": v.threshold.is_finite().then_some(v.threshold), "evaluated": v.evaluated})
+            };
+            let mut detectors = serde_json::Map::new();
+            detectors.insert(name.to_string(), score(&v));
+            for (part, pv) in parts.iter().flatten() {
+                detectors.insert(part.to_string(), score(pv));
+            }
+            line["detectors"] = detectors.into();
+        }
+        out.push(Output::Record(Topic::Tick, now.as_us(), line));
         self.emit(tick.events, out);
     }
 

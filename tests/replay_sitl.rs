@@ -151,6 +151,7 @@ fn check_mcap_record(path: &Path, dir: &Path) {
     let mut count: BTreeMap<String, usize> = BTreeMap::new();
     let mut kinds = BTreeMap::new();
     let mut events = Vec::new();
+    let mut residual_scored = 0;
     for m in mcap::MessageStream::new(&bytes).expect("MCAP") {
         let m = m.expect("a whole MCAP message");
         assert_eq!(m.channel.message_encoding, "json");
@@ -163,6 +164,12 @@ fn check_mcap_record(path: &Path, dir: &Path) {
         match m.channel.topic.as_str() {
             "/propguard/telemetry" => *kinds.entry(v["kind"].as_str().unwrap().to_string()).or_insert(0) += 1,
             "/propguard/event" => events.push(v["event"].as_str().unwrap().to_string()),
+            "/propguard/tick" => {
+                let r = &v["detectors"]["residual"];
+                if r["score"].is_number() && r["threshold"].as_f64() == Some(40.0) {
+                    residual_scored += 1;
+                }
+            }
             _ => {}
         }
     }
@@ -182,6 +189,10 @@ fn check_mcap_record(path: &Path, dir: &Path) {
         );
     }
     assert!(count["/propguard/tick"] > 1000, "{count:?}");
+    assert!(
+        residual_scored > 1000,
+        "{residual_scored} ticks with the residual's score and threshold"
+    );
     assert!(
         events
             .iter()

@@ -37,6 +37,12 @@ pub trait FaultDetector: Send + std::fmt::Debug {
     fn take_identified(&mut self) -> Option<Identified> {
         None
     }
+    /// The verdicts of the detectors this one fuses, at its last update, by
+    /// name (`fused`: the residual's and the LSTM's); none for a single
+    /// detector, whose verdict is its own.
+    fn parts(&self) -> [Option<(&'static str, Verdict)>; 2] {
+        [None, None]
+    }
     /// Times a learned detector's window started over on a gap in its rows
     /// (telemetry lost, or a daemon that fell behind and skipped samples);
     /// 0 for detectors without a window.
@@ -325,6 +331,8 @@ pub struct Fused<C> {
     lstm: Lstm<C>,
     agreement: Agreement,
     latched: Option<Verdict>,
+    /// The residual's and the LSTM's verdicts at the last update.
+    parts: [Option<(&'static str, Verdict)>; 2],
 }
 
 impl<C: WindowClassifier> Fused<C> {
@@ -335,6 +343,7 @@ impl<C: WindowClassifier> Fused<C> {
             lstm,
             agreement: Agreement::new(rule),
             latched: None,
+            parts: [None, None],
         }
     }
 
@@ -356,6 +365,7 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
     fn update(&mut self, input: &DetectorInput, now: VehicleTime) -> Verdict {
         let r = self.residual.update(input, now);
         let l = self.lstm.update(input, now);
+        self.parts = [Some(("residual", r)), Some(("lstm", l))];
         if let Some(v) = self.latched {
             return v;
         }
@@ -392,6 +402,10 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
 
     fn take_identified(&mut self) -> Option<Identified> {
         self.residual.take_identified()
+    }
+
+    fn parts(&self) -> [Option<(&'static str, Verdict)>; 2] {
+        self.parts
     }
 
     fn window_restarts(&self) -> u64 {

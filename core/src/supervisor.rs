@@ -374,6 +374,12 @@ impl Supervisor {
         self.mode
     }
 
+    /// The configured detector's name and, for one that fuses others, their
+    /// verdicts at the last tick ([`FaultDetector::parts`]).
+    pub fn detector_parts(&self) -> (&'static str, [Option<(&'static str, Verdict)>; 2]) {
+        (self.detector.name(), self.detector.parts())
+    }
+
     /// Times the learned detectors' windows started over on a gap in their rows.
     pub fn window_restarts(&self) -> u64 {
         self.detector.window_restarts()

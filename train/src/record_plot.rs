@@ -127,22 +127,56 @@ pub fn plot_record(record: &Path, out: &Path, threshold: Option<f64>) -> anyhow:
             series: commands,
         });
     }
-    let score: Vec<(f64, f64)> = ticks
-        .iter()
-        .filter_map(|v| Some((num(v, "t_s", None)?, num(v, "score", None)?)))
-        .collect();
-    if !score.is_empty() {
-        let (t0, t1) = (score[0].0, score[score.len() - 1].0);
-        let mut s = vec![series("detector score", score)];
+    // One panel per detector the record scores (`detectors`: the fused
+    // detector's residual and LSTM each), against its own threshold; a
+    // record without them: the tick's score against `threshold`.
+    let mut names: Vec<String> = Vec::new();
+    for v in &ticks {
+        for name in v
+            .get("detectors")
+            .and_then(|d| d.as_object())
+            .into_iter()
+            .flat_map(|d| d.keys())
+        {
+            if !names.contains(name) {
+                names.push(name.clone());
+            }
+        }
+    }
+    let panel_of = |name: &str, scores: Vec<(f64, f64)>, threshold: Option<f64>| -> Option<Panel> {
+        let (t0, t1) = (scores.first()?.0, scores.last()?.0);
+        let mut s = vec![series(&format!("{name} score"), scores)];
         if let Some(th) = threshold {
             s.push(series("threshold", vec![(t0, th), (t1, th)]));
         }
-        panels.push(Panel {
-            title: format!("Detector score — {headline}"),
+        Some(Panel {
+            title: format!("Detector score: {name} — {headline}"),
             x_label: "vehicle time (s)".into(),
             y_label: "score".into(),
             series: s,
-        });
+        })
+    };
+    if names.is_empty() {
+        let score: Vec<(f64, f64)> = ticks
+            .iter()
+            .filter_map(|v| Some((num(v, "t_s", None)?, num(v, "score", None)?)))
+            .collect();
+        panels.extend(panel_of("detector", score, threshold));
+    }
+    for name in &names {
+        let of = |v: &&serde_json::Value| v.get("detectors")?.get(name.as_str()).cloned();
+        let scores: Vec<(f64, f64)> = ticks
+            .iter()
+            .filter_map(|v| Some((num(v, "t_s", None)?, of(v)?.get("score")?.as_f64()?)))
+            .collect();
+        // The threshold recorded last (it changes with the stage), unless given.
+        let recorded = ticks.iter().rev().find_map(|v| of(v)?.get("threshold")?.as_f64());
+        let th = if names.len() == 1 {
+            threshold.or(recorded)
+        } else {
+            recorded
+        };
+        panels.extend(panel_of(name, scores, th));
     }
     anyhow::ensure!(
         !panels.is_empty(),

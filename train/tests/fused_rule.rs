@@ -87,8 +87,15 @@ fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does
                     observation: Some(tick.observation),
                 };
                 let v = d.update(&input, tick.t);
+                // Each part's own verdict, as the record holds it.
+                let parts = d.parts().map(|p| p.expect("fused has two parts"));
+                assert_eq!(parts.map(|p| p.0), ["residual", "lstm"]);
                 if let (Some(m), None) = (v.fault.motor(), daemon) {
                     daemon = Some((m, tick.t.as_secs_f64()));
+                    if parts[0].1.fault.motor().is_none() {
+                        // Confirmed by agreement: the LSTM leads that motor too.
+                        assert_eq!(parts[1].1.candidate.motor(), Some(m), "{parts:?}");
+                    }
                 }
                 daemon.is_none()
             })
