@@ -3,7 +3,8 @@
 //! map) on synthetic hover telemetry, in `always` mode so that every tick
 //! runs the 4-motor policy; `--detector lstm|fused` adds an LSTM window per
 //! tick; the in-flight identification runs as in the daemon (`--no-identify`
-//! leaves it out). Prints `{"tick_us": {"p50","p99","max"}, "ticks",
+//! leaves it out). `--motors 3|2` flies M1 (and M2) lost from the start with
+//! `--controller ppo|model-based` instead. Prints `{"tick_us": {"p50","p99","max"}, "ticks",
 //! "rss_mb", "detector", "identify"}`. `--per-model` instead times each
 //! model of the folder alone — one inference at batch 1 on one thread, as
 //! the daemon runs it — and prints `{"inference_us": {"<file>": {"p50",
@@ -15,7 +16,8 @@ use std::time::Instant;
 use clap::Args;
 use propguard_core::detect::VehicleTime;
 
-use crate::config::{DetectorKind, EngageMode, FileConfig};
+use crate::config::{Controller, DetectorKind, EngageMode, FileConfig};
+use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::state::Telemetry;
 
 /// Flags of `propguard bench`.
@@ -39,6 +41,13 @@ pub struct BenchArgs {
     /// Without the in-flight identification of the residual model (on by default, as in the daemon).
     #[arg(long)]
     pub no_identify: bool,
+    /// Working motors flown: 4 (`always`, the 4-motor policy) or 3 / 2 (M1, or
+    /// M1 and M2, known lost from the start, flown by `--controller`).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u8).range(2..=4))]
+    pub motors: u8,
+    /// What flies three and two motors: ppo or model-based.
+    #[arg(long, default_value = "ppo", value_parser = crate::cli::named::<Controller>(Controller::NAMES))]
+    pub controller: Controller,
     /// Time each model of --models alone (batch 1, one thread) instead of the tick: the
     /// paper airframe's policy_4/3/2 and detector_4to3/3to2, each of which must be there.
     #[arg(long)]
@@ -131,11 +140,30 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
     let mut file = FileConfig::default();
     file.models.dir = args.models.clone();
     file.models.ort_lib = args.ort_lib.clone();
-    file.supervisor.engage = EngageMode::Always;
+    anyhow::ensure!(
+        args.motors < 4 || args.controller == Controller::Ppo,
+        "--controller model-based flies 3 or 2 motors (--motors 3|2)"
+    );
+    file.supervisor.engage = if args.motors == 4 {
+        EngageMode::Always
+    } else {
+        EngageMode::OnFault
+    };
+    file.supervisor.controller = args.controller;
     file.supervisor.detector = args.detector;
     file.identify.enabled = !args.no_identify;
     let config = file.validate()?;
     let mut core = crate::build_supervisor(&config)?;
+    let lost = match args.motors {
+        4 => MotorHealth::ALL_WORKING,
+        3 => MotorHealth::ALL_WORKING.with_failed(Motor::M1),
+        _ => MotorHealth::ALL_WORKING
+            .with_failed(Motor::M1)
+            .with_failed(Motor::M2),
+    };
+    if args.motors < 4 {
+        core.assume_lost(lost);
+    }
     core.push(&Telemetry::Status {
         armed: Some(true),
         in_air: Some(true),
@@ -181,6 +209,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
         "ticks": times.len(),
         "detector": format!("{:?}", args.detector).to_lowercase(),
         "identify": !args.no_identify,
+        "motors": args.motors,
+        "controller": args.controller.name(),
         "rss_mb": rss_mb(),
         "onnx_runtime": runtime_json(),
     }))

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::{Args, Parser, Subcommand};
 use tokio_util::sync::CancellationToken;
 
-use crate::config::{AfterFault, ConfigError, EngageMode, FileConfig, LogFormat};
+use crate::config::{AfterFault, ConfigError, Controller, EngageMode, FileConfig, LogFormat};
 use crate::Config;
 
 /// PropGuard: propeller-failure detection and recovery for quadrotors.
@@ -67,6 +67,9 @@ pub struct RunArgs {
     /// What to fly after a fault (overrides supervisor.after_fault).
     #[arg(long, value_parser = named::<AfterFault>(AfterFault::NAMES))]
     pub after_fault: Option<AfterFault>,
+    /// What flies three and two motors: the PPO policies or the model-based controller (overrides supervisor.controller).
+    #[arg(long, value_parser = named::<Controller>(Controller::NAMES))]
+    pub controller: Option<Controller>,
     /// Folder of the ONNX policies (overrides models.dir).
     #[arg(long, value_name = "DIR")]
     pub models: Option<PathBuf>,
@@ -112,6 +115,9 @@ impl RunArgs {
         }
         if let Some(e) = self.engage {
             f.supervisor.engage = e;
+        }
+        if let Some(c) = self.controller {
+            f.supervisor.controller = c;
         }
         if let Some(a) = self.after_fault {
             f.supervisor.after_fault = a;
@@ -181,7 +187,7 @@ pub fn shutdown_on_signals() -> CancellationToken {
 }
 
 /// A flag whose values are the core's names of `T` (listed in `--help`).
-fn named<T>(names: &'static [&'static str]) -> impl clap::builder::TypedValueParser<Value = T>
+pub(crate) fn named<T>(names: &'static [&'static str]) -> impl clap::builder::TypedValueParser<Value = T>
 where
     T: std::str::FromStr + Clone + Send + Sync + 'static,
     T::Err: std::error::Error + Send + Sync + 'static,

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::link::{Endpoint, SigningKey};
 
-pub use propguard_core::supervisor::{AfterFault, EngageMode};
+pub use propguard_core::supervisor::{AfterFault, Controller, EngageMode};
 
 /// `[link] autopilot`: `"auto"` (from its HEARTBEAT: MAV_AUTOPILOT_PX4 or
 /// GENERIC is px4, ARDUPILOTMEGA ardupilot), `"px4"` (and PropGuard's SITL:
@@ -218,6 +218,9 @@ pub struct SupervisorConfig {
     pub engage: EngageMode,
     /// What to fly towards after a fault.
     pub after_fault: AfterFault,
+    /// What flies three and two motors: `ppo` (the policies) or
+    /// `model-based` (the classic controller, `propguard_core::model_based`).
+    pub controller: Controller,
     /// A state older than this (vehicle ms) is stale and never used.
     pub stale_after_ms: u64,
     /// `always` mode takes over above this height (m).
@@ -291,6 +294,7 @@ impl SupervisorConfig {
             land_speed_m_s: self.land_speed_m_s,
             predict_ms: self.predict_ms,
             shaping: self.target_shaping(measured).0,
+            controller: self.controller,
         }
     }
 
@@ -387,6 +391,7 @@ impl Default for SupervisorConfig {
         SupervisorConfig {
             engage: p.engage,
             after_fault: p.after_fault,
+            controller: p.controller,
             stale_after_ms: p.stale_after_ms,
             always_engage_height_m: p.always_engage_height_m,
             land_speed_m_s: p.land_speed_m_s,
@@ -882,6 +887,11 @@ mod tests {
         .unwrap();
         assert_eq!(c.supervisor.engage, EngageMode::Always);
         assert_eq!(c.supervisor.after_fault, AfterFault::Land);
+        assert_eq!(c.supervisor.controller, Controller::Ppo);
+        let c = Config::from_toml_str("[supervisor]\ncontroller = \"model-based\"\n[models]\ndir=\"src\"").unwrap();
+        assert_eq!(c.supervisor.params(None).controller, Controller::ModelBased);
+        let e = Config::from_toml_str("[supervisor]\ncontroller = \"mpc\"\n[models]\ndir=\"src\"").unwrap_err();
+        assert!(e.to_string().contains("model-based"), "{e}");
     }
 
     #[test]

@@ -113,6 +113,7 @@ fn start_daemon(
     file.supervisor.engage = flight.daemon.expect("a daemon flight");
     file.supervisor.after_fault = flight.after_fault;
     file.supervisor.detector = flight.detector;
+    file.supervisor.controller = flight.controller;
     file.link.connect = format!("udp:{addr}");
     file.link.reclaim_after_ms = 3;
     if let Some(p) = std::env::var("PROPGUARD_E2E_PREDICT_MS")
@@ -180,6 +181,8 @@ struct Flight {
     after_fault: AfterFault,
     /// The daemon's fault detector.
     detector: propguard::config::DetectorKind,
+    /// What flies three and two motors.
+    controller: propguard::config::Controller,
     /// The motor that fails.
     motor: Motor,
     /// How.
@@ -206,6 +209,7 @@ impl Flight {
             daemon,
             after_fault: AfterFault::Hold,
             detector: propguard::config::DetectorKind::Residual,
+            controller: propguard::config::Controller::Ppo,
             motor,
             injection,
             kill_daemon_at_s: None,
@@ -680,6 +684,74 @@ fn check_opposing_double_failure(detector: propguard::config::DetectorKind) {
         "crashed on two motors: {:?}",
         o.summary.vehicle.crash
     );
+}
+
+/// `supervisor.controller = "model-based"` through MAVLink: M1 lost at 10 s
+/// and its opposite at 15 s. The model-based controller flies the two motors
+/// beside the first loss and commands the opposite one to zero, so the
+/// second loss takes nothing away and need not be named; what must hold:
+/// the first loss named, no healthy motor named, the vehicle flying within
+/// 3 m of its target to the end.
+#[test]
+fn the_model_based_controller_flies_a_single_then_an_opposing_double_loss() {
+    if !ort_available() {
+        return;
+    }
+    let mut flight = Flight::new(Some(EngageMode::OnFault), Motor::M1, Injection::Double);
+    flight.controller = propguard::config::Controller::ModelBased;
+    let o = fly_flight(&flight);
+    let report = o.report.expect("daemon report");
+    let faults = flight::faults(&report);
+    eprintln!(
+        "E2E model-based, M1 then M2: faults {faults:?}; crashed={} {:?}; error over the last 10 s: max {:.2} m, \
+         median {:.2} m; commands {}",
+        o.summary.crashed(),
+        o.summary.vehicle.crash,
+        o.error_after_m.0,
+        o.error_after_m.1,
+        report.commands_sent
+    );
+    assert_eq!(faults.first().map(|f| f.1), Some(Motor::M1), "{faults:?}");
+    assert!(faults[0].0 - FAIL_AT_S < 0.5, "{faults:?}");
+    assert!(
+        faults.iter().all(|f| matches!(f.1, Motor::M1 | Motor::M2)),
+        "a healthy motor named: {faults:?}"
+    );
+    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
+    assert!(o.error_after_m.0 < 3.0, "position error {:?}", o.error_after_m);
+    assert!(
+        report.commands_sent > 1000,
+        "few overrides: {}",
+        report.commands_sent
+    );
+}
+
+/// The model-based controller through MAVLink after a single loss (M3):
+/// named within 0.5 s, flown within 3 m to the end.
+#[test]
+fn the_model_based_controller_flies_a_single_loss() {
+    if !ort_available() {
+        return;
+    }
+    let mut flight = Flight::new(Some(EngageMode::OnFault), Motor::M3, Injection::Scheduled);
+    flight.controller = propguard::config::Controller::ModelBased;
+    let o = fly_flight(&flight);
+    let report = o.report.expect("daemon report");
+    let faults = flight::faults(&report);
+    eprintln!(
+        "E2E model-based, M3: faults {faults:?}; crashed={}; error over the last 10 s: max {:.2} m, median {:.2} m",
+        o.summary.crashed(),
+        o.error_after_m.0,
+        o.error_after_m.1
+    );
+    assert_eq!(
+        faults.iter().map(|f| f.1).collect::<Vec<_>>(),
+        [Motor::M3],
+        "{faults:?}"
+    );
+    assert!(faults[0].0 - FAIL_AT_S < 0.5, "{faults:?}");
+    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
+    assert!(o.error_after_m.0 < 3.0, "position error {:?}", o.error_after_m);
 }
 
 #[test]

@@ -204,6 +204,8 @@ fn bench_per_model_times_every_committed_policy_and_detector() {
         detector: propguard::config::DetectorKind::Residual,
         no_identify: false,
         per_model: true,
+        motors: 4,
+        controller: propguard::config::Controller::Ppo,
     };
     let json = propguard::bench::run(&args).unwrap();
     assert_eq!(json["runs"], 30);
@@ -231,12 +233,38 @@ fn bench_per_model_times_every_committed_policy_and_detector() {
     std::fs::create_dir_all(&empty).unwrap();
     let err = propguard::bench::run(&propguard::bench::BenchArgs {
         models: empty.clone(),
-        ..args
+        ..args.clone()
     })
     .unwrap_err()
     .to_string();
     assert!(err.contains("policy_4.onnx"), "{err}");
     let _ = std::fs::remove_dir_all(&empty);
+    // The tick flown by each controller on two motors, and a refusal for
+    // the model-based controller on four.
+    for controller in [
+        propguard::config::Controller::Ppo,
+        propguard::config::Controller::ModelBased,
+    ] {
+        let json = propguard::bench::run(&propguard::bench::BenchArgs {
+            ticks: 300,
+            per_model: false,
+            motors: 2,
+            controller,
+            ..args.clone()
+        })
+        .unwrap();
+        assert_eq!(json["controller"], controller.name());
+        assert_eq!(json["ticks"], 300);
+        assert!(json["tick_us"]["p99"].as_f64().unwrap() > 0.0, "{json}");
+    }
+    let err = propguard::bench::run(&propguard::bench::BenchArgs {
+        per_model: false,
+        controller: propguard::config::Controller::ModelBased,
+        ..args
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("--motors 3|2"), "{err}");
 }
 
 #[test]

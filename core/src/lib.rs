@@ -21,6 +21,7 @@ pub mod detector;
 pub mod envelope;
 pub mod frame;
 pub mod identification;
+pub mod model_based;
 pub mod motors;
 pub mod observation;
 pub mod policy;

@@ -25,6 +25,7 @@ use nalgebra::Vector3;
 use crate::actuation::ActionMap;
 use crate::detect::{CommandSample, GyroSample, Identified, ResidualInput, VehicleTime, Verdict};
 use crate::detector::{DetectorInput, FaultDetector};
+use crate::model_based::{ModelBased, ModelBasedGains};
 use crate::motors::{Motor, MotorHealth, MOTOR_COUNT};
 use crate::observation::ObservationV1;
 use crate::policy::{self, Policies, StepError};
@@ -94,6 +95,19 @@ macro_rules! named {
 }
 named!(EngageMode { OnFault = "on-fault", Always = "always", Never = "never" });
 named!(AfterFault { Hold = "hold", Land = "land", Follow = "follow" });
+named!(Controller { Ppo = "ppo", ModelBased = "model-based" });
+
+/// What flies a vehicle that has lost a motor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Controller {
+    /// The PPO policies (ONNX), through their PD inner loop and allotment.
+    #[default]
+    Ppo,
+    /// The model-based controller ([`crate::model_based`]); the 4-motor
+    /// case (`engage = always`) is still the 4-motor policy's.
+    ModelBased,
+}
 
 /// What the supervisor is told at start (the daemon's `[supervisor]`
 /// section converts into this; evaluations build it directly).
@@ -115,6 +129,8 @@ pub struct SupervisorParams {
     pub predict_ms: u64,
     /// How a policy's target is shaped (ramp, trim, two-motor boost).
     pub shaping: TargetShaping,
+    /// What flies three and two motors.
+    pub controller: Controller,
 }
 
 impl Default for SupervisorParams {
@@ -128,6 +144,7 @@ impl Default for SupervisorParams {
             land_speed_m_s: 0.5,
             predict_ms: 10,
             shaping: TargetShaping::DEFAULT,
+            controller: Controller::Ppo,
         }
     }
 }
@@ -318,7 +335,8 @@ pub struct Supervisor {
     mode: Mode,
     /// Motors not (yet) confirmed lost, whether or not the daemon flies them.
     health: MotorHealth,
-    map: Option<ActionMap>,
+    /// What flies the motors while engaged.
+    flying: Option<Flying>,
     target: Option<(Vector3<f64>, VehicleTime)>,
     /// The policy's target shaping (ramp and trim) and when it last ran.
     shown: (ShownTarget, Option<VehicleTime>),
@@ -356,7 +374,7 @@ impl Supervisor {
             policies,
             mode: Mode::Monitoring,
             health: MotorHealth::ALL_WORKING,
-            map: None,
+            flying: None,
             target: None,
             stale_reported: false,
             landed: false,
@@ -451,7 +469,7 @@ impl Supervisor {
     pub fn release(&mut self, now: VehicleTime, reason: &str) -> Option<Event> {
         if matches!(self.mode, Mode::Engaged { .. }) {
             self.mode = Mode::Released;
-            self.map = None;
+            self.flying = None;
             return Some(Event::Released {
                 t: now,
                 reason: reason.into(),
@@ -636,12 +654,25 @@ impl Supervisor {
         target: Option<(Vector3<f64>, VehicleTime)>,
         events: &mut Vec<Event>,
     ) {
-        let map = self
-            .policies
-            .get_mut(health.working_count())
-            .map(|p| p.info().action_map(&self.airframe, health));
-        match map {
-            Some(Ok(map)) => {
+        let flying = match self.config.controller {
+            Controller::ModelBased if health.working_count() < MOTOR_COUNT => {
+                let dt_s = self
+                    .policies
+                    .iter()
+                    .next()
+                    .map_or(DEFAULT_CONTROL_PERIOD_S, |p| p.info().dt_s);
+                ModelBased::new(&self.airframe, health, dt_s, ModelBasedGains::DEFAULT)
+                    .ok()
+                    .map(|c| Flying::ModelBased(Box::new(c)))
+            }
+            _ => self
+                .policies
+                .get_mut(health.working_count())
+                .and_then(|p| p.info().action_map(&self.airframe, health).ok())
+                .map(|m| Flying::Policy(Box::new(m))),
+        };
+        match flying {
+            Some(flying) => {
                 let (target, since) = target.unwrap_or((self.choose_target(state, true), state.t));
                 self.target = Some((target, since));
                 // A new policy: a new sag to trim, and its target as it is.
@@ -649,7 +680,7 @@ impl Supervisor {
                     ShownTarget::new(&self.config.shaping, health.working_count()),
                     None,
                 );
-                self.map = Some(map);
+                self.flying = Some(flying);
                 self.mode = Mode::Engaged {
                     health,
                     since: state.t,
@@ -662,7 +693,7 @@ impl Supervisor {
             }
             _ => {
                 events.push(Event::Unserved { t: state.t, health });
-                if matches!(self.mode, Mode::Engaged { .. }) && self.map.is_some() {
+                if matches!(self.mode, Mode::Engaged { .. }) && self.flying.is_some() {
                     // Already flying a lost motor: handing the vehicle back
                     // to the autopilot would crash it for sure, so the
                     // current policy flies on (it may still hold, and the
@@ -721,7 +752,7 @@ impl Supervisor {
 
     fn command(&mut self, state: &VehicleState) -> Result<[f32; MOTOR_COUNT], CommandError> {
         let mut target = self.choose_target(state, false);
-        if self.map.is_none() {
+        if self.flying.is_none() {
             return Err(CommandError::NoControlMap);
         }
         // Landing after a fault: the descent ends at the floor; near the
@@ -754,18 +785,40 @@ impl Supervisor {
         // its speed limit and trimmed of its steady offset. Not while
         // landing (the descent is its own ramp, its lag would wind the trim
         // up, and a sag there only slows the descent).
-        if !landing {
+        // The model-based controller takes the target as it is: its position
+        // loop bounds its own acceleration and integrates its own offset.
+        let policy = matches!(self.flying, Some(Flying::Policy(_)));
+        if !landing && policy {
             let (shown, last) = &mut self.shown;
             let dt = last.map_or(0.0, |t| state.t.secs_since(t).clamp(0.0, MAX_SHAPING_STEP_S));
             target = shown.update(&state.position_ned_m, &state.velocity_ned_m_s, &target, dt);
             *last = Some(state.t);
         }
-        let map = self.map.as_ref().ok_or(CommandError::NoControlMap)?;
-        let k = map.health().working_count();
-        let policy = self.policies.get_mut(k).ok_or(CommandError::NoPolicy(k))?;
         let predict_s = self.config.predict_ms as f64 * 1e-3;
-        Ok(policy::step(map, policy.as_mut(), state, &target, predict_s)?)
+        match self.flying.as_mut().ok_or(CommandError::NoControlMap)? {
+            Flying::Policy(map) => {
+                let k = map.health().working_count();
+                let policy = self.policies.get_mut(k).ok_or(CommandError::NoPolicy(k))?;
+                Ok(policy::step(map, policy.as_mut(), state, &target, predict_s)?)
+            }
+            Flying::ModelBased(c) => c
+                .step(state, &target, predict_s)
+                .map(|c| c.map(|v| v as f32))
+                .ok_or(CommandError::ModelBased),
+        }
     }
+}
+
+/// The control period assumed when no policy says its own (s).
+const DEFAULT_CONTROL_PERIOD_S: f64 = 0.01;
+
+/// What flies the motors while engaged.
+#[derive(Debug)]
+enum Flying {
+    /// A policy through its control map.
+    Policy(Box<ActionMap>),
+    /// The model-based controller.
+    ModelBased(Box<ModelBased>),
 }
 
 /// Why an engaged supervisor could not command the motors (it then releases them).
@@ -780,4 +833,7 @@ pub enum CommandError {
     /// The policy step failed.
     #[error(transparent)]
     Step(#[from] StepError),
+    /// The model-based controller was given a non-finite state.
+    #[error("model-based controller: non-finite state")]
+    ModelBased,
 }

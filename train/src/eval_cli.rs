@@ -112,6 +112,16 @@ pub(crate) struct EvalCase {
     /// `supervisor.predict_ms`): the policy is shown the state this far ahead.
     #[arg(long, default_value_t = propguard_core::supervisor::SupervisorParams::default().predict_ms)]
     predict_ms: u64,
+    /// What flies three and two motors: `ppo` (the policy) or `model-based`
+    /// (the classic controller of the decision core; the policy file then
+    /// only gives the control period). The daemon's `supervisor.controller`.
+    #[arg(long, default_value = "ppo", value_parser = parse_controller)]
+    controller: propguard_core::supervisor::Controller,
+}
+
+fn parse_controller(s: &str) -> Result<propguard_core::supervisor::Controller, String> {
+    s.parse()
+        .map_err(|e: propguard_core::supervisor::UnknownName| e.to_string())
 }
 
 impl EvalCase {
@@ -130,6 +140,7 @@ impl EvalCase {
         Ok(propguard_core::supervisor::SupervisorParams {
             shaping: self.shaping(policy.info().shaping.as_ref())?,
             predict_ms: self.predict_ms,
+            controller: self.controller,
             ..Default::default()
         })
     }
