@@ -888,9 +888,11 @@ mod tests {
         assert_eq!(c.supervisor.engage, EngageMode::Always);
         assert_eq!(c.supervisor.after_fault, AfterFault::Land);
         assert_eq!(c.supervisor.controller, Controller::Ppo);
-        let c = Config::from_toml_str("[supervisor]\ncontroller = \"model-based\"\n[models]\ndir=\"src\"").unwrap();
+        let c = Config::from_toml_str("[supervisor]\ncontroller = \"model-based\"\n[models]\ndir=\"src\"")
+            .unwrap();
         assert_eq!(c.supervisor.params(None).controller, Controller::ModelBased);
-        let e = Config::from_toml_str("[supervisor]\ncontroller = \"mpc\"\n[models]\ndir=\"src\"").unwrap_err();
+        let e =
+            Config::from_toml_str("[supervisor]\ncontroller = \"mpc\"\n[models]\ndir=\"src\"").unwrap_err();
         assert!(e.to_string().contains("model-based"), "{e}");
     }
 

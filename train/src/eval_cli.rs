@@ -119,7 +119,7 @@ pub(crate) struct EvalCase {
     controller: propguard_core::supervisor::Controller,
 }
 
-fn parse_controller(s: &str) -> Result<propguard_core::supervisor::Controller, String> {
+pub(crate) fn parse_controller(s: &str) -> Result<propguard_core::supervisor::Controller, String> {
     s.parse()
         .map_err(|e: propguard_core::supervisor::UnknownName| e.to_string())
 }

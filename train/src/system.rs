@@ -185,11 +185,13 @@ pub fn policies(three: TrainedPolicy, two: TrainedPolicy) -> impl Fn() -> Polici
 }
 
 /// Fly one flight with the daemon's core believing `believed`, its residual
-/// detector built from `settings` (the daemon's: [`ResidualSettings::SHIPPED`]);
+/// detector built from `settings` (the daemon's: [`ResidualSettings::SHIPPED`])
+/// and its supervisor told `params` (the daemon's: the default);
 /// `policies` makes the core's policies (three and two motors).
 pub fn fly(
     believed: &Airframe,
     settings: &ResidualSettings,
+    params: &SupervisorParams,
     spec: &SystemSpec,
     policies: &(dyn Fn() -> Policies + Sync),
 ) -> anyhow::Result<SystemFlight> {
@@ -220,12 +222,7 @@ pub fn fly(
     };
     fc.engage_in_flight(setpoint)?;
     let detector = settings.build(believed, None)?;
-    let mut core = CoreFlight::new(
-        believed,
-        SupervisorParams::default(),
-        Box::new(detector),
-        policies(),
-    );
+    let mut core = CoreFlight::new(believed, params.clone(), Box::new(detector), policies());
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed ^ 0x0000_57E9);
     let mut next_setpoint_s = 5.0;
     let mut held: Option<([f64; MOTOR_COUNT], f64)> = None;

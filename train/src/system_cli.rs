@@ -52,6 +52,10 @@ pub(crate) struct SystemArgs {
     /// Also write every flight (JSON lines) and the summary here.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// What flies three and two motors: `ppo` or `model-based` (the daemon's
+    /// `supervisor.controller`).
+    #[arg(long, default_value = "ppo", value_parser = crate::eval_cli::parse_controller)]
+    controller: propguard_core::supervisor::Controller,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -104,6 +108,10 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
         settings.gyro_noise_rad_s.is_finite() && (1e-4..=1.0).contains(&settings.gyro_noise_rad_s),
         "--gyro-noise-rad-s must be in [1e-4, 1], as the daemon's config"
     );
+    let params = propguard_core::supervisor::SupervisorParams {
+        controller: args.controller,
+        ..Default::default()
+    };
     let specs = system::specs(&believed, &vehicle, &plan)?;
     let bar = if args.quiet {
         ProgressBar::hidden()
@@ -116,7 +124,7 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
     let flights = specs
         .par_iter()
         .map(|s| {
-            let f = system::fly(&believed, &settings, s, &policies);
+            let f = system::fly(&believed, &settings, &params, s, &policies);
             bar.inc(1);
             f
         })

@@ -6,6 +6,7 @@
 use std::sync::Arc;
 
 use propguard_core::detector::ResidualSettings;
+use propguard_core::supervisor::SupervisorParams;
 use propguard_core::Airframe;
 use propguard_train::fly::TrainedPolicy;
 use propguard_train::onnx::PolicyFile;
@@ -36,7 +37,16 @@ fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
     let specs = system::specs(&paper, &VehicleSpec::Nominal, &plan).expect("specs");
     let flights: Vec<_> = specs
         .iter()
-        .map(|s| system::fly(&paper, &ResidualSettings::SHIPPED, s, &policies).expect("flight"))
+        .map(|s| {
+            system::fly(
+                &paper,
+                &ResidualSettings::SHIPPED,
+                &SupervisorParams::default(),
+                s,
+                &policies,
+            )
+            .expect("flight")
+        })
         .collect();
     let summary = system::summarize(&paper, &VehicleSpec::Nominal, &flights);
     eprintln!("{}", serde_json::to_string(&summary).unwrap());
@@ -78,7 +88,9 @@ fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detecto
     let fly_all = |settings: &ResidualSettings| {
         let flights: Vec<_> = specs
             .iter()
-            .map(|s| system::fly(&paper, settings, s, &policies).expect("flight"))
+            .map(|s| {
+                system::fly(&paper, settings, &SupervisorParams::default(), s, &policies).expect("flight")
+            })
             .collect();
         system::summarize(&paper, &vehicle, &flights)
     };
