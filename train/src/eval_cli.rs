@@ -287,7 +287,16 @@ pub(crate) fn eval_failure_rate(args: &FailureRateArgs) -> anyhow::Result<()> {
             ),
             x_label: "initial tilt (deg, 30° bins)".into(),
             y_label: "failure rate (%)".into(),
-            series: vec![series("policy", |b| b.1), series("built-in FC alone", |b| b.2)],
+            series: vec![
+                series(
+                    match args.case.controller {
+                        propguard_core::supervisor::Controller::Ppo => "PPO policy",
+                        propguard_core::supervisor::Controller::ModelBased => "model-based controller",
+                    },
+                    |b| b.1,
+                ),
+                series("built-in FC alone", |b| b.2),
+            ],
         };
         plot_or_warn(&out.with_extension("png"), &[panel]);
         if !r.by_parameter.is_empty() {
