@@ -221,20 +221,6 @@ def test_bad_flags_are_refused_with_the_flag_named(sitl_bin):
     assert "--airframe" in r.stderr
 
 
-@pytest.fixture(scope="session")
-def daemon_bin():
-    """The propguard binary: PROPGUARD_BIN when set, else built here (debug)."""
-    path = os.environ.get("PROPGUARD_BIN")
-    if path:
-        return path
-    subprocess.run(
-        ["cargo", "build", "--quiet", "-p", "propguard", "--bin", "propguard"],
-        cwd=ROOT,
-        check=True,
-    )
-    return str(ROOT / "target" / "debug" / "propguard")
-
-
 def test_signed_exchange_between_pymavlink_and_the_daemon(daemon_bin, tmp_path):
     """pymavlink plays a signing autopilot: it checks the daemon's signatures
     (an unsigned or wrongly signed packet would be dropped by pymavlink), and

@@ -29,18 +29,10 @@ TOPICS = [
 
 
 @pytest.fixture(scope="module")
-def propguard():
+def propguard(daemon_bin):
     if not os.environ.get("ORT_DYLIB_PATH"):
         pytest.skip("ORT_DYLIB_PATH is unset (export ORT_DYLIB_PATH=$(scripts/ort-path.sh))")
-    path = os.environ.get("PROPGUARD_BIN")
-    if path:
-        return path
-    subprocess.run(
-        ["cargo", "build", "--quiet", "-p", "propguard", "--bin", "propguard"],
-        cwd=ROOT,
-        check=True,
-    )
-    return str(ROOT / "target" / "debug" / "propguard")
+    return daemon_bin
 
 
 def pyulog_counts(path):
