@@ -64,7 +64,7 @@ BASELINE=${BASELINE:-0}
 PYTHON=${PYTHON:-$REPO/target/pyenv/bin/python}
 [[ -x "$PYTHON" ]] || PYTHON=$(scripts/python-env.sh --tests-only)
 "$PYTHON" -c 'import pymavlink' || { echo "$PYTHON has no pymavlink" >&2; exit 2; }
-OUT=${OUT:-$REPO/out/ardupilot-sitl}
+OUT=$(realpath -m "${OUT:-$REPO/out/ardupilot-sitl}")  # absolute: the runs work in other folders
 IDENTIFY_FILE=${IDENTIFY_FILE-$OUT/identified-model.json}
 DAEMON_ARGS=${DAEMON_ARGS-"--engage never"}
 CONFIG=${CONFIG:-}
