@@ -83,6 +83,10 @@ pub struct SystemFlight {
     pub first_latency_s: Option<f64>,
     /// Detection latency of the second loss (s), `None` = missed or none.
     pub second_latency_s: Option<f64>,
+    /// The second loss came to a motor the core was already commanding to
+    /// zero (the model-based controller idles the opposite motor): nothing
+    /// was lost, so there was nothing to name, and it is no miss.
+    pub second_idle: bool,
     /// Largest distance from the held target from [`SETTLE_S`] after the
     /// last loss to the end (m); NaN if it crashed before.
     pub max_error_after_recovery_m: f64,
@@ -232,6 +236,7 @@ pub fn fly(
         false_verdicts: Vec::new(),
         first_latency_s: None,
         second_latency_s: None,
+        second_idle: false,
         max_error_after_recovery_m: f64::NAN,
         flown_s: 0.0,
     };
@@ -287,6 +292,14 @@ pub fn fly(
                 _ => {}
             }
         }
+        if let Some(t2) = spec.second_s {
+            let opposite = first.opposite().index();
+            // The period in which the second loss happens: what the core commands to that motor.
+            if t_s <= t2 && t2 < t_s + sim.control_dt_s() {
+                out.second_idle =
+                    held.is_some_and(|(c, at_s)| t_s - at_s <= OVERRIDE_TIMEOUT_S && c[opposite] <= 0.01);
+            }
+        }
         sim.step(&acting);
         if sim.contact() != Contact::Airborne {
             out.crashed = true;
@@ -339,8 +352,10 @@ pub struct SystemSummary {
     pub first_misses: usize,
     /// First-loss detection latency over the named ones (s).
     pub first_latency_s: crate::eval::Spread,
-    /// Second losses not named within 1 s.
+    /// Second losses not named within 1 s (of a motor the core was flying).
     pub second_misses: usize,
+    /// Second losses of a motor the core was already commanding to zero.
+    pub second_idle: usize,
     /// Second-loss detection latency over the named ones (s).
     pub second_latency_s: crate::eval::Spread,
     /// Largest error after recovery over the single-loss survivors (m).
@@ -416,7 +431,11 @@ pub fn summarize(
         false_verdict_flights: flights.iter().filter(|f| !f.false_verdicts.is_empty()).count(),
         first_misses: flights.iter().filter(|f| f.first_latency_s.is_none()).count(),
         first_latency_s: Spread::of(flights.iter().filter_map(|f| f.first_latency_s)),
-        second_misses: double.iter().filter(|f| f.second_latency_s.is_none()).count(),
+        second_misses: double
+            .iter()
+            .filter(|f| f.second_latency_s.is_none() && !f.second_idle)
+            .count(),
+        second_idle: double.iter().filter(|f| f.second_idle).count(),
         second_latency_s: Spread::of(double.iter().filter_map(|f| f.second_latency_s)),
         max_error_after_single_loss_m: Spread::of(
             single

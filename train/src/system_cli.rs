@@ -141,14 +141,14 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
     let s = &summary;
     println!(
         "{} flights, vehicle {} (core believes {}): crashed {}/{} single, {}/{} double; {} false verdicts ({} at 4→3) in {} flights ({:.2} h on 4 motors, {:.2} h on 3); \
-         first loss named median {:.0} ms (max {:.0}), {} missed; second loss median {:.0} ms, {} missed; \
+         first loss named median {:.0} ms (max {:.0}), {} missed; second loss median {:.0} ms, {} missed, {} to a motor already at zero; \
          max error after a single loss median {:.2} m, max {:.2} m",
         s.flights, s.vehicle, s.airframe, s.single_loss_crashes, s.single_loss_flights, s.double_loss_crashes,
         s.double_loss_flights, s.false_verdicts, s.false_verdicts_4to3, s.false_verdict_flights,
         s.hours_4to3,
         s.hours_3to2,
         1e3 * s.first_latency_s.median, 1e3 * s.first_latency_s.max, s.first_misses,
-        1e3 * s.second_latency_s.median, s.second_misses,
+        1e3 * s.second_latency_s.median, s.second_misses, s.second_idle,
         s.max_error_after_single_loss_m.median, s.max_error_after_single_loss_m.max,
     );
     if let Some(out) = &args.out {

@@ -59,6 +59,31 @@ fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
     assert_eq!(summary.single_loss_crashes, 0, "{summary:?}");
     assert!(summary.first_latency_s.max < 0.1, "{summary:?}");
     assert!(summary.max_error_after_single_loss_m.max < 2.0, "{summary:?}");
+    assert_eq!(
+        summary.second_idle, 0,
+        "the policies fly the opposite motor: {summary:?}"
+    );
+
+    // The same flights with the model-based controller: it commands the
+    // opposite motor to zero, so a second loss there is no miss.
+    let model_based = SupervisorParams {
+        controller: propguard_core::supervisor::Controller::ModelBased,
+        ..SupervisorParams::default()
+    };
+    let flights: Vec<_> = specs
+        .iter()
+        .map(|s| system::fly(&paper, &ResidualSettings::SHIPPED, &model_based, s, &policies).expect("flight"))
+        .collect();
+    let summary = system::summarize(&paper, &VehicleSpec::Nominal, &flights);
+    eprintln!("model-based: {}", serde_json::to_string(&summary).unwrap());
+    assert_eq!(summary.false_verdicts, 0, "{summary:?}");
+    assert_eq!(
+        summary.single_loss_crashes + summary.double_loss_crashes,
+        0,
+        "{summary:?}"
+    );
+    assert_eq!(summary.second_idle, summary.double_loss_flights, "{summary:?}");
+    assert_eq!(summary.second_misses, 0, "{summary:?}");
 }
 
 /// The protection against false verdicts on a vehicle that is not the preset:
