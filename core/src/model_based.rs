@@ -330,6 +330,11 @@ impl ModelBased {
             }
         }
         u -= self.disturbance.dot(&self.torque_dir);
+        if !u.is_finite() {
+            // A gain that left the numbers (a model no Riccati step converges
+            // on): no command, never a NaN bound in the allocation below.
+            return None;
+        }
         // 5. Allocation: the difference first, then the collective within range.
         let fmax = self.max_thrust_n;
         let diff = (u / self.torque_per_n).clamp(-fmax, fmax);
