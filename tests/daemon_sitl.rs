@@ -24,6 +24,7 @@ use propguard_core::supervisor::Event;
 use propguard_core::Airframe;
 use propguard_sitl::server::client::GroundStation;
 use propguard_sitl::server::{LinkAddress, ServerConfig, ServerThread, Speed, Summary};
+use propguard_sitl::truth_log::TruthRow as Row;
 use propguard_sitl::SimConfig;
 use tokio_util::sync::CancellationToken;
 
@@ -41,17 +42,10 @@ const DURATION_S: f64 = 30.0;
 /// Length of each healthy flight (vehicle s).
 const HEALTHY_S: f64 = 60.0;
 
-fn ort_available() -> bool {
-    if !common::ort_dylib_set() {
-        return false;
-    }
-    true
-}
-
 /// ONNX Runtime and the detector model `file` of [`models_dir`] are there
 /// (a skip with a message otherwise).
 fn detector_available(file: &str) -> bool {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return false;
     }
     if !models_dir().join(file).is_file() {
@@ -68,28 +62,9 @@ fn models_dir() -> PathBuf {
         .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx"))
 }
 
-/// A truth-log row: time, NED position, health mask.
-#[derive(Debug, Clone, Copy)]
-struct Row {
-    t_s: f64,
-    p: [f64; 3],
-    health_mask: u8,
-    /// Motor commands M1..M4 as applied.
-    cmd: [f64; 4],
-}
-
 fn read_truth(path: &Path) -> Vec<Row> {
     let file = std::fs::File::open(path).expect("truth log");
-    propguard_sitl::truth_log::read(std::io::BufReader::new(file))
-        .expect("truth log parses")
-        .into_iter()
-        .map(|r| Row {
-            t_s: r.t_s,
-            p: r.position_ned_m,
-            health_mask: r.health_mask,
-            cmd: r.command,
-        })
-        .collect()
+    propguard_sitl::truth_log::read(std::io::BufReader::new(file)).expect("truth log parses")
 }
 
 /// What one flight showed.
@@ -220,14 +195,6 @@ impl Flight {
             intruder_at_s: None,
         }
     }
-}
-
-fn fly(with_daemon: bool, motor: Motor) -> Outcome {
-    fly_with(with_daemon, motor, Injection::Command)
-}
-
-fn fly_with(with_daemon: bool, motor: Motor, injection: Injection) -> Outcome {
-    fly_engaging(with_daemon.then_some(EngageMode::OnFault), motor, injection, None)
 }
 
 /// One flight; with `kill_daemon_at_s`, the daemon is stopped at about that vehicle time.
@@ -409,7 +376,10 @@ fn fly_flight(flight: &Flight) -> Outcome {
     let mut errors: Vec<f64> = rows
         .iter()
         .filter(|r| r.t_s >= end - 10.0)
-        .map(|r| (r.p[0].powi(2) + r.p[1].powi(2) + (r.p[2] + 5.0).powi(2)).sqrt())
+        .map(|r| {
+            (r.position_ned_m[0].powi(2) + r.position_ned_m[1].powi(2) + (r.position_ned_m[2] + 5.0).powi(2))
+                .sqrt()
+        })
         .collect();
     errors.sort_by(f64::total_cmp);
     let error_after_m = (
@@ -427,7 +397,7 @@ fn fly_flight(flight: &Flight) -> Outcome {
 
 #[test]
 fn motor_1_failure_is_detected_and_the_three_motor_policy_keeps_it_flying() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     check_recovery(Motor::M1, Injection::Command);
@@ -435,7 +405,7 @@ fn motor_1_failure_is_detected_and_the_three_motor_policy_keeps_it_flying() {
 
 #[test]
 fn every_single_motor_failure_is_detected_and_survived() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     // A failure time per motor, uniform in [10, 16) s of vehicle time, from a
@@ -562,7 +532,7 @@ fn check_detection_at(
 
 #[test]
 fn without_the_daemon_the_same_failure_crashes() {
-    let o = fly(false, Motor::M1);
+    let o = fly_engaging(None, Motor::M1, Injection::Command, None);
     eprintln!(
         "control (FC alone): fault at {:?} s, crashed={} {:?}",
         o.fault_t_s,
@@ -578,7 +548,7 @@ fn without_the_daemon_the_same_failure_crashes() {
 
 #[test]
 fn a_healthy_flight_is_never_taken_over() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     let mut detectors = vec![propguard::config::DetectorKind::Residual];
@@ -631,7 +601,7 @@ fn healthy_flight_by(detector: propguard::config::DetectorKind) {
 /// runs, four of them with two busy loops beside it on the 2-core machine.
 #[test]
 fn opposing_double_failure_is_flown_on_two_motors() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     check_opposing_double_failure(propguard::config::DetectorKind::Residual);
@@ -689,34 +659,53 @@ fn check_opposing_double_failure(detector: propguard::config::DetectorKind) {
 /// `supervisor.controller = "model-based"` through MAVLink: M1 lost at 10 s
 /// and its opposite at 15 s. The model-based controller flies the two motors
 /// beside the first loss and commands the opposite one to zero, so the
-/// second loss takes nothing away and need not be named; what must hold:
-/// the first loss named, no healthy motor named, the vehicle flying within
-/// 3 m of its target to the end.
+/// second loss takes nothing away and need not be named.
 #[test]
 fn the_model_based_controller_flies_a_single_then_an_opposing_double_loss() {
-    if !ort_available() {
+    check_model_based(Motor::M1, Injection::Double);
+}
+
+/// The model-based controller through MAVLink after a single loss (M3).
+#[test]
+fn the_model_based_controller_flies_a_single_loss() {
+    check_model_based(Motor::M3, Injection::Scheduled);
+}
+
+/// `motor` lost (and with [`Injection::Double`] its opposite 5 s later) under
+/// the model-based controller: the first loss named within 0.5 s, only lost
+/// motors named (a single loss exactly once), the vehicle flying within 3 m
+/// of its target to the end on the controller's overrides.
+fn check_model_based(motor: Motor, injection: Injection) {
+    if !common::ort_dylib_set() {
         return;
     }
-    let mut flight = Flight::new(Some(EngageMode::OnFault), Motor::M1, Injection::Double);
+    let mut flight = Flight::new(Some(EngageMode::OnFault), motor, injection);
     flight.controller = propguard::config::Controller::ModelBased;
     let o = fly_flight(&flight);
     let report = o.report.expect("daemon report");
     let faults = flight::faults(&report);
     eprintln!(
-        "E2E model-based, M1 then M2: faults {faults:?}; crashed={} {:?}; error over the last 10 s: max {:.2} m, \
-         median {:.2} m; commands {}",
+        "E2E model-based, {motor} ({injection:?}): faults {faults:?}; crashed={} {:?}; error over the last 10 s: \
+         max {:.2} m, median {:.2} m; commands {}",
         o.summary.crashed(),
         o.summary.vehicle.crash,
         o.error_after_m.0,
         o.error_after_m.1,
         report.commands_sent
     );
-    assert_eq!(faults.first().map(|f| f.1), Some(Motor::M1), "{faults:?}");
+    let lost = match injection {
+        Injection::Double => vec![motor, motor.opposite()],
+        _ => vec![motor],
+    };
+    assert_eq!(faults.first().map(|f| f.1), Some(motor), "{faults:?}");
     assert!(faults[0].0 - FAIL_AT_S < 0.5, "{faults:?}");
     assert!(
-        faults.iter().all(|f| matches!(f.1, Motor::M1 | Motor::M2)),
+        faults.iter().all(|f| lost.contains(&f.1)),
         "a healthy motor named: {faults:?}"
     );
+    if injection != Injection::Double {
+        assert_eq!(faults.len(), 1, "{faults:?}");
+    }
     assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
     assert!(o.error_after_m.0 < 3.0, "position error {:?}", o.error_after_m);
     assert!(
@@ -726,37 +715,9 @@ fn the_model_based_controller_flies_a_single_then_an_opposing_double_loss() {
     );
 }
 
-/// The model-based controller through MAVLink after a single loss (M3):
-/// named within 0.5 s, flown within 3 m to the end.
-#[test]
-fn the_model_based_controller_flies_a_single_loss() {
-    if !ort_available() {
-        return;
-    }
-    let mut flight = Flight::new(Some(EngageMode::OnFault), Motor::M3, Injection::Scheduled);
-    flight.controller = propguard::config::Controller::ModelBased;
-    let o = fly_flight(&flight);
-    let report = o.report.expect("daemon report");
-    let faults = flight::faults(&report);
-    eprintln!(
-        "E2E model-based, M3: faults {faults:?}; crashed={}; error over the last 10 s: max {:.2} m, median {:.2} m",
-        o.summary.crashed(),
-        o.error_after_m.0,
-        o.error_after_m.1
-    );
-    assert_eq!(
-        faults.iter().map(|f| f.1).collect::<Vec<_>>(),
-        [Motor::M3],
-        "{faults:?}"
-    );
-    assert!(faults[0].0 - FAIL_AT_S < 0.5, "{faults:?}");
-    assert!(!o.summary.crashed(), "crashed: {:?}", o.summary.vehicle.crash);
-    assert!(o.error_after_m.0 < 3.0, "position error {:?}", o.error_after_m);
-}
-
 #[test]
 fn always_mode_flies_the_four_motor_policy_from_take_off_then_three() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     let o = fly_engaging(Some(EngageMode::Always), Motor::M2, Injection::Scheduled, None);
@@ -791,7 +752,7 @@ fn always_mode_flies_the_four_motor_policy_from_take_off_then_three() {
 
 #[test]
 fn when_the_daemon_stops_while_engaged_the_autopilot_takes_the_motors_back() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     let o = fly_engaging(
@@ -844,7 +805,7 @@ fn detection(o: &Outcome) -> (f64, Motor, f64) {
 /// daemon meanwhile; 6 of 6 runs passed, four under load.
 #[test]
 fn a_signed_flight_detects_and_survives_and_an_unsigned_sender_is_ignored() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     let key = [0x3c; 32];
@@ -921,7 +882,7 @@ fn a_signed_sitl_ignores_an_unsigned_ground_station() {
 /// runs landed both motors cleanly, four under load.
 #[test]
 fn after_fault_land_descends_and_ends_on_the_ground() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     for motor in [Motor::M2, Motor::M3] {
@@ -936,11 +897,16 @@ fn check_landing(want: Motor) {
         ..Flight::new(Some(EngageMode::OnFault), want, Injection::Scheduled)
     });
     let (t, motor, latency_s) = detection(&o);
-    let alt_at = |t_s: f64| o.rows.iter().find(|r| r.t_s >= t_s).map_or(f64::NAN, |r| -r.p[2]);
+    let alt_at = |t_s: f64| {
+        o.rows
+            .iter()
+            .find(|r| r.t_s >= t_s)
+            .map_or(f64::NAN, |r| -r.position_ned_m[2])
+    };
     let touchdown = o
         .rows
         .iter()
-        .find(|r| r.t_s > FAIL_AT_S && -r.p[2] < 0.001)
+        .find(|r| r.t_s > FAIL_AT_S && -r.position_ned_m[2] < 0.001)
         .map(|r| r.t_s);
     let last = o.rows.last().expect("truth rows");
     let tail: Vec<&Row> = o.rows.iter().filter(|r| r.t_s >= last.t_s - 5.0).collect();
@@ -950,7 +916,7 @@ fn check_landing(want: Motor) {
         latency_s * 1e3,
         alt_at(FAIL_AT_S + 1.0),
         alt_at(FAIL_AT_S + 5.0),
-        last.p,
+        last.position_ned_m,
         o.summary.crashed(),
         o.summary.vehicle.crash,
         o.report.as_ref().map(|r| &r.events)
@@ -973,14 +939,14 @@ fn check_landing(want: Motor) {
     assert!(touchdown - FAIL_AT_S < 35.0, "touchdown at {touchdown:.1} s");
     // On the ground, motors off, for the last 5 s, near where it failed.
     assert!(
-        tail.iter().all(|r| -r.p[2] < 0.001),
+        tail.iter().all(|r| -r.position_ned_m[2] < 0.001),
         "not on the ground at the end"
     );
     assert!(
-        tail.iter().all(|r| r.cmd == [0.0; 4]),
+        tail.iter().all(|r| r.command == [0.0; 4]),
         "motors still running on the ground"
     );
-    let drift = (last.p[0].powi(2) + last.p[1].powi(2)).sqrt();
+    let drift = (last.position_ned_m[0].powi(2) + last.position_ned_m[1].powi(2)).sqrt();
     assert!(drift < 3.0, "landed {drift:.2} m from the take-off point");
 }
 
@@ -991,7 +957,7 @@ fn check_landing(want: Motor) {
 /// 5 s under 1 m, largest under 2 m.
 #[test]
 fn after_fault_follow_flies_to_a_target_sent_after_the_takeover() {
-    if !ort_available() {
+    if !common::ort_dylib_set() {
         return;
     }
     let target = [2.0f32, -1.5, -6.0];
@@ -1004,9 +970,9 @@ fn after_fault_follow_flies_to_a_target_sent_after_the_takeover() {
     let report = o.report.as_ref().expect("daemon report");
     let (t, motor, latency_s) = detection(&o);
     let dist = |r: &Row| {
-        ((r.p[0] - f64::from(target[0])).powi(2)
-            + (r.p[1] - f64::from(target[1])).powi(2)
-            + (r.p[2] - f64::from(target[2])).powi(2))
+        ((r.position_ned_m[0] - f64::from(target[0])).powi(2)
+            + (r.position_ned_m[1] - f64::from(target[1])).powi(2)
+            + (r.position_ned_m[2] - f64::from(target[2])).powi(2))
         .sqrt()
     };
     let end = o.rows.last().map_or(0.0, |r| r.t_s);
@@ -1018,7 +984,7 @@ fn after_fault_follow_flies_to_a_target_sent_after_the_takeover() {
         "E2E follow M4: detected {motor} at {t:.3} s ({:.0} ms); distance to the new target when sent {before:.2} m, \
          over the last 5 s median {median:.2} m, max {max:.2} m; final {:?}; crashed={}; events {:?}",
         latency_s * 1e3,
-        o.rows.last().map(|r| r.p),
+        o.rows.last().map(|r| r.position_ned_m),
         o.summary.crashed(),
         report.events
     );
