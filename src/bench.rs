@@ -154,15 +154,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
     file.identify.enabled = !args.no_identify;
     let config = file.validate()?;
     let mut core = crate::build_supervisor(&config)?;
-    let lost = match args.motors {
-        4 => MotorHealth::ALL_WORKING,
-        3 => MotorHealth::ALL_WORKING.with_failed(Motor::M1),
-        _ => MotorHealth::ALL_WORKING
-            .with_failed(Motor::M1)
-            .with_failed(Motor::M2),
-    };
-    if args.motors < 4 {
-        core.assume_lost(lost);
+    match args.motors {
+        4 => {}
+        3 => core.assume_lost(MotorHealth::ALL_WORKING.with_failed(Motor::M1)),
+        _ => core.assume_lost(
+            MotorHealth::ALL_WORKING
+                .with_failed(Motor::M1)
+                .with_failed(Motor::M2),
+        ),
     }
     core.push(&Telemetry::Status {
         armed: Some(true),

@@ -338,22 +338,22 @@ pub fn read_ulog_samples(
         count("vehicle_local_position", n);
     }
     let normalized = log.topic("actuator_motors", 0).filter(|s| !s.records.is_empty());
-    let (motors, names, topic): (_, Vec<String>, _) = match normalized {
+    // M1..M4: the first four of either topic's arrays.
+    let (motors, names, topic) = match normalized {
         Some(s) => (
             Some(s),
-            (0..MOTOR_COUNT).map(|i| format!("control[{i}]")).collect(),
+            ["control[0]", "control[1]", "control[2]", "control[3]"],
             "actuator_motors",
         ),
         None => (
             log.topic("actuator_outputs", 0),
-            (0..MOTOR_COUNT).map(|i| format!("output[{i}]")).collect(),
+            ["output[0]", "output[1]", "output[2]", "output[3]"],
             "actuator_outputs",
         ),
     };
     if let Some(s) = motors {
         let mut n = 0;
         for r in &s.records {
-            let names: Vec<&str> = names.iter().map(String::as_str).collect();
             let (Some(t), Some(raw)) = (s.timestamp_us(r), fields(s, r, &names)) else {
                 continue;
             };

@@ -258,7 +258,7 @@ impl ModelBased {
 
     /// Motor commands M1..M4 in [0, 1] flying `state` to `target_ned_m`; the
     /// state is predicted `predict_s` ahead (the command acts from the next
-    /// control step). Never a non-finite value: a non-finite state gives `None`.
+    /// control step). Never a non-finite value: a non-finite state (or gain) gives `None`.
     pub fn step(
         &mut self,
         state: &VehicleState,

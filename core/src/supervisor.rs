@@ -833,7 +833,8 @@ pub enum CommandError {
     /// The policy step failed.
     #[error(transparent)]
     Step(#[from] StepError),
-    /// The model-based controller was given a non-finite state.
-    #[error("model-based controller: non-finite state")]
+    /// The model-based controller gave no finite command (a non-finite
+    /// state, or a gain that left the numbers).
+    #[error("model-based controller: no finite command")]
     ModelBased,
 }
