@@ -28,19 +28,6 @@ ROOT = pathlib.Path(__file__).resolve().parents[2]
 mav = mavutil.mavlink
 
 
-@pytest.fixture(scope="session")
-def sitl_bin():
-    path = os.environ.get("PROPGUARD_SITL_BIN")
-    if path:
-        return path
-    subprocess.run(
-        ["cargo", "build", "--quiet", "-p", "propguard-sitl", "--bin", "propguard-sitl"],
-        cwd=ROOT,
-        check=True,
-    )
-    return str(ROOT / "target" / "debug" / "propguard-sitl")
-
-
 class Sitl:
     """One propguard-sitl process on a free loopback port."""
 
