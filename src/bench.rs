@@ -66,7 +66,6 @@ fn quantiles(times: &mut [f64]) -> serde_json::Value {
 fn per_model(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
     use crate::policy::PolicyModel;
     use propguard_core::detect::WindowClassifier;
-    use propguard_core::observation::LAYOUT_V1_LEN;
     crate::policy::init_runtime(args.ort_lib.as_deref())?;
     let airframe = propguard_core::Airframe::paper();
     let runs = args.ticks.min(20_000) as usize;
@@ -94,10 +93,13 @@ fn per_model(args: &BenchArgs) -> anyhow::Result<serde_json::Value> {
         let path = args.models.join(format!("policy_{motors}.onnx"));
         let mut policy = crate::policy::OnnxPolicy::load(&path, motors, &airframe)?;
         let mut action = vec![0.0f32; motors];
+        let mut obs = vec![0.0f32; policy.info().memory().input_len()];
         time(
             &format!("policy_{motors}.onnx"),
             Box::new(move |i| {
-                let obs: [f32; LAYOUT_V1_LEN] = std::array::from_fn(|k| (0.01 * (i + k) as f32).sin());
+                obs.iter_mut()
+                    .enumerate()
+                    .for_each(|(k, v)| *v = (0.01 * (i + k) as f32).sin());
                 policy.act(&obs, &mut action)?;
                 Ok(())
             }),

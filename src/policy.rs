@@ -2,8 +2,10 @@
 //! dynamically: [`crate::ort_runtime`] says from where).
 //!
 //! Contract of a policy file (written by `propguard-train export`): input
-//! `obs [N,18]` (layout v1, physical units; normalization is in the graph),
-//! output `action [N,k]`, metadata `kind = policy`, `observation_layout = v1`,
+//! `obs [N,18]` (layout v1, physical units; normalization is in the graph)
+//! or `obs [N,18+h(3+k)]` (layout v1h, `history_steps = h`, the policy's
+//! memory), output `action [N,k]`, metadata `kind = policy`,
+//! `observation_layout = v1|v1h`,
 //! `motors = k`, `health_mask` (the canonical failure it was trained for),
 //! `airframe`, `action_scale_n`, `base_thrust_n`, `dt_s` (the control period;
 //! the daemon checks it against `link.stream_hz`), and optionally
@@ -15,7 +17,7 @@ use std::path::{Path, PathBuf};
 
 use propguard_core::control::AttitudeError;
 use propguard_core::motors::MotorHealth;
-use propguard_core::observation::{LAYOUT_V1_ID, LAYOUT_V1_LEN};
+use propguard_core::observation::{input_len, layout_id, HISTORY_STEPS_KEY, MAX_HISTORY_STEPS};
 pub use propguard_core::policy::{CaseError, InferenceError, Policies, PolicyInfo, PolicyModel};
 use propguard_core::Airframe;
 
@@ -140,7 +142,21 @@ impl OnnxPolicy {
         let get = |key: &str| meta.custom(key);
         let want = |key: &str, expected: &str| require(get(key), path, key, expected);
         want("kind", "policy")?;
-        want("observation_layout", LAYOUT_V1_ID)?;
+        let history_steps = match get(HISTORY_STEPS_KEY) {
+            None => 0,
+            Some(v) => v
+                .parse::<usize>()
+                .ok()
+                .filter(|h| *h <= MAX_HISTORY_STEPS)
+                .ok_or_else(|| {
+                    mismatch(
+                        HISTORY_STEPS_KEY,
+                        v,
+                        format!("0..={MAX_HISTORY_STEPS} past steps"),
+                    )
+                })?,
+        };
+        want("observation_layout", layout_id(history_steps))?;
         want("motors", &motors.to_string())?;
         want("airframe", &airframe.name)?;
         let canonical = get("health_mask")
@@ -199,14 +215,15 @@ impl OnnxPolicy {
         drop(meta);
         let inputs = session.inputs();
         let outputs = session.outputs();
+        let width = input_len(history_steps, motors);
         let input_ok = inputs.len() == 1
             && inputs[0].name() == "obs"
-            && dims_of(&inputs[0]).is_some_and(|d| d.len() == 2 && d[1] == LAYOUT_V1_LEN as i64);
+            && dims_of(&inputs[0]).is_some_and(|d| d.len() == 2 && d[1] == width as i64);
         if !input_ok {
             return Err(mismatch(
                 "input",
                 describe(inputs),
-                format!("one input `obs` [N,{LAYOUT_V1_LEN}]"),
+                format!("one input `obs` [N,{width}] ({history_steps} past steps)"),
             ));
         }
         let output_ok = outputs.len() == 1
@@ -227,6 +244,7 @@ impl OnnxPolicy {
             action_delay_steps,
             attitude_error,
             dt_s,
+            history_steps,
             airframe: airframe.name.clone(),
             commit,
             shaping,
@@ -242,10 +260,9 @@ impl PolicyModel for OnnxPolicy {
         &self.info
     }
 
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
+    fn act(&mut self, obs: &[f32], out: &mut [f32]) -> Result<(), InferenceError> {
         let err = |e: ort::Error| InferenceError(e.to_string());
-        let input =
-            ort::value::TensorRef::from_array_view(([1usize, LAYOUT_V1_LEN], &obs[..])).map_err(err)?;
+        let input = ort::value::TensorRef::from_array_view(([1usize, obs.len()], obs)).map_err(err)?;
         let outputs = self.session.run(ort::inputs!["obs" => input]).map_err(err)?;
         let (_, values) = outputs["action"].try_extract_tensor::<f32>().map_err(err)?;
         if values.len() != out.len() {

@@ -22,7 +22,6 @@ use propguard::notify::Notifier;
 use propguard::policy::{Policies, PolicyInfo, PolicyModel};
 use propguard::protocol;
 use propguard_core::motors::{Motor, MotorHealth};
-use propguard_core::observation::LAYOUT_V1_LEN;
 use propguard_core::supervisor::{Event, Supervisor};
 use propguard_core::Airframe;
 use tokio::net::UdpSocket;
@@ -222,11 +221,7 @@ impl PolicyModel for Constant {
     fn info(&self) -> &PolicyInfo {
         &self.0
     }
-    fn act(
-        &mut self,
-        _obs: &[f32; LAYOUT_V1_LEN],
-        out: &mut [f32],
-    ) -> Result<(), propguard::policy::InferenceError> {
+    fn act(&mut self, _obs: &[f32], out: &mut [f32]) -> Result<(), propguard::policy::InferenceError> {
         out.fill(0.0);
         Ok(())
     }
@@ -241,6 +236,7 @@ fn constant(canonical: MotorHealth) -> Box<dyn PolicyModel> {
         action_delay_steps: 0,
         attitude_error: propguard_core::control::AttitudeError::RotationVector,
         dt_s: 0.01,
+        history_steps: 0,
         airframe: "paper".into(),
         commit: None,
         shaping: None,

@@ -36,7 +36,7 @@ fn onnx_runtime_matches_the_reference_forward_pass() {
         let mut worst = 0.0f32;
         let mut seed = 12345u64;
         for _ in 0..200 {
-            let mut obs = [0.0f32; 18];
+            let mut obs = vec![0.0f32; reference.obs_mean.len()];
             for v in obs.iter_mut() {
                 seed = seed
                     .wrapping_mul(6364136223846793005)
@@ -141,7 +141,11 @@ fn models_that_do_not_fit_are_refused_naming_the_field() {
     use propguard_train::ppo::{PpoConfig, Trainer};
     let health = MotorHealth::ALL_WORKING.with_failed(propguard_core::motors::Motor::M1);
     let warm = PolicyFile::read(&model(3)).unwrap();
-    let agent = Trainer::warm_start(&Airframe::paper(), health, PpoConfig::default(), 1, &warm)
+    let config = PpoConfig {
+        history_steps: warm.history_steps(),
+        ..PpoConfig::default()
+    };
+    let agent = Trainer::warm_start(&Airframe::paper(), health, config, 1, &warm)
         .unwrap()
         .agent;
     let meta = policy_metadata(&agent, &Airframe::paper(), health, "test", "test");
@@ -168,4 +172,69 @@ fn models_that_do_not_fit_are_refused_naming_the_field() {
     let loaded = OnnxPolicy::load(&edited, 3, &Airframe::paper());
     let _ = std::fs::remove_file(&edited);
     assert_eq!(loaded.expect("the unedited file").info().dt_s, 0.01);
+}
+
+#[test]
+fn the_daemon_runs_a_policy_with_memory_and_refuses_one_whose_input_disagrees_with_it() {
+    if !ort() {
+        return;
+    }
+    use propguard_train::onnx::{policy_metadata, policy_model, to_bytes, PolicyFile};
+    use propguard_train::ppo::{PpoConfig, Trainer};
+    let airframe = Airframe::paper();
+    let health = MotorHealth::ALL_WORKING.with_failed(propguard_core::motors::Motor::M1);
+    // A model with 2 past steps (from the trainer's export, as a trained one is written).
+    let agent = Trainer::new(
+        &airframe,
+        health,
+        PpoConfig {
+            history_steps: 2,
+            ..PpoConfig::default()
+        },
+        1,
+    )
+    .unwrap()
+    .agent;
+    let meta = policy_metadata(&agent, &airframe, health, "test", "test");
+    let path = std::env::temp_dir().join(format!("propguard-memory-{}.onnx", std::process::id()));
+    let write = |meta: &[(String, String)]| {
+        std::fs::write(&path, to_bytes(&policy_model(&agent, meta)).unwrap()).unwrap()
+    };
+    write(&meta);
+    let loaded = OnnxPolicy::load(&path, 3, &airframe);
+    let reference = PolicyFile::read(&path).unwrap();
+    let mut policy = loaded.expect("a v1h model loads");
+    assert_eq!(policy.info().history_steps, 2);
+    let width = policy.info().memory().input_len();
+    assert_eq!(width, 18 + 2 * 6);
+    let input: Vec<f32> = (0..width).map(|i| (0.37 * i as f32).sin()).collect();
+    let mut got = vec![0.0f32; 3];
+    policy.act(&input, &mut got).expect("act");
+    let want = reference.act(&input);
+    assert!(
+        got.iter().zip(&want).all(|(a, b)| (a - b).abs() <= 1e-5),
+        "{got:?} {want:?}"
+    );
+    // Its history edited: a count out of range, or one its input does not have.
+    for (steps, field) in [
+        ("17", "history_steps"),
+        ("x", "history_steps"),
+        ("3", "input"),
+        ("0", "observation_layout"),
+    ] {
+        let edited: Vec<(String, String)> = meta
+            .iter()
+            .map(|(k, v)| match k.as_str() {
+                "history_steps" => (k.clone(), steps.to_string()),
+                _ => (k.clone(), v.clone()),
+            })
+            .collect();
+        write(&edited);
+        let err = OnnxPolicy::load(&path, 3, &airframe).unwrap_err();
+        assert!(
+            matches!(&err, ModelError::Mismatch { field: f, .. } if f == field),
+            "history_steps = {steps}: {err}"
+        );
+    }
+    let _ = std::fs::remove_file(&path);
 }

@@ -4,6 +4,16 @@
 //! Layout v1 is the paper's 18 numbers, all in the world (NED) frame:
 //! `R` row-major (9), position error `p − p_target` (3, m), velocity (3, m/s),
 //! angular velocity in the world frame `R·ω_body` (3, rad/s).
+//!
+//! Layout v1h is v1 followed by the policy's own recent past, newest
+//! first: for each of the last `history_steps` steps, the angular velocity
+//! it was shown then (3, as in v1) and the action it gave (one value per
+//! working motor). A memoryless policy cannot tell which vehicle it flies;
+//! the response of the body rates to its own recent actions tells it (the
+//! inertia ratios, the motor lag and the command latency of the vehicle
+//! envelope). Everything is in the policy's own frame (after the airframe
+//! symmetry), so one history serves every symmetric case. [`PolicyMemory`]
+//! keeps it; training and the daemon fill it by the same rule.
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -20,6 +30,107 @@ pub const V1_POSITION_ERROR: usize = 9;
 pub const V1_VELOCITY: usize = 12;
 /// Index of the first element of the world-frame angular velocity in layout v1.
 pub const V1_ANGULAR_VELOCITY: usize = 15;
+
+/// Identifier of layout v1h (v1 and a history) in model metadata.
+pub const LAYOUT_V1H_ID: &str = "v1h";
+/// Metadata key of the number of past steps in a v1h input.
+pub const HISTORY_STEPS_KEY: &str = "history_steps";
+/// Most past steps a v1h input may hold.
+pub const MAX_HISTORY_STEPS: usize = 16;
+
+/// Length of a policy input of `history_steps` past steps for `motors` working motors.
+pub fn input_len(history_steps: usize, motors: usize) -> usize {
+    LAYOUT_V1_LEN + history_steps * (3 + motors)
+}
+
+/// The layout id of an input with `history_steps` past steps.
+pub fn layout_id(history_steps: usize) -> &'static str {
+    if history_steps == 0 {
+        LAYOUT_V1_ID
+    } else {
+        LAYOUT_V1H_ID
+    }
+}
+
+/// A policy's memory of its own recent inputs and actions (layout v1h).
+///
+/// The first input after [`PolicyMemory::clear`] (an engagement, an
+/// episode) shows the past as that input's angular velocity and zero
+/// actions: the hover command, which a delayed command path starts with.
+/// With `history_steps` 0 it holds nothing and the input is v1.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyMemory {
+    steps: usize,
+    motors: usize,
+    /// Newest first: `steps` × (rate 3, action `motors`).
+    past: Vec<f32>,
+    filled: bool,
+    /// The angular velocity of the input last built, kept until its action is recorded.
+    pending_rate: [f32; 3],
+}
+
+impl PolicyMemory {
+    /// An empty memory of `steps` past steps for `motors` working motors.
+    pub fn new(steps: usize, motors: usize) -> PolicyMemory {
+        PolicyMemory {
+            steps,
+            motors,
+            past: vec![0.0; steps * (3 + motors)],
+            filled: false,
+            pending_rate: [0.0; 3],
+        }
+    }
+
+    /// Past steps it holds.
+    pub fn steps(&self) -> usize {
+        self.steps
+    }
+
+    /// Length of the inputs it builds.
+    pub fn input_len(&self) -> usize {
+        input_len(self.steps, self.motors)
+    }
+
+    /// Forget the past (a new engagement or episode).
+    pub fn clear(&mut self) {
+        self.filled = false;
+    }
+
+    /// The input for the layout-v1 values `v1` (as the policy sees them):
+    /// `v1` then the past, written into `out` (`out.len()` = [`Self::input_len`]).
+    pub fn input(&mut self, v1: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) {
+        debug_assert_eq!(out.len(), self.input_len());
+        let rate = [
+            v1[V1_ANGULAR_VELOCITY],
+            v1[V1_ANGULAR_VELOCITY + 1],
+            v1[V1_ANGULAR_VELOCITY + 2],
+        ];
+        if !self.filled && self.steps > 0 {
+            let width = 3 + self.motors;
+            for slot in self.past.chunks_mut(width) {
+                slot[..3].copy_from_slice(&rate);
+                slot[3..].fill(0.0);
+            }
+            self.filled = true;
+        }
+        out[..LAYOUT_V1_LEN].copy_from_slice(v1);
+        out[LAYOUT_V1_LEN..].copy_from_slice(&self.past);
+        self.pending_rate = rate;
+    }
+
+    /// The action given for the input last built: it becomes the newest past step.
+    pub fn record(&mut self, action: &[f32]) {
+        if self.steps == 0 {
+            return;
+        }
+        let width = 3 + self.motors;
+        self.past.copy_within(0..(self.steps - 1) * width, width);
+        self.past[..3].copy_from_slice(&self.pending_rate);
+        for (dst, src) in self.past[3..width].iter_mut().zip(action) {
+            *dst = *src;
+        }
+    }
+}
 
 /// The paper's 18-number observation.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -109,5 +220,46 @@ mod tests {
         assert_eq!(o.velocity_ned_m_s(), v);
         assert!((o.angular_velocity_world_rad_s() - r * w).norm() < 1e-15);
         assert!(o.is_finite());
+    }
+
+    #[test]
+    fn the_memory_shows_the_newest_past_first_and_starts_from_the_first_input() {
+        let mut m = PolicyMemory::new(2, 3);
+        assert_eq!(m.input_len(), 18 + 2 * 6);
+        let v1 = |w: f32| {
+            let mut v = [0.5f32; LAYOUT_V1_LEN];
+            v[V1_ANGULAR_VELOCITY..V1_ANGULAR_VELOCITY + 3].copy_from_slice(&[w, 2.0 * w, 3.0 * w]);
+            v
+        };
+        let mut out = vec![0.0; m.input_len()];
+        m.input(&v1(1.0), &mut out);
+        assert_eq!(&out[..18], &v1(1.0));
+        assert_eq!(
+            &out[18..],
+            &[1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0]
+        );
+        m.record(&[0.1, 0.2, 0.3]);
+        m.input(&v1(4.0), &mut out);
+        assert_eq!(
+            &out[18..],
+            &[1.0, 2.0, 3.0, 0.1, 0.2, 0.3, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0]
+        );
+        m.record(&[0.4, 0.5, 0.6]);
+        m.input(&v1(7.0), &mut out);
+        assert_eq!(
+            &out[18..],
+            &[4.0, 8.0, 12.0, 0.4, 0.5, 0.6, 1.0, 2.0, 3.0, 0.1, 0.2, 0.3]
+        );
+        m.clear();
+        m.input(&v1(9.0), &mut out);
+        assert_eq!(&out[18..21], &[9.0, 18.0, 27.0]);
+        assert_eq!(&out[21..24], &[0.0, 0.0, 0.0]);
+        let mut none = PolicyMemory::new(0, 3);
+        let mut out = vec![0.0; none.input_len()];
+        none.input(&v1(1.0), &mut out);
+        none.record(&[1.0, 1.0, 1.0]);
+        assert_eq!(out, v1(1.0));
+        assert_eq!(layout_id(0), LAYOUT_V1_ID);
+        assert_eq!(layout_id(2), LAYOUT_V1H_ID);
     }
 }

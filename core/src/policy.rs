@@ -15,7 +15,7 @@ use nalgebra::Vector3;
 use crate::actuation::ActionMap;
 use crate::control::AttitudeError;
 use crate::motors::{MotorHealth, MOTOR_COUNT};
-use crate::observation::{ObservationV1, LAYOUT_V1_LEN};
+use crate::observation::{ObservationV1, PolicyMemory};
 use crate::shown_target::TargetShaping;
 use crate::state::VehicleState;
 use crate::Airframe;
@@ -38,6 +38,8 @@ pub struct PolicyInfo {
     pub attitude_error: AttitudeError,
     /// The control period it was trained at (s): it must be flown at that rate.
     pub dt_s: f64,
+    /// Past steps of its input (layout v1h; 0 = layout v1, no memory).
+    pub history_steps: usize,
     /// Airframe name it was trained on.
     pub airframe: String,
     /// Training commit, if recorded.
@@ -77,6 +79,11 @@ impl PolicyInfo {
         map.attitude_error = self.attitude_error;
         Ok(map)
     }
+
+    /// An empty memory of the shape its input needs.
+    pub fn memory(&self) -> PolicyMemory {
+        PolicyMemory::new(self.history_steps, self.motors)
+    }
 }
 
 /// Inference failed (the model's runtime said why).
@@ -88,8 +95,9 @@ pub struct InferenceError(pub String);
 pub trait PolicyModel: Send + std::fmt::Debug {
     /// Its metadata.
     fn info(&self) -> &PolicyInfo;
-    /// Mean action for one observation (as the policy sees it); `out.len()` = motors.
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError>;
+    /// Mean action for one input (layout v1, or v1h with its memory, as the
+    /// policy sees it; `input.len()` = [`PolicyMemory::input_len`]); `out.len()` = motors.
+    fn act(&mut self, input: &[f32], out: &mut [f32]) -> Result<(), InferenceError>;
 }
 
 /// The policies a supervisor flies: one per motor count.
@@ -123,6 +131,10 @@ impl Policies {
     }
 }
 
+/// The longest policy input (layout v1h, the most past steps, four motors).
+const MAX_INPUT_LEN: usize =
+    crate::observation::LAYOUT_V1_LEN + crate::observation::MAX_HISTORY_STEPS * (3 + MOTOR_COUNT);
+
 /// Why a policy step produced no command.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum StepError {
@@ -135,6 +147,9 @@ pub enum StepError {
     /// The model gave a NaN or an infinity.
     #[error("non-finite policy action {0:?}")]
     NonFiniteAction(Vec<f32>),
+    /// The policy's memory asks for a longer input than any layout has (a bug upstream).
+    #[error("policy input of {0} values is longer than layout v1h allows")]
+    InputTooLong(usize),
     /// The allotment gave a command outside [0, 1] (a bug upstream).
     #[error("command out of range {0:?}")]
     OutOfRange([f64; MOTOR_COUNT]),
@@ -145,10 +160,12 @@ pub enum StepError {
 /// computed now acts from the next control step, so the policy is shown the
 /// state predicted `predict_s` ahead (constant body rate and velocity); a
 /// policy trained with a command delay already expects it, and is shown the
-/// state as it is.
+/// state as it is. `memory` (the policy's, cleared at engagement) is read
+/// into the input and given the action.
 pub fn step(
     map: &ActionMap,
     policy: &mut dyn PolicyModel,
+    memory: &mut PolicyMemory,
     state: &VehicleState,
     shown_target_ned_m: &Vector3<f64>,
     predict_s: f64,
@@ -170,14 +187,20 @@ pub fn step(
     if !obs.is_finite() {
         return Err(StepError::NonFiniteObservation);
     }
-    let x = map.policy_input(&obs);
+    let v1 = map.policy_input(&obs);
+    let mut buffer = [0.0f32; MAX_INPUT_LEN];
+    let x = buffer
+        .get_mut(..memory.input_len())
+        .ok_or(StepError::InputTooLong(memory.input_len()))?;
+    memory.input(&v1, x);
     let k = map.health().working_count();
     let mut action = [0.0f32; MOTOR_COUNT];
-    policy.act(&x, &mut action[..k])?;
+    policy.act(x, &mut action[..k])?;
     // ActionMap turns a non-finite action into "motors off": refuse it here instead.
     if action[..k].iter().any(|a| !a.is_finite()) {
         return Err(StepError::NonFiniteAction(action[..k].to_vec()));
     }
+    memory.record(&action[..k]);
     let c = map.commands(&r, &state.rate_body_rad_s, &action[..k]);
     if c.iter().any(|v| !v.is_finite() || !(0.0..=1.0).contains(v)) {
         return Err(StepError::OutOfRange(c));

@@ -27,7 +27,7 @@ use crate::detect::{CommandSample, GyroSample, Identified, ResidualInput, Vehicl
 use crate::detector::{DetectorInput, FaultDetector};
 use crate::model_based::{ModelBased, ModelBasedGains};
 use crate::motors::{Motor, MotorHealth, MOTOR_COUNT};
-use crate::observation::ObservationV1;
+use crate::observation::{ObservationV1, PolicyMemory};
 use crate::policy::{self, Policies, StepError};
 use crate::resume::{Engagement, ResumeRefusal};
 use crate::shown_target::{ShownTarget, TargetShaping};
@@ -665,11 +665,11 @@ impl Supervisor {
                     .ok()
                     .map(|c| Flying::ModelBased(Box::new(c)))
             }
-            _ => self
-                .policies
-                .get_mut(health.working_count())
-                .and_then(|p| p.info().action_map(&self.airframe, health).ok())
-                .map(|m| Flying::Policy(Box::new(m))),
+            _ => self.policies.get_mut(health.working_count()).and_then(|p| {
+                let info = p.info();
+                let map = info.action_map(&self.airframe, health).ok()?;
+                Some(Flying::Policy(Box::new(map), info.memory()))
+            }),
         };
         match flying {
             Some(flying) => {
@@ -787,7 +787,7 @@ impl Supervisor {
         // up, and a sag there only slows the descent).
         // The model-based controller takes the target as it is: its position
         // loop bounds its own acceleration and integrates its own offset.
-        let policy = matches!(self.flying, Some(Flying::Policy(_)));
+        let policy = matches!(self.flying, Some(Flying::Policy(..)));
         if !landing && policy {
             let (shown, last) = &mut self.shown;
             let dt = last.map_or(0.0, |t| state.t.secs_since(t).clamp(0.0, MAX_SHAPING_STEP_S));
@@ -796,10 +796,17 @@ impl Supervisor {
         }
         let predict_s = self.config.predict_ms as f64 * 1e-3;
         match self.flying.as_mut().ok_or(CommandError::NoControlMap)? {
-            Flying::Policy(map) => {
+            Flying::Policy(map, memory) => {
                 let k = map.health().working_count();
                 let policy = self.policies.get_mut(k).ok_or(CommandError::NoPolicy(k))?;
-                Ok(policy::step(map, policy.as_mut(), state, &target, predict_s)?)
+                Ok(policy::step(
+                    map,
+                    policy.as_mut(),
+                    memory,
+                    state,
+                    &target,
+                    predict_s,
+                )?)
             }
             Flying::ModelBased(c) => c
                 .step(state, &target, predict_s)
@@ -815,8 +822,8 @@ const DEFAULT_CONTROL_PERIOD_S: f64 = 0.01;
 /// What flies the motors while engaged.
 #[derive(Debug)]
 enum Flying {
-    /// A policy through its control map.
-    Policy(Box<ActionMap>),
+    /// A policy through its control map, with its memory of this engagement.
+    Policy(Box<ActionMap>, PolicyMemory),
     /// The model-based controller.
     ModelBased(Box<ModelBased>),
 }

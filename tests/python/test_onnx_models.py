@@ -28,14 +28,17 @@ def test_onnx_runtime_matches_trainer(ref):
     if r.get("kind") == "detector":
         check_detector(sess, r)
         return
-    obs = np.asarray(r["obs"], dtype=np.float32).reshape(r["rows"], 18)
+    obs = np.asarray(r["obs"], dtype=np.float32).reshape(r["rows"], r["width"])
     (out,) = sess.run(["action"], {"obs": obs})
     want = np.asarray(r["expected"], dtype=np.float32).reshape(r["rows"], r["outputs"])
     assert out.shape == want.shape
     assert np.max(np.abs(out - want)) <= r["tolerance"], np.max(np.abs(out - want))
     meta = sess.get_modelmeta().custom_metadata_map
     assert meta["kind"] == "policy"
-    assert meta["observation_layout"] == "v1"
+    history = r["history_steps"]
+    assert meta["observation_layout"] == ("v1h" if history else "v1")
+    assert int(meta.get("history_steps", "0")) == history
+    assert r["width"] == 18 + history * (3 + r["outputs"])
     assert int(meta["motors"]) == r["outputs"]
 
 

@@ -25,7 +25,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 pub use propguard_core::actuation::{pd_gains_for, ActionMap};
 use propguard_core::frame::tilt_rad;
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
-use propguard_core::observation::{ObservationV1, LAYOUT_V1_LEN};
+use propguard_core::observation::{ObservationV1, PolicyMemory, LAYOUT_V1_LEN};
 use propguard_core::Airframe;
 use propguard_sitl::{BatchSim, BodyState, Contact, SimConfig};
 use rand::Rng;
@@ -119,7 +119,7 @@ pub struct StepOutcome {
     pub failed: Vec<bool>,
     /// The episode ran out of time (bootstrap from `final_obs`).
     pub truncated: Vec<bool>,
-    /// Observation before the automatic reset, for truncated vehicles (`[n][18]`, zeros elsewhere).
+    /// Policy input before the automatic reset, for truncated vehicles (`[n][input]`, zeros elsewhere).
     pub final_obs: Vec<f32>,
 }
 
@@ -158,6 +158,8 @@ pub struct RecoveryEnv {
     /// Whether vehicle `i` has been airborne this episode (a take-off start
     /// may rest on the ground until it lifts off; after that, a touch fails).
     airborne_once: Vec<bool>,
+    /// Each vehicle's policy memory (layout v1h), cleared at its episode's start.
+    memory: Vec<PolicyMemory>,
 }
 
 fn truncated_normal(rng: &mut ChaCha8Rng, std: f64) -> f64 {
@@ -262,6 +264,7 @@ impl RecoveryEnv {
             vehicle_rng,
             pending: vec![[0.0; MOTOR_COUNT]; count],
             airborne_once: vec![true; count],
+            memory: vec![PolicyMemory::new(0, health.working_count()); count],
         };
         for i in 0..count {
             env.reset(i);
@@ -295,6 +298,7 @@ impl RecoveryEnv {
             &vec![0.0; self.map.health().working_count()],
         );
         self.episodes += 1;
+        self.memory[i].clear();
         if let Some(envelope) = &self.vehicle_envelope {
             let rng = &mut self.vehicle_rng;
             // The envelope was validated when it was set; a draw that fails
@@ -339,6 +343,18 @@ impl RecoveryEnv {
         self.map.attitude_error = error;
     }
 
+    /// Show the policy `steps` past steps beside the observation (layout v1h;
+    /// 0 = layout v1). Takes effect from the next observation; call before training.
+    pub fn set_history_steps(&mut self, steps: usize) {
+        let k = self.map.health().working_count();
+        self.memory.fill(PolicyMemory::new(steps, k));
+    }
+
+    /// Length of a policy input.
+    pub fn input_len(&self) -> usize {
+        self.memory.first().map_or(LAYOUT_V1_LEN, PolicyMemory::input_len)
+    }
+
     /// Episodes started so far.
     pub fn episodes(&self) -> u64 {
         self.episodes
@@ -356,11 +372,16 @@ impl RecoveryEnv {
         )
     }
 
-    /// All observations, `[n][18]` as f32.
-    pub fn observe_into(&self, out: &mut Vec<f32>) {
+    /// Every vehicle's policy input, `[n][input]` as f32: its observation
+    /// (layout v1) and, with a history, its memory. The next [`Self::step`]'s
+    /// actions become the memory's newest past step.
+    pub fn observe_into(&mut self, out: &mut Vec<f32>) {
+        let width = self.input_len();
         out.clear();
-        for i in 0..self.len() {
-            out.extend(self.observation(i).0.iter().map(|&v| v as f32));
+        out.resize(self.len() * width, 0.0);
+        for (i, row) in out.chunks_exact_mut(width).enumerate() {
+            let v1 = self.observation(i).0.map(|v| v as f32);
+            self.memory[i].input(&v1, row);
         }
     }
 
@@ -384,8 +405,12 @@ impl RecoveryEnv {
         out.reward.clear();
         out.failed.clear();
         out.truncated.clear();
+        let width = self.input_len();
         out.final_obs.clear();
-        out.final_obs.resize(n * LAYOUT_V1_LEN, 0.0);
+        out.final_obs.resize(n * width, 0.0);
+        for (i, memory) in self.memory.iter_mut().enumerate() {
+            memory.record(&actions[i * k..(i + 1) * k]);
+        }
         for i in 0..n {
             self.steps[i] += 1;
             let b = self.batch.body(i);
@@ -405,13 +430,8 @@ impl RecoveryEnv {
             };
             let truncated = !failed && self.steps[i] >= self.episode_steps;
             if truncated {
-                let o = self.observation(i);
-                for (dst, src) in out.final_obs[i * LAYOUT_V1_LEN..(i + 1) * LAYOUT_V1_LEN]
-                    .iter_mut()
-                    .zip(o.0)
-                {
-                    *dst = src as f32;
-                }
+                let v1 = self.observation(i).0.map(|v| v as f32);
+                self.memory[i].input(&v1, &mut out.final_obs[i * width..(i + 1) * width]);
             }
             out.reward.push(reward);
             out.failed.push(failed);

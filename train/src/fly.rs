@@ -18,7 +18,6 @@ use nalgebra::Vector3;
 use propguard_core::detect::{Stage, VehicleTime, Verdict};
 use propguard_core::detector::{DetectorInput, FaultDetector};
 use propguard_core::motors::{Motor, MotorHealth, MOTOR_COUNT};
-use propguard_core::observation::LAYOUT_V1_LEN;
 use propguard_core::policy::{InferenceError, Policies, PolicyInfo, PolicyModel};
 use propguard_core::state::Telemetry;
 use propguard_core::supervisor::{Event, Supervisor, SupervisorParams, TickOutput};
@@ -80,7 +79,7 @@ impl PolicyModel for TrainedPolicy {
         &self.info
     }
 
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
+    fn act(&mut self, obs: &[f32], out: &mut [f32]) -> Result<(), InferenceError> {
         let a = self.file.act(obs);
         if a.len() != out.len() {
             return Err(InferenceError(format!(

@@ -238,6 +238,13 @@ struct PolicyArgs {
     /// fly, not the preset alone.
     #[arg(long)]
     vehicle_envelope: bool,
+    /// Past steps of its own angular velocity and actions the policy is
+    /// shown beside the observation (layout v1h; 0 = layout v1, memoryless):
+    /// how the body answers its recent actions tells it which vehicle it
+    /// flies. With `--init-from` a memoryless policy, the past starts at
+    /// zero weight.
+    #[arg(long, default_value_t = 0, value_parser = history_steps)]
+    history_steps: usize,
     /// No progress bar (logs one line per update instead).
     #[arg(long)]
     quiet: bool,
@@ -256,6 +263,15 @@ fn episode_steps(seconds: f64) -> anyhow::Result<u32> {
 fn attitude_error(name: &str) -> Result<propguard_core::control::AttitudeError, String> {
     propguard_core::control::AttitudeError::from_name(name)
         .ok_or_else(|| format!("`{name}` is not rotation_vector or tilt"))
+}
+
+/// A checked `--history-steps`.
+fn history_steps(text: &str) -> Result<usize, String> {
+    let max = propguard_core::observation::MAX_HISTORY_STEPS;
+    text.parse::<usize>()
+        .ok()
+        .filter(|n| *n <= max)
+        .ok_or_else(|| format!("`{text}` is not a number of past steps 0..={max}"))
 }
 
 /// A checked `--takeoff-starts`.
@@ -299,6 +315,7 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             takeoff_fraction: takeoff_fraction(args.takeoff_starts)?,
             attitude_error: args.pd_attitude_error,
             vehicle_envelope: args.vehicle_envelope.then(|| airframe.envelope()),
+            history_steps: args.history_steps,
             reward,
             ..PpoConfig::default()
         };
@@ -398,6 +415,8 @@ fn export(args: &ExportArgs) -> anyhow::Result<()> {
         let (k, v) = kv
             .split_once('=')
             .with_context(|| format!("--meta {kv}: expected key=value"))?;
+        // A key given again replaces the trainer's value instead of standing twice.
+        meta.retain(|(key, _)| key != k);
         meta.push((k.to_string(), v.to_string()));
     }
     let model = propguard_train::onnx::policy_model(&agent, &meta);

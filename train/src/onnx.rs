@@ -364,9 +364,24 @@ impl PolicyFile {
         let named = self.meta(key);
         let attitude_error = propguard_core::control::AttitudeError::from_metadata(named)
             .ok_or_else(|| anyhow::anyhow!("policy metadata {key} = `{}`", named.unwrap_or_default()))?;
+        let motors = self.mlp.outputs();
+        let history_steps = self.history_steps();
+        let layout = propguard_core::observation::layout_id(history_steps);
+        anyhow::ensure!(
+            self.meta("observation_layout") == Some(layout),
+            "policy metadata observation_layout = `{}`, expected {layout} for {history_steps} past steps",
+            self.meta("observation_layout").unwrap_or_default()
+        );
+        anyhow::ensure!(
+            history_steps <= propguard_core::observation::MAX_HISTORY_STEPS
+                && self.obs_mean.len() == propguard_core::observation::input_len(history_steps, motors),
+            "policy input has {} values, not layout {layout} with {history_steps} past steps for {motors} motors",
+            self.obs_mean.len()
+        );
         Ok(propguard_core::policy::PolicyInfo {
             path: path.to_path_buf(),
-            motors: self.mlp.outputs(),
+            motors,
+            history_steps,
             canonical,
             action_scale_n: positive("action_scale_n")?,
             action_delay_steps,
@@ -390,6 +405,13 @@ impl PolicyFile {
         Ok(self
             .info(std::path::Path::new(""))?
             .action_map(airframe, health)?)
+    }
+
+    /// Past steps of its input (its `history_steps` metadata; none = 0, layout v1).
+    pub fn history_steps(&self) -> usize {
+        self.meta(propguard_core::observation::HISTORY_STEPS_KEY)
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
     }
 
     /// A metadata value.
@@ -427,7 +449,10 @@ pub fn policy_metadata(
     let failed: Vec<String> = health.failed().map(|m| m.number().to_string()).collect();
     let mut meta = vec![
         ("kind".into(), "policy".into()),
-        ("observation_layout".into(), propguard_core::observation::LAYOUT_V1_ID.into()),
+        (
+            "observation_layout".into(),
+            propguard_core::observation::layout_id(agent.history_steps).into(),
+        ),
         ("motors".into(), health.working_count().to_string()),
         ("failed_motors".into(), failed.join(",")),
         ("health_mask".into(), health.mask().to_string()),
@@ -448,6 +473,17 @@ pub fn policy_metadata(
     }
     if agent.action_delay_steps > 0 {
         meta.push(("action_delay_steps".into(), agent.action_delay_steps.to_string()));
+    }
+    if let Some(envelope) = &agent.vehicle_envelope {
+        if let Ok(json) = serde_json::to_string(envelope) {
+            meta.push(("vehicle_envelope".into(), json));
+        }
+    }
+    if agent.history_steps > 0 {
+        meta.push((
+            propguard_core::observation::HISTORY_STEPS_KEY.into(),
+            agent.history_steps.to_string(),
+        ));
     }
     // The shaping its evaluations fly by default (`eval --trim-gain` etc. change it there;
     // `propguard-train model-meta --set` records another).
@@ -654,6 +690,13 @@ impl DetectorFile {
     pub fn read(path: &std::path::Path) -> anyhow::Result<DetectorFile> {
         let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         Self::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+    }
+
+    /// Past steps of its input (its `history_steps` metadata; none = 0, layout v1).
+    pub fn history_steps(&self) -> usize {
+        self.meta(propguard_core::observation::HISTORY_STEPS_KEY)
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
     }
 
     /// A metadata value.

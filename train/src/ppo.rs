@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use propguard_core::motors::MotorHealth;
-use propguard_core::observation::LAYOUT_V1_LEN;
+use propguard_core::observation::{input_len, LAYOUT_V1_LEN, V1_ANGULAR_VELOCITY};
 use propguard_core::Airframe;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -89,6 +89,9 @@ pub struct PpoConfig {
     /// Draw each episode's vehicle from this envelope (see [`RecoveryEnv`]).
     #[serde(default)]
     pub vehicle_envelope: Option<propguard_core::envelope::Envelope>,
+    /// Past steps in the policy's input (layout v1h; 0 = v1, memoryless).
+    #[serde(default)]
+    pub history_steps: usize,
 }
 
 fn default_action_scale_fraction() -> f64 {
@@ -123,6 +126,7 @@ impl Default for PpoConfig {
             takeoff_fraction: 0.0,
             attitude_error: propguard_core::control::AttitudeError::RotationVector,
             vehicle_envelope: None,
+            history_steps: 0,
         }
     }
 }
@@ -210,6 +214,13 @@ pub struct Agent {
     /// model's metadata at export.
     #[serde(default)]
     pub attitude_error: propguard_core::control::AttitudeError,
+    /// Past steps in its input (layout v1h; 0 = v1); written to the model's metadata at export.
+    #[serde(default)]
+    pub history_steps: usize,
+    /// The envelope its training vehicles were drawn from (`None`: the
+    /// airframe alone); written to the model's metadata at export.
+    #[serde(default)]
+    pub vehicle_envelope: Option<propguard_core::envelope::Envelope>,
 }
 
 /// Serializable network (sizes + flat parameters).
@@ -241,7 +252,7 @@ impl Net {
 }
 
 impl Agent {
-    /// The deterministic action (mean) for raw observations `[rows][18]`.
+    /// The deterministic action (mean) for raw inputs `[rows][input]`.
     pub fn act(&self, raw_obs: &[f32]) -> Vec<f32> {
         let mut x = raw_obs.to_vec();
         self.norm.apply(&mut x);
@@ -377,29 +388,62 @@ pub struct Trainer {
 type ChunkGrads = (Vec<f32>, Vec<f32>, Vec<f32>, f64, f64);
 
 struct Rollout {
-    obs: Vec<f32>,     // [T·N][18] normalized
+    obs: Vec<f32>,     // [T·N][input] normalized
     actions: Vec<f32>, // [T·N][k]
     logp: Vec<f32>,
     advantages: Vec<f32>,
     returns: Vec<f32>,
 }
 
+/// `warm`'s network and normalization with an input of `history_steps`
+/// past steps: unchanged if it already has them; from a layout-v1 policy,
+/// the past's weights are zero (the same actions as `warm`) and its
+/// normalization is the present's (rates as the v1 rates, actions around
+/// 0 with the spread of a hover's corrections).
+fn with_history(warm: &crate::onnx::PolicyFile, history_steps: usize, k: usize) -> (Mlp, Vec<f32>, Vec<f32>) {
+    if warm.history_steps() == history_steps {
+        return (warm.mlp.clone(), warm.obs_mean.clone(), warm.obs_std.clone());
+    }
+    let inputs = input_len(history_steps, k);
+    let (mut mean, mut std) = (warm.obs_mean.clone(), warm.obs_std.clone());
+    for _ in 0..history_steps {
+        mean.extend_from_slice(&warm.obs_mean[V1_ANGULAR_VELOCITY..V1_ANGULAR_VELOCITY + 3]);
+        std.extend_from_slice(&warm.obs_std[V1_ANGULAR_VELOCITY..V1_ANGULAR_VELOCITY + 3]);
+        mean.extend(std::iter::repeat_n(0.0, k));
+        std.extend(std::iter::repeat_n(0.3, k));
+    }
+    let mut sizes = warm.mlp.sizes.clone();
+    sizes[0] = inputs;
+    let (_, w_end) = warm.mlp.layer_offsets(0);
+    let fan_out = warm.mlp.sizes[1];
+    let mut params = Vec::with_capacity(warm.mlp.params.len() + fan_out * (inputs - LAYOUT_V1_LEN));
+    for row in warm.mlp.params[..w_end].chunks(LAYOUT_V1_LEN) {
+        params.extend_from_slice(row);
+        params.extend(std::iter::repeat_n(0.0, inputs - LAYOUT_V1_LEN));
+    }
+    params.extend_from_slice(&warm.mlp.params[w_end..]);
+    (Mlp { sizes, params }, mean, std)
+}
+
 /// A new agent: random networks from `seed`, identity normalization.
 fn fresh_agent(airframe: &Airframe, health: MotorHealth, config: &PpoConfig, seed: u64) -> Agent {
     let k = health.working_count();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let policy = Mlp::new(&[LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k], 0.01, &mut rng);
-    let value = Mlp::new(&[LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], 1], 1.0, &mut rng);
+    let inputs = input_len(config.history_steps, k);
+    let policy = Mlp::new(&[inputs, HIDDEN[0], HIDDEN[1], k], 0.01, &mut rng);
+    let value = Mlp::new(&[inputs, HIDDEN[0], HIDDEN[1], 1], 1.0, &mut rng);
     Agent {
         health_mask: health.mask(),
         airframe: airframe.name.clone(),
         log_std: vec![config.init_log_std; k],
         policy: Net::from(&policy),
         value: Net::from(&value),
-        norm: ObsNorm::new(LAYOUT_V1_LEN),
+        norm: ObsNorm::new(inputs),
         action_scale_n: Some(config.action_scale_fraction * airframe.motor_max_thrust_n),
         action_delay_steps: config.action_delay_steps,
         attitude_error: config.attitude_error,
+        history_steps: config.history_steps,
+        vehicle_envelope: config.vehicle_envelope,
     }
 }
 
@@ -418,7 +462,10 @@ impl Trainer {
     /// A run that starts from an exported policy (`warm`: its network, its
     /// normalization, frozen by a large sample count, and its action scale)
     /// with a fresh value network and `config.init_log_std`, the curriculum
-    /// at its end (the policy already flies every attitude).
+    /// at its end (the policy already flies every attitude). A memoryless
+    /// (layout v1) policy may start a policy with memory
+    /// (`config.history_steps` > 0): the past enters through zero weights,
+    /// so it starts out flying exactly as `warm` does, and learns to use it.
     pub fn warm_start(
         airframe: &Airframe,
         health: MotorHealth,
@@ -427,22 +474,30 @@ impl Trainer {
         warm: &crate::onnx::PolicyFile,
     ) -> anyhow::Result<Trainer> {
         let k = health.working_count();
+        let warm_history = warm.history_steps();
+        let warm_inputs = input_len(warm_history, k);
         anyhow::ensure!(
-            warm.mlp.sizes == [LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k],
+            warm.mlp.sizes == [warm_inputs, HIDDEN[0], HIDDEN[1], k],
             "the warm-start policy has layers {:?}, not {:?}",
             warm.mlp.sizes,
-            [LAYOUT_V1_LEN, HIDDEN[0], HIDDEN[1], k]
+            [warm_inputs, HIDDEN[0], HIDDEN[1], k]
+        );
+        anyhow::ensure!(
+            warm_history == config.history_steps || warm_history == 0,
+            "the warm-start policy has {warm_history} past steps in its input, not {}",
+            config.history_steps
         );
         let warm_map = warm.action_map(airframe, health)?;
         let action_scale_n = warm_map.action_scale_n;
         // It goes on flying the inner loop it was trained with.
         config.attitude_error = warm_map.attitude_error;
         let fresh = fresh_agent(airframe, health, &config, seed);
+        let (mlp, mean, std) = with_history(warm, config.history_steps, k);
         let agent = Agent {
-            policy: Net::from(&warm.mlp),
+            policy: Net::from(&mlp),
             norm: ObsNorm {
-                mean: warm.obs_mean.iter().map(|&v| f64::from(v)).collect(),
-                var: warm.obs_std.iter().map(|&v| f64::from(v).powi(2)).collect(),
+                mean: mean.iter().map(|&v| f64::from(v)).collect(),
+                var: std.iter().map(|&v| f64::from(v).powi(2)).collect(),
                 count: 1e9,
             },
             action_scale_n: Some(action_scale_n),
@@ -497,6 +552,7 @@ impl Trainer {
         }
         env.vehicle_envelope = config.vehicle_envelope;
         env.set_attitude_error(agent.attitude_error);
+        env.set_history_steps(agent.history_steps);
         env.restart_keeping_clocks();
         let policy_adam = Adam::new(agent.policy.params.len() + agent.log_std.len(), config.lr);
         let value_adam = Adam::new(agent.value.params.len(), config.lr);
@@ -559,8 +615,9 @@ impl Trainer {
         let policy = self.agent.policy.mlp();
         let value = self.agent.value.mlp();
         let std: Vec<f32> = self.agent.log_std.iter().map(|l| l.exp()).collect();
-        let mut obs = Vec::with_capacity(t_len * n * LAYOUT_V1_LEN);
-        let mut raw_all = Vec::with_capacity(t_len * n * LAYOUT_V1_LEN);
+        let width = self.agent.norm.mean.len();
+        let mut obs = Vec::with_capacity(t_len * n * width);
+        let mut raw_all = Vec::with_capacity(t_len * n * width);
         let mut actions = Vec::with_capacity(t_len * n * k);
         let mut logp = Vec::with_capacity(t_len * n);
         let mut values = Vec::with_capacity((t_len + 1) * n);
@@ -651,6 +708,7 @@ impl Trainer {
 
     fn update(&mut self, ro: &Rollout, lr: f32, stats: &mut UpdateStats) {
         let k = self.agent.log_std.len();
+        let width = self.agent.norm.mean.len();
         let samples = ro.logp.len();
         let mb = self.config.minibatch.min(samples);
         let mut policy = self.agent.policy.mlp();
@@ -677,7 +735,7 @@ impl Trainer {
                     .map(|ids| {
                         let x: Vec<f32> = ids
                             .iter()
-                            .flat_map(|&i| ro.obs[i * LAYOUT_V1_LEN..(i + 1) * LAYOUT_V1_LEN].iter().copied())
+                            .flat_map(|&i| ro.obs[i * width..(i + 1) * width].iter().copied())
                             .collect();
                         let mut pc = Cache::default();
                         policy.forward(&x, &mut pc);

@@ -19,17 +19,21 @@ fn check_dir() -> PathBuf {
     dir
 }
 
-fn random_observations(rows: usize, seed: u64) -> Vec<f32> {
+/// `rows` random policy inputs of `width` values.
+fn random_observations(rows: usize, width: usize, seed: u64) -> Vec<f32> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    (0..rows * 18).map(|_| rng.gen_range(-3.0..3.0)).collect()
+    (0..rows * width).map(|_| rng.gen_range(-3.0..3.0)).collect()
 }
 
-fn write_reference(dir: &Path, name: &str, model: &Path, obs: &[f32], expected: &[f32], outputs: usize) {
+fn write_reference(dir: &Path, name: &str, file: &PolicyFile, model: &Path, obs: &[f32], expected: &[f32]) {
+    let width = file.obs_mean.len();
     let json = serde_json::json!({
         "model": model.canonicalize().unwrap(),
         "obs": obs,
-        "rows": obs.len() / 18,
-        "outputs": outputs,
+        "rows": obs.len() / width,
+        "width": width,
+        "history_steps": file.history_steps(),
+        "outputs": file.mlp.outputs(),
         "expected": expected,
         "tolerance": 1e-5,
     });
@@ -61,7 +65,7 @@ fn exported_policy_equals_the_trainers_network() {
     let path = dir.join("smoke_policy_3.onnx");
     std::fs::write(&path, to_bytes(&model).unwrap()).unwrap();
 
-    let obs = random_observations(64, 9);
+    let obs = random_observations(64, 18, 9);
     let want = agent.act(&obs);
     let file = PolicyFile::read(&path).unwrap();
     assert_eq!(file.meta("kind"), Some("policy"));
@@ -76,7 +80,7 @@ fn exported_policy_equals_the_trainers_network() {
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
     assert!(worst < 1e-5, "worst difference {worst}");
-    write_reference(&dir, "smoke_policy_3", &path, &obs, &want, 3);
+    write_reference(&dir, "smoke_policy_3", &file, &path, &obs, &want);
 
     // The paper's inner loop is the default and is not written; another is,
     // and the model flies it wherever it is loaded.
@@ -109,10 +113,10 @@ fn committed_policies_parse_and_leave_references_for_onnx_runtime() {
         assert_eq!(file.meta("kind"), Some("policy"), "{name}");
         let motors: usize = file.meta("motors").unwrap().parse().unwrap();
         assert_eq!(file.mlp.outputs(), motors, "{name}");
-        let obs = random_observations(32, 11);
+        let obs = random_observations(32, file.obs_mean.len(), 11);
         let expected = file.act(&obs);
         assert!(expected.iter().all(|v| v.is_finite()), "{name}");
-        write_reference(&dir, &name, &path, &obs, &expected, motors);
+        write_reference(&dir, &name, &file, &path, &obs, &expected);
     }
 }
 
@@ -132,7 +136,7 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
     };
     let scale = warm.action_map(&airframe, health).unwrap().action_scale_n;
     let mut trainer = Trainer::warm_start(&airframe, health, config, 3, &warm).unwrap();
-    let obs = random_observations(32, 4);
+    let obs = random_observations(32, warm.obs_mean.len(), 4);
     let want = warm.act(&obs);
     let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
     assert!(
@@ -160,4 +164,73 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
     assert_eq!(t.agent.attitude_error, AttitudeError::Tilt);
     assert_eq!(t.config.attitude_error, AttitudeError::Tilt);
     assert_eq!(trainer.agent.attitude_error, AttitudeError::RotationVector);
+}
+
+#[test]
+fn a_memoryless_policy_starts_a_policy_with_memory_that_flies_as_it_did_and_exports_as_v1h() {
+    let airframe = Airframe::paper();
+    let health = MotorHealth::ALL_WORKING.with_failed(Motor::M1);
+    let small = PpoConfig {
+        envs: 32,
+        rollout_steps: 64,
+        minibatch: 1024,
+        epochs: 1,
+        total_steps: 4096,
+        ..PpoConfig::default()
+    };
+    // A memoryless (layout v1) policy, trained a little so that its weights are not trivial.
+    let mut v1 = Trainer::new(&airframe, health, small.clone(), 8).unwrap();
+    v1.step(0.0);
+    let meta = policy_metadata(&v1.agent, &airframe, health, "test", "test");
+    let dir = check_dir();
+    let v1_path = dir.join("smoke_policy_3_memoryless.onnx");
+    std::fs::write(&v1_path, to_bytes(&policy_model(&v1.agent, &meta)).unwrap()).unwrap();
+    let from_v1 = PolicyFile::read(&v1_path).unwrap();
+    assert_eq!(from_v1.history_steps(), 0);
+    let config = PpoConfig {
+        history_steps: 3,
+        vehicle_envelope: Some(propguard_core::envelope::Envelope::DESIGN),
+        ..small
+    };
+    let width = propguard_core::observation::input_len(3, 3);
+    assert_eq!(width, 18 + 3 * 6);
+    let mut trainer = Trainer::warm_start(&airframe, health, config, 3, &from_v1).unwrap();
+    assert_eq!(trainer.agent.policy.sizes[0], width);
+    // Whatever the past, it acts as the memoryless policy did on the present.
+    let present = random_observations(16, 18, 21);
+    let past = random_observations(16, width - 18, 22);
+    let input: Vec<f32> = present
+        .chunks(18)
+        .zip(past.chunks(width - 18))
+        .flat_map(|(a, b)| a.iter().chain(b).copied())
+        .collect();
+    let worst = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(worst(&trainer.agent.act(&input), &from_v1.act(&present)) < 1e-5);
+    // Training goes on with inputs of the new width (the environment keeps the memory).
+    trainer.step(0.0);
+    let meta = policy_metadata(&trainer.agent, &airframe, health, "test", "test");
+    let path = dir.join("smoke_policy_3_history.onnx");
+    std::fs::write(&path, to_bytes(&policy_model(&trainer.agent, &meta)).unwrap()).unwrap();
+    let file = PolicyFile::read(&path).unwrap();
+    assert_eq!(file.meta("observation_layout"), Some("v1h"));
+    assert_eq!(file.history_steps(), 3);
+    assert_eq!(file.info(&path).unwrap().history_steps, 3);
+    // The envelope it was trained across travels with it.
+    let envelope: propguard_core::envelope::Envelope =
+        serde_json::from_str(file.meta("vehicle_envelope").expect("vehicle_envelope")).unwrap();
+    assert_eq!(envelope, propguard_core::envelope::Envelope::DESIGN);
+    assert_eq!(
+        from_v1.meta("vehicle_envelope"),
+        None,
+        "trained on the airframe alone"
+    );
+    let got = file.act(&input);
+    assert!(worst(&got, &trainer.agent.act(&input)) < 1e-5);
+    write_reference(&dir, "smoke_policy_3_history", &file, &path, &input, &got);
+    // A model whose width disagrees with its history is refused, naming both.
+    let mut lying = file.clone();
+    lying.metadata.retain(|(k, _)| k != "history_steps");
+    lying.metadata.push(("history_steps".into(), "2".into()));
+    let err = lying.info(&path).unwrap_err().to_string();
+    assert!(err.contains("2 past steps"), "{err}");
 }

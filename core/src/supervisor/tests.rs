@@ -5,7 +5,6 @@
 
 use crate::detect::{Fault, Stage, VehicleTime, Verdict};
 use crate::motors::{Motor, MotorHealth};
-use crate::observation::LAYOUT_V1_LEN;
 use crate::Airframe;
 
 use super::{AfterFault, EngageMode, Event, Mode, Supervisor, SupervisorParams};
@@ -58,7 +57,7 @@ impl PolicyModel for Constant {
     fn info(&self) -> &PolicyInfo {
         &self.info
     }
-    fn act(&mut self, _obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
+    fn act(&mut self, _obs: &[f32], out: &mut [f32]) -> Result<(), InferenceError> {
         out.fill(self.value);
         Ok(())
     }
@@ -74,6 +73,7 @@ fn info(canonical: MotorHealth) -> PolicyInfo {
         action_delay_steps: 0,
         attitude_error: crate::control::AttitudeError::RotationVector,
         dt_s: 0.01,
+        history_steps: 0,
         airframe: "paper".into(),
         commit: None,
         shaping: None,
@@ -514,7 +514,7 @@ impl PolicyModel for Recording {
     fn info(&self) -> &PolicyInfo {
         &self.info
     }
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
+    fn act(&mut self, obs: &[f32], out: &mut [f32]) -> Result<(), InferenceError> {
         let i = crate::observation::V1_POSITION_ERROR;
         if let Ok(mut v) = self.errors_m.lock() {
             v.push([obs[i], obs[i + 1], obs[i + 2]]);
@@ -734,5 +734,68 @@ fn a_record_the_telemetry_contradicts_or_engage_never_is_not_resumed() {
         }
         .events
         .is_empty());
+    }
+}
+
+/// Action `0.01·n` on its n-th call (n from 1); keeps every input it sees.
+#[derive(Debug)]
+struct Counting {
+    info: PolicyInfo,
+    inputs: std::sync::Arc<std::sync::Mutex<Vec<Vec<f32>>>>,
+}
+
+impl PolicyModel for Counting {
+    fn info(&self) -> &PolicyInfo {
+        &self.info
+    }
+    fn act(&mut self, input: &[f32], out: &mut [f32]) -> Result<(), InferenceError> {
+        let n = self.inputs.lock().map(|mut v| {
+            v.push(input.to_vec());
+            v.len()
+        });
+        out.fill(0.01 * n.unwrap_or(0) as f32);
+        Ok(())
+    }
+}
+
+#[test]
+fn a_policy_with_memory_is_shown_its_own_past_actions_and_rates_from_the_engagement_on() {
+    let script = vec![(VehicleTime::from_ms(100), Fault::MotorLost(Motor::M1))];
+    let inputs = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let policies = Policies {
+        four: None,
+        three: Some(Box::new(Counting {
+            info: PolicyInfo {
+                history_steps: 2,
+                ..info(m1())
+            },
+            inputs: inputs.clone(),
+        })),
+        two: None,
+    };
+    let (mut c, _) = core_with_policies(SupervisorParams::default(), script, policies);
+    for ms in (10..=500).step_by(10) {
+        let t = feed(&mut c, ms, true).unwrap();
+        c.tick(t);
+    }
+    let seen = inputs.lock().map(|v| v.clone()).unwrap_or_default();
+    assert!(seen.len() > 10, "{} inputs", seen.len());
+    let width = crate::observation::input_len(2, 3);
+    assert!(seen.iter().all(|x| x.len() == width));
+    let w = crate::observation::V1_ANGULAR_VELOCITY;
+    let past = |x: &Vec<f32>, j: usize| x[18 + j * 6..18 + (j + 1) * 6].to_vec();
+    // At the engagement: the present rate and no action, for every past step.
+    let first = &seen[0];
+    for j in 0..2 {
+        assert_eq!(&past(first, j)[..3], &first[w..w + 3]);
+        assert_eq!(&past(first, j)[3..], &[0.0; 3]);
+    }
+    // Later: the rate it was shown and the action it gave, newest first.
+    for n in 2..seen.len() {
+        let x = &seen[n];
+        assert_eq!(&past(x, 0)[..3], &seen[n - 1][w..w + 3], "input {n}");
+        assert_eq!(past(x, 0)[3..], [0.01 * n as f32; 3], "input {n}");
+        assert_eq!(&past(x, 1)[..3], &seen[n - 2][w..w + 3], "input {n}");
+        assert_eq!(past(x, 1)[3..], [0.01 * (n - 1) as f32; 3], "input {n}");
     }
 }

@@ -17,7 +17,6 @@ use propguard::policy::{InferenceError, Policies, PolicyInfo, PolicyModel};
 use propguard_core::detect::VehicleTime;
 use propguard_core::detector::Residual;
 use propguard_core::motors::{MotorHealth, MOTOR_COUNT};
-use propguard_core::observation::LAYOUT_V1_LEN;
 use propguard_core::supervisor::{Event, Supervisor};
 use propguard_core::Airframe;
 use proptest::prelude::*;
@@ -37,7 +36,7 @@ impl PolicyModel for ReferencePolicy {
         &self.info
     }
 
-    fn act(&mut self, obs: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) -> Result<(), InferenceError> {
+    fn act(&mut self, obs: &[f32], out: &mut [f32]) -> Result<(), InferenceError> {
         let a = self.file.act(obs);
         if a.len() != out.len() {
             return Err(InferenceError(format!("{} actions", a.len())));
@@ -72,6 +71,7 @@ fn reference_policy(motors: usize) -> Box<dyn PolicyModel> {
         )
         .unwrap(),
         dt_s: meta("dt_s").parse().unwrap(),
+        history_steps: file.history_steps(),
         airframe: meta("airframe").into(),
         commit: None,
         shaping: None,
