@@ -18,7 +18,11 @@
 //! on the ground below the target, level and at rest, as the paper's step
 //! scenario does (`eval tracking`): the two-motor vehicle's take-off, its
 //! spin rising from zero while it climbs 5 m, is far from every airborne
-//! start. Such a vehicle may sit on the ground until it lifts off; touching
+//! start. Another share ([`RecoveryEnv::hover_fraction`]) can start as the
+//! daemon's takeovers do: from a hover just after the loss, near level and
+//! not yet spinning ([`hover_start`]). Uniform SO(3) starts are rarely
+//! within 30° of level, yet there the vehicle has to spin up from nothing,
+//! and across the envelope that spin-up is where most flights are lost. Such a vehicle may sit on the ground until it lifts off; touching
 //! the ground after that is a failure, as in the evaluation.
 
 use nalgebra::{UnitQuaternion, Vector3};
@@ -148,6 +152,9 @@ pub struct RecoveryEnv {
     /// Share of episodes that start on the ground below the target (a
     /// take-off), the rest in the air as `initial` says.
     pub takeoff_fraction: f64,
+    /// Share of the airborne episodes that start from a hover just after
+    /// the loss ([`hover_start`]) instead of as `initial` says.
+    pub hover_fraction: f64,
     /// Draw each episode's vehicle from this envelope around the airframe
     /// the policy is trained for (`None`: every episode flies that airframe).
     /// The control map keeps believing the nominal airframe, as the daemon does.
@@ -221,6 +228,29 @@ pub fn initial_state(
     }
 }
 
+/// The state a takeover meets: the vehicle hovered on four motors near
+/// `target` and has just lost one (its thrust gone, the others still at a
+/// four-motor hover), tilted up to 10° and turning as the flight controller
+/// left it in the tens of milliseconds before the verdict: position error
+/// σ 0.3 m, velocity σ 0.3 m/s, body rates σ 0.5 rad/s (truncated at 3σ).
+pub fn hover_start(target: &Vector3<f64>, airframe: &Airframe, rng: &mut ChaCha8Rng) -> BodyState {
+    let p = Vector3::from_fn(|_, _| truncated_normal(rng, 0.3));
+    let v = Vector3::from_fn(|_, _| truncated_normal(rng, 0.3));
+    let w = Vector3::from_fn(|_, _| truncated_normal(rng, 0.5));
+    let axis = Vector3::new(rng.sample(StandardNormal), rng.sample(StandardNormal), 0.0);
+    let tilt = rng.gen_range(0.0..=10f64.to_radians());
+    let yaw = rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
+    let q = UnitQuaternion::from_scaled_axis(axis.try_normalize(1e-9).unwrap_or(Vector3::x()) * tilt)
+        * UnitQuaternion::from_euler_angles(0.0, 0.0, yaw);
+    BodyState {
+        position_ned_m: target + p,
+        velocity_ned_m_s: v,
+        attitude: q,
+        rate_body_rad_s: w,
+        motor_thrust_n: [airframe.weight_n() / MOTOR_COUNT as f64; MOTOR_COUNT],
+    }
+}
+
 impl RecoveryEnv {
     /// `count` vehicles of `airframe` flying on the motors of `health`.
     #[allow(clippy::too_many_arguments)]
@@ -259,6 +289,7 @@ impl RecoveryEnv {
             extra_yaw_rate_rad_s: 0.0,
             action_delay_steps: 0,
             takeoff_fraction: 0.0,
+            hover_fraction: 0.0,
             vehicle_envelope: None,
             nominal: airframe.clone(),
             vehicle_rng,
@@ -282,6 +313,8 @@ impl RecoveryEnv {
         let mut body = if takeoff {
             let yaw = self.rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
             on_ground_below(&self.target, yaw)
+        } else if self.hover_fraction > 0.0 && self.rng.gen_bool(self.hover_fraction.min(1.0)) {
+            hover_start(&self.target, &self.nominal, &mut self.rng)
         } else {
             initial_state(self.initial, &self.target, &self.map, &mut self.rng)
         };
@@ -502,6 +535,25 @@ mod tests {
         }
         let n = failed.iter().filter(|f| **f).count();
         assert_eq!(n, env.len(), "only {n} of {} came down as failures", env.len());
+    }
+
+    #[test]
+    fn hover_starts_are_near_level_near_the_target_and_not_yet_spinning() {
+        let mut env = env_with_takeoffs(0.0);
+        env.hover_fraction = 1.0;
+        env.restart_keeping_clocks();
+        for i in 0..env.len() {
+            let b = env.batch.body(i);
+            assert!(tilt_rad(&b.rotation()) <= 10f64.to_radians() + 1e-9);
+            assert!((b.position_ned_m - env.target).amax() <= 0.9 + 1e-9);
+            assert!(b.rate_body_rad_s.amax() <= 1.5 + 1e-9);
+            assert_eq!(env.batch.contact[i], Contact::Airborne);
+        }
+        // Seen as a policy input: not spinning, a yaw rate well below the 3-motor spin.
+        let mut inputs = Vec::new();
+        env.observe_into(&mut inputs);
+        let w = propguard_core::observation::V1_ANGULAR_VELOCITY;
+        assert!(inputs.chunks(18).all(|x| x[w + 2].abs() <= 2.0));
     }
 
     #[test]

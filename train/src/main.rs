@@ -228,6 +228,11 @@ struct PolicyArgs {
     /// level and at rest: a take-off, as `eval tracking` flies.
     #[arg(long, default_value_t = 0.0)]
     takeoff_starts: f64,
+    /// Share (0..=1) of the airborne episodes that start as the daemon's
+    /// takeovers do: a hover on four motors just after the loss, near level,
+    /// not yet spinning (`train/src/env.rs`, `hover_start`)
+    #[arg(long, default_value_t = 0.0)]
+    hover_starts: f64,
     /// The attitude error of the PD inner loop: `rotation_vector` (the
     /// paper's, towards level and north) or `tilt` (level only, the same
     /// at every heading; see `core/src/control.rs`).
@@ -274,11 +279,11 @@ fn history_steps(text: &str) -> Result<usize, String> {
         .ok_or_else(|| format!("`{text}` is not a number of past steps 0..={max}"))
 }
 
-/// A checked `--takeoff-starts`.
-fn takeoff_fraction(share: f64) -> anyhow::Result<f64> {
+/// A checked share of the episodes (`--takeoff-starts`, `--hover-starts`).
+fn episode_share(flag: &str, share: f64) -> anyhow::Result<f64> {
     anyhow::ensure!(
         (0.0..=1.0).contains(&share),
-        "--takeoff-starts is a share of the episodes, 0..=1, not {share}"
+        "{flag} is a share of the episodes, 0..=1, not {share}"
     );
     Ok(share)
 }
@@ -312,7 +317,8 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             extra_yaw_rate_rad_s: args.init_yaw_rate,
             action_delay_steps: args.action_delay,
             episode_steps: episode_steps(args.episode_s)?,
-            takeoff_fraction: takeoff_fraction(args.takeoff_starts)?,
+            takeoff_fraction: episode_share("--takeoff-starts", args.takeoff_starts)?,
+            hover_fraction: episode_share("--hover-starts", args.hover_starts)?,
             attitude_error: args.pd_attitude_error,
             vehicle_envelope: args.vehicle_envelope.then(|| airframe.envelope()),
             history_steps: args.history_steps,
@@ -616,9 +622,9 @@ mod tests {
 
     #[test]
     fn a_takeoff_share_outside_0_to_1_is_refused_by_name() {
-        assert_eq!(takeoff_fraction(0.25).unwrap(), 0.25);
+        assert_eq!(episode_share("--takeoff-starts", 0.25).unwrap(), 0.25);
         for bad in [-0.1, 1.5, f64::NAN] {
-            let e = takeoff_fraction(bad).unwrap_err().to_string();
+            let e = episode_share("--takeoff-starts", bad).unwrap_err().to_string();
             assert!(e.contains("--takeoff-starts"), "{e}");
         }
     }

@@ -83,6 +83,9 @@ pub struct PpoConfig {
     /// Share of episodes that start with a take-off from the ground, see [`RecoveryEnv`].
     #[serde(default)]
     pub takeoff_fraction: f64,
+    /// Share of airborne episodes that start from a hover just after the loss, see [`RecoveryEnv`].
+    #[serde(default)]
+    pub hover_fraction: f64,
     /// The attitude error of the PD inner loop (the paper's by default).
     #[serde(default)]
     pub attitude_error: propguard_core::control::AttitudeError,
@@ -124,6 +127,7 @@ impl Default for PpoConfig {
             extra_yaw_rate_rad_s: 0.0,
             action_delay_steps: 0,
             takeoff_fraction: 0.0,
+            hover_fraction: 0.0,
             attitude_error: propguard_core::control::AttitudeError::RotationVector,
             vehicle_envelope: None,
             history_steps: 0,
@@ -547,6 +551,7 @@ impl Trainer {
         env.extra_yaw_rate_rad_s = config.extra_yaw_rate_rad_s;
         env.action_delay_steps = config.action_delay_steps;
         env.takeoff_fraction = config.takeoff_fraction;
+        env.hover_fraction = config.hover_fraction;
         if let Some(e) = &config.vehicle_envelope {
             e.validate()?;
         }
