@@ -230,9 +230,10 @@ struct PolicyArgs {
     takeoff_starts: f64,
     /// Share (0..=1) of the airborne episodes that start as the daemon's
     /// takeovers do: a hover on four motors just after the loss, near level,
-    /// not yet spinning (`train/src/env.rs`, `hover_start`)
-    #[arg(long, default_value_t = 0.0)]
-    hover_starts: f64,
+    /// not yet spinning (`train/src/env.rs`, `hover_start`). Default 0;
+    /// with `--resume`, changes the checkpoint's share from here on.
+    #[arg(long)]
+    hover_starts: Option<f64>,
     /// The attitude error of the PD inner loop: `rotation_vector` (the
     /// paper's, towards level and north) or `tilt` (level only, the same
     /// at every heading; see `core/src/control.rs`).
@@ -301,6 +302,10 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             ckpt.agent.health_mask == health.mask(),
             "checkpoint is for another motor health"
         );
+        let mut ckpt = ckpt;
+        if let Some(share) = args.hover_starts {
+            ckpt.config.hover_fraction = episode_share("--hover-starts", share)?;
+        }
         let mut t = Trainer::resume(&airframe, ckpt)?;
         t.config.total_steps = args.steps;
         t
@@ -318,7 +323,7 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             action_delay_steps: args.action_delay,
             episode_steps: episode_steps(args.episode_s)?,
             takeoff_fraction: episode_share("--takeoff-starts", args.takeoff_starts)?,
-            hover_fraction: episode_share("--hover-starts", args.hover_starts)?,
+            hover_fraction: episode_share("--hover-starts", args.hover_starts.unwrap_or(0.0))?,
             attitude_error: args.pd_attitude_error,
             vehicle_envelope: args.vehicle_envelope.then(|| airframe.envelope()),
             history_steps: args.history_steps,
