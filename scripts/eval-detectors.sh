@@ -11,7 +11,7 @@ cargo build --release -q -p propguard-train
 T=target/release/propguard-train
 mkdir -p out/eval
 HOURS=${HOURS:-10}
-run() { "$T" eval detection --quiet "$@" | tail -n 2 | head -n 1; }
+run() { "$T" eval detection --quiet "$@" | tail -n 2 | sed -n 1p; }
 for d in lstm residual; do
   run --detector $d --seed 2001 --stage 4to3 --regime fc --flights 200 --healthy-hours "$HOURS" \
     --out "out/eval/detection_${d}_4to3_fc.json"

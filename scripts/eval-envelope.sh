@@ -13,7 +13,7 @@ cargo build --release -q -p propguard-train
 T=target/release/propguard-train
 O=out/envelope
 mkdir -p "$O"
-line() { tail -n 2 | head -n 1; }
+line() { tail -n 2 | sed -n 1p; } # sed reads to the end: head would close the pipe under a long JSON line (SIGPIPE, and pipefail stops the script)
 for v in nominal envelope; do
   $T eval failure-rate --motors 4 --runs 500 --seed 5001 --vehicle $v --out "$O/fr4_$v.json" | line
   for m in 1 2 3 4; do

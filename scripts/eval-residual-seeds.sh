@@ -14,9 +14,9 @@ D=out/residual-seeds
 mkdir -p "$D"
 for seed in ${SEEDS:-2001 2002 2003 2004 2005}; do
   "$T" eval detection --quiet --detector residual --flights 200 --healthy-hours 10 --seed "$seed" \
-    --out "$D/nominal_$seed.json" | tail -n 2 | head -n 1
+    --out "$D/nominal_$seed.json" | tail -n 2 | sed -n 1p
   "$T" eval detection --quiet --detector residual --flights 200 --healthy-hours 10 --seed "$seed" \
-    --inertia-scale 1.15 --lag-s 0.045 --out "$D/mismatch_$seed.json" | tail -n 2 | head -n 1
+    --inertia-scale 1.15 --lag-s 0.045 --out "$D/mismatch_$seed.json" | tail -n 2 | sed -n 1p
 done
 python3 - "$D" <<'PY'
 import glob, json, sys
