@@ -97,9 +97,12 @@ impl PolicyMemory {
     }
 
     /// The input for the layout-v1 values `v1` (as the policy sees them):
-    /// `v1` then the past, written into `out` (`out.len()` = [`Self::input_len`]).
+    /// `v1` then the past, written into `out`.
+    ///
+    /// # Panics
+    /// If `out.len()` is not [`Self::input_len`] (a caller's bug: the policy
+    /// step and the training environment size it from the memory itself).
     pub fn input(&mut self, v1: &[f32; LAYOUT_V1_LEN], out: &mut [f32]) {
-        debug_assert_eq!(out.len(), self.input_len());
         let rate = [
             v1[V1_ANGULAR_VELOCITY],
             v1[V1_ANGULAR_VELOCITY + 1],

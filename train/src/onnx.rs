@@ -2,7 +2,7 @@
 //! `onnx-protobuf` (no protoc needed). A small graph builder plus the policy
 //! graph; the detectors' LSTM graphs reuse the builder.
 //!
-//! Policy graph (opset 17): `obs [N,18]` (physical units, layout v1) →
+//! Policy graph (opset 17): `obs [N,18]` (physical units, layout v1; `[N,18+h(3+k)]` for layout v1h) →
 //! `Sub(mean) → Div(std)` (the trainer's observation normalization, inside
 //! the graph) → `Gemm(transB=1) → Tanh → Gemm → Tanh → Gemm` → `action [N,k]`
 //! (the deterministic mean action). Metadata props say what the model is.
@@ -199,7 +199,7 @@ pub fn attr_string(name: &str, value: &str) -> AttributeProto {
     }
 }
 
-/// The policy of `agent` as an ONNX model: input `obs [N,18]`, output `action [N,k]`.
+/// The policy of `agent` as an ONNX model: input `obs [N,inputs]` (layout v1 or v1h), output `action [N,k]`.
 pub fn policy_model(agent: &Agent, metadata: &[(String, String)]) -> ModelProto {
     let mut g = GraphBuilder::new("propguard_policy");
     let inputs = agent.policy.sizes[0] as i64;
