@@ -248,9 +248,9 @@ struct PolicyArgs {
     /// shown beside the observation (layout v1h; 0 = layout v1, memoryless):
     /// how the body answers its recent actions tells it which vehicle it
     /// flies. With `--init-from` a memoryless policy, the past starts at
-    /// zero weight.
-    #[arg(long, default_value_t = 0, value_parser = history_steps)]
-    history_steps: usize,
+    /// zero weight. Default: the `--init-from` policy's, else 0.
+    #[arg(long, value_parser = history_steps)]
+    history_steps: Option<usize>,
     /// No progress bar (logs one line per update instead).
     #[arg(long)]
     quiet: bool,
@@ -326,13 +326,17 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             hover_fraction: episode_share("--hover-starts", args.hover_starts.unwrap_or(0.0))?,
             attitude_error: args.pd_attitude_error,
             vehicle_envelope: args.vehicle_envelope.then(|| airframe.envelope()),
-            history_steps: args.history_steps,
+            history_steps: args.history_steps.unwrap_or(0),
             reward,
             ..PpoConfig::default()
         };
         match &args.init_from {
             Some(path) => {
                 let warm = propguard_train::onnx::PolicyFile::read(path)?;
+                let config = PpoConfig {
+                    history_steps: args.history_steps.unwrap_or(warm.history_steps()),
+                    ..config
+                };
                 Trainer::warm_start(&airframe, health, config, args.seed, &warm)
                     .with_context(|| format!("--init-from {}", path.display()))?
             }

@@ -134,6 +134,10 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
         total_steps: 4096,
         ..PpoConfig::default()
     };
+    let config = PpoConfig {
+        history_steps: warm.history_steps(),
+        ..config
+    };
     let scale = warm.action_map(&airframe, health).unwrap().action_scale_n;
     let mut trainer = Trainer::warm_start(&airframe, health, config, 3, &warm).unwrap();
     let obs = random_observations(32, warm.obs_mean.len(), 4);
@@ -155,12 +159,26 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
     let two = MotorHealth::ALL_WORKING
         .with_failed(Motor::M1)
         .with_failed(Motor::M2);
-    assert!(Trainer::warm_start(&airframe, two, PpoConfig::default(), 3, &warm).is_err());
+    let same_history = PpoConfig {
+        history_steps: warm.history_steps(),
+        ..PpoConfig::default()
+    };
+    let err = Trainer::warm_start(&airframe, two, same_history, 3, &warm).unwrap_err();
+    assert!(err.to_string().contains("layers"), "{err}");
+    // A policy with memory does not start a memoryless one.
+    if warm.history_steps() > 0 {
+        let err = Trainer::warm_start(&airframe, health, PpoConfig::default(), 3, &warm).unwrap_err();
+        assert!(err.to_string().contains("past steps"), "{err}");
+    }
 
     // A warm start goes on flying the inner loop its model was trained with.
     let warm_2 =
         PolicyFile::read(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/policy_2.onnx")).unwrap();
-    let t = Trainer::warm_start(&airframe, two, PpoConfig::default(), 3, &warm_2).unwrap();
+    let config_2 = PpoConfig {
+        history_steps: warm_2.history_steps(),
+        ..PpoConfig::default()
+    };
+    let t = Trainer::warm_start(&airframe, two, config_2, 3, &warm_2).unwrap();
     assert_eq!(t.agent.attitude_error, AttitudeError::Tilt);
     assert_eq!(t.config.attitude_error, AttitudeError::Tilt);
     assert_eq!(trainer.agent.attitude_error, AttitudeError::RotationVector);
