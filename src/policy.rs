@@ -17,7 +17,9 @@ use std::path::{Path, PathBuf};
 
 use propguard_core::control::AttitudeError;
 use propguard_core::motors::MotorHealth;
-use propguard_core::observation::{input_len, layout_id, HISTORY_STEPS_KEY, MAX_HISTORY_STEPS};
+use propguard_core::observation::{
+    history_steps_from_metadata, input_len, layout_id, HISTORY_STEPS_KEY, MAX_HISTORY_STEPS,
+};
 pub use propguard_core::policy::{CaseError, InferenceError, Policies, PolicyInfo, PolicyModel};
 use propguard_core::Airframe;
 
@@ -142,20 +144,14 @@ impl OnnxPolicy {
         let get = |key: &str| meta.custom(key);
         let want = |key: &str, expected: &str| require(get(key), path, key, expected);
         want("kind", "policy")?;
-        let history_steps = match get(HISTORY_STEPS_KEY) {
-            None => 0,
-            Some(v) => v
-                .parse::<usize>()
-                .ok()
-                .filter(|h| *h <= MAX_HISTORY_STEPS)
-                .ok_or_else(|| {
-                    mismatch(
-                        HISTORY_STEPS_KEY,
-                        v,
-                        format!("0..={MAX_HISTORY_STEPS} past steps"),
-                    )
-                })?,
-        };
+        let named = get(HISTORY_STEPS_KEY);
+        let history_steps = history_steps_from_metadata(named.as_deref()).ok_or_else(|| {
+            mismatch(
+                HISTORY_STEPS_KEY,
+                named.clone().unwrap_or_default(),
+                format!("0..={MAX_HISTORY_STEPS} past steps"),
+            )
+        })?;
         want("observation_layout", layout_id(history_steps))?;
         want("motors", &motors.to_string())?;
         want("airframe", &airframe.name)?;

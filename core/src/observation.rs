@@ -43,6 +43,15 @@ pub fn input_len(history_steps: usize, motors: usize) -> usize {
     LAYOUT_V1_LEN + history_steps * (3 + motors)
 }
 
+/// The past steps a model's `history_steps` metadata value names: none is
+/// 0 (layout v1); a value that is not a count up to [`MAX_HISTORY_STEPS`] is `None`.
+pub fn history_steps_from_metadata(value: Option<&str>) -> Option<usize> {
+    match value {
+        None => Some(0),
+        Some(v) => v.parse::<usize>().ok().filter(|h| *h <= MAX_HISTORY_STEPS),
+    }
+}
+
 /// The layout id of an input with `history_steps` past steps.
 pub fn layout_id(history_steps: usize) -> &'static str {
     if history_steps == 0 {
@@ -79,11 +88,6 @@ impl PolicyMemory {
             filled: false,
             pending_rate: [0.0; 3],
         }
-    }
-
-    /// Past steps it holds.
-    pub fn steps(&self) -> usize {
-        self.steps
     }
 
     /// Length of the inputs it builds.
@@ -262,6 +266,10 @@ mod tests {
         none.input(&v1(1.0), &mut out);
         none.record(&[1.0, 1.0, 1.0]);
         assert_eq!(out, v1(1.0));
+        assert_eq!(history_steps_from_metadata(None), Some(0));
+        assert_eq!(history_steps_from_metadata(Some("4")), Some(4));
+        assert_eq!(history_steps_from_metadata(Some("17")), None);
+        assert_eq!(history_steps_from_metadata(Some("x")), None);
         assert_eq!(layout_id(0), LAYOUT_V1_ID);
         assert_eq!(layout_id(2), LAYOUT_V1H_ID);
     }

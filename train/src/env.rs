@@ -22,8 +22,9 @@
 //! daemon's takeovers do: from a hover just after the loss, near level and
 //! not yet spinning ([`hover_start`]). Uniform SO(3) starts are rarely
 //! within 30° of level, yet there the vehicle has to spin up from nothing,
-//! and across the envelope that spin-up is where most flights are lost. Such a vehicle may sit on the ground until it lifts off; touching
-//! the ground after that is a failure, as in the evaluation.
+//! and across the envelope that spin-up is where most flights are lost.
+//! A take-off may sit on the ground until it lifts off; touching the
+//! ground after that is a failure, as in the evaluation.
 
 use nalgebra::{UnitQuaternion, Vector3};
 pub use propguard_core::actuation::{pd_gains_for, ActionMap};

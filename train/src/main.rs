@@ -296,13 +296,12 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
     let mut trainer = if args.resume {
         let text = std::fs::read_to_string(&ckpt_path)
             .with_context(|| format!("--resume: {}", ckpt_path.display()))?;
-        let ckpt: Checkpoint =
+        let mut ckpt: Checkpoint =
             serde_json::from_str(&text).with_context(|| format!("{}", ckpt_path.display()))?;
         anyhow::ensure!(
             ckpt.agent.health_mask == health.mask(),
             "checkpoint is for another motor health"
         );
-        let mut ckpt = ckpt;
         if let Some(share) = args.hover_starts {
             ckpt.config.hover_fraction = episode_share("--hover-starts", share)?;
         }

@@ -407,11 +407,14 @@ impl PolicyFile {
             .action_map(airframe, health)?)
     }
 
-    /// Past steps of its input (its `history_steps` metadata; none = 0, layout v1).
+    /// Past steps of its input (its `history_steps` metadata; none = 0,
+    /// layout v1; a value that is not a count is 0 here, and [`Self::info`]
+    /// refuses it through the layout check).
     pub fn history_steps(&self) -> usize {
-        self.meta(propguard_core::observation::HISTORY_STEPS_KEY)
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(0)
+        propguard_core::observation::history_steps_from_metadata(
+            self.meta(propguard_core::observation::HISTORY_STEPS_KEY),
+        )
+        .unwrap_or(0)
     }
 
     /// A metadata value.
@@ -690,13 +693,6 @@ impl DetectorFile {
     pub fn read(path: &std::path::Path) -> anyhow::Result<DetectorFile> {
         let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         Self::parse(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
-    }
-
-    /// Past steps of its input (its `history_steps` metadata; none = 0, layout v1).
-    pub fn history_steps(&self) -> usize {
-        self.meta(propguard_core::observation::HISTORY_STEPS_KEY)
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(0)
     }
 
     /// A metadata value.

@@ -40,20 +40,24 @@ fn write_reference(dir: &Path, name: &str, file: &PolicyFile, model: &Path, obs:
     std::fs::write(dir.join(format!("{name}.json")), json.to_string()).unwrap();
 }
 
+/// A run of a few seconds: `epochs` passes over 32 vehicles × 64 steps.
+fn small_config(epochs: usize) -> PpoConfig {
+    PpoConfig {
+        envs: 32,
+        rollout_steps: 64,
+        minibatch: 1024,
+        epochs,
+        total_steps: 4096,
+        ..PpoConfig::default()
+    }
+}
+
 #[test]
 fn exported_policy_equals_the_trainers_network() {
     let airframe = Airframe::paper();
     let health = MotorHealth::ALL_WORKING.with_failed(Motor::M3);
     // A few seconds of real training, so the weights and normalization are not trivial.
-    let config = PpoConfig {
-        envs: 32,
-        rollout_steps: 64,
-        minibatch: 1024,
-        epochs: 2,
-        total_steps: 4096,
-        ..PpoConfig::default()
-    };
-    let mut trainer = Trainer::new(&airframe, health, config, 5).unwrap();
+    let mut trainer = Trainer::new(&airframe, health, small_config(2), 5).unwrap();
     for _ in 0..2 {
         trainer.step(0.0);
     }
@@ -127,16 +131,8 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx/policy_3.onnx");
     let warm = PolicyFile::read(&path).unwrap();
     let config = PpoConfig {
-        envs: 32,
-        rollout_steps: 64,
-        minibatch: 1024,
-        epochs: 1,
-        total_steps: 4096,
-        ..PpoConfig::default()
-    };
-    let config = PpoConfig {
         history_steps: warm.history_steps(),
-        ..config
+        ..small_config(1)
     };
     let scale = warm.action_map(&airframe, health).unwrap().action_scale_n;
     let mut trainer = Trainer::warm_start(&airframe, health, config, 3, &warm).unwrap();
@@ -188,14 +184,7 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
 fn a_memoryless_policy_starts_a_policy_with_memory_that_flies_as_it_did_and_exports_as_v1h() {
     let airframe = Airframe::paper();
     let health = MotorHealth::ALL_WORKING.with_failed(Motor::M1);
-    let small = PpoConfig {
-        envs: 32,
-        rollout_steps: 64,
-        minibatch: 1024,
-        epochs: 1,
-        total_steps: 4096,
-        ..PpoConfig::default()
-    };
+    let small = small_config(1);
     // A memoryless (layout v1) policy, trained a little so that its weights are not trivial.
     let mut v1 = Trainer::new(&airframe, health, small.clone(), 8).unwrap();
     v1.step(0.0);
