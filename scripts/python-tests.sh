@@ -6,6 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=$(scripts/python-env.sh --tests-only | tail -n 1)
-cargo build -q -p propguard-sitl --bin propguard-sitl
-cargo build -q -p propguard --bin propguard
+# The test profile the Rust tests already built them with: no second build
+# of every dependency.
+cargo build -q --profile test --workspace --bins
 "$py" -m pytest -q tests/python

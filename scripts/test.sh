@@ -7,6 +7,9 @@
 # library the daemon loads (ORT_DYLIB_PATH).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# A clean checkout gains nothing from incremental caches and CI's disk is
+# shared; set CARGO_INCREMENTAL=1 to keep them while iterating.
+export CARGO_INCREMENTAL="${CARGO_INCREMENTAL:-0}"
 
 echo "== cargo fmt --check"
 cargo fmt --all -- --check
