@@ -6,7 +6,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 py=$(scripts/python-env.sh --tests-only | tail -n 1)
-# The test profile the Rust tests already built them with: no second build
-# of every dependency.
-cargo build -q --profile test --workspace --bins
+# The binaries as the Rust tests built them (same profile and features):
+# after the Rust tests nothing is compiled a second time.
+cargo test -q --workspace --no-run
 "$py" -m pytest -q tests/python
