@@ -4,7 +4,7 @@
 
 use crate::detect::residual::ResidualError;
 use crate::detect::{
-    Detector, Identified, ModelUncertainty, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel,
+    AlignmentReport, Detector, Evidence, Identified, ModelUncertainty, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel,
     Stage, VehicleTime, Verdict, WindowClassifier, WindowDetector, WindowInput,
 };
 
@@ -148,6 +148,13 @@ impl Residual {
         let mut config = ResidualConfig::default();
         config.debounce.threshold = threshold;
         config.debounce.ticks = ticks;
+        Residual::with_model(model, config)
+    }
+
+    /// `model` judged with the whole of `config` (debounce, window,
+    /// alignment), watching stage 4→3: how the detection campaigns build the
+    /// daemon's detector with the settings they calibrate.
+    pub fn with_model(model: ResidualModel, config: ResidualConfig) -> Result<Residual, ResidualError> {
         Ok(Residual {
             detector: ResidualDetector::new(model, config, Stage::FourToThree)?,
             identification: None,
@@ -185,6 +192,25 @@ impl Residual {
     /// The model in use.
     pub fn model(&self) -> &ResidualModel {
         self.detector.model()
+    }
+
+    /// Evidence of the latest evaluated interval (the raw score a
+    /// calibration replays the debounce over).
+    pub fn last_evidence(&self) -> Option<&Evidence> {
+        self.detector.last_evidence()
+    }
+
+    /// What the stream alignment saw.
+    pub fn alignment(&self) -> &AlignmentReport {
+        self.detector.alignment()
+    }
+
+    /// Forget the verdict and the streams and watch on, the model in use
+    /// kept: an evaluation that counts a false alarm flies on with this. A
+    /// running identification stopped at the verdict, as in the daemon,
+    /// which engages there.
+    pub fn reset_verdict(&mut self) {
+        self.detector.reset();
     }
 }
 
@@ -371,7 +397,7 @@ impl<C: WindowClassifier + Send + std::fmt::Debug> FaultDetector for Fused<C> {
         }
         let residual_lead = r
             .evaluated
-            .then(|| self.residual.detector.last_evidence())
+            .then(|| self.residual.last_evidence())
             .flatten()
             .and_then(|e| e.candidate.map(|m| (m, e.score)));
         let lstm_lead = l

@@ -83,14 +83,17 @@ impl InFlightIdentification {
         };
         let identifier = Identifier::new(nominal.clone(), config)?;
         let per_s = 100.0;
+        let in_use_samples = in_use.map_or(0, |i| i.samples);
         Ok(InFlightIdentification {
             identifier,
             nominal,
             schedule,
             held: VecDeque::with_capacity(HOLD_BACK + 1),
             next_solve: config.min_samples.max((schedule.solve_every_s * per_s) as u64),
-            in_use_samples: in_use.map_or(0, |i| i.samples),
-            stopped: false,
+            in_use_samples,
+            // A model in use from `until_s` of data or more is never
+            // replaced: nothing to identify (a saved model's later flights).
+            stopped: in_use_samples as f64 >= schedule.until_s * per_s,
         })
     }
 

@@ -250,6 +250,77 @@ fn identification_recovers_inertia_and_lag_errors_in_closed_loop() {
     );
 }
 
+/// `eval detection` flies the daemon's own detector object: with
+/// `--model in-flight` it identifies on the shipped schedule from the
+/// flight's start. On a vehicle with 15 % more inertia and a slower motor,
+/// one healthy 60 s flight replaces the nominal model with one nearer the
+/// truth in roll and pitch; a 3→2 flight's detector watches the opposite
+/// of the first lost motor.
+#[test]
+fn the_campaigns_fly_the_daemons_detector_identifying_in_flight() {
+    use propguard_core::detector::{FaultDetector, ResidualSettings};
+    use propguard_train::detection::campaign::{detector_input, ResidualSetup};
+    let mut s = scenario(LossKind::Total, 0);
+    s.inertia_scale = 1.15;
+    s.true_lag_s = Some(0.045);
+    // The shipped detector: threshold 40 held 3 ticks, judged with the
+    // envelope's model uncertainty.
+    let shipped = ResidualSettings::SHIPPED;
+    let mut nominal = nominal_model();
+    nominal.uncertainty = shipped.uncertainty;
+    let mut config = ResidualConfig::default();
+    config.debounce.threshold = shipped.threshold;
+    config.debounce.ticks = shipped.ticks;
+    let setup = ResidualSetup {
+        nominal,
+        config,
+        saved: None,
+        identify: shipped.identify,
+    };
+    let spec = FlightSpec {
+        seed: 11,
+        duration_s: 60.0,
+        first_failed: None,
+        fault: None,
+        detector_on_s: 0.0,
+    };
+    let mut det = setup.build(&s, &spec).unwrap();
+    let mut identified = Vec::new();
+    s.fly(&spec, &s.pilot, |tick| {
+        let v = det.update(&detector_input(tick), tick.t);
+        assert!(!v.fault.is_fault(), "{v:?}");
+        identified.extend(det.take_identified());
+        true
+    })
+    .unwrap();
+    let last = identified.last().expect("a model identified in flight");
+    assert_eq!(det.model(), &last.model);
+    let nominal = Airframe::paper().inertia_kg_m2;
+    for a in 0..2 {
+        let truth = nominal[a] * 1.15;
+        assert!(
+            (last.inertia_kg_m2[a] - truth).abs() < (nominal[a] - truth).abs(),
+            "axis {a}: identified {:?}, truth {truth}",
+            last.inertia_kg_m2
+        );
+    }
+    let three = Scenario {
+        stage: StageKind::ThreeToTwo,
+        ..s
+    };
+    let spec = FlightSpec {
+        first_failed: Some(Motor::M1),
+        ..spec
+    };
+    let det = setup.build(&three, &spec).unwrap();
+    assert_eq!(
+        det.stage(),
+        Stage::ThreeToTwo {
+            first_failed: Motor::M1
+        }
+    );
+}
+
 #[test]
 fn wind_alone_makes_no_torque_the_model_misses() {
     // Sanity of the premise: a hovering vehicle in strong gusts keeps healthy residuals small.

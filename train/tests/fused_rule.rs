@@ -17,6 +17,7 @@ use propguard_core::Airframe;
 /// nominal model) slows the residual alone, so agreement matters.
 #[test]
 fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does() {
+    use propguard_train::detection::campaign::ResidualSetup;
     use propguard_train::detection::flights::{Pilot, Scenario, StageKind};
     use propguard_train::detection::fused;
     use propguard_train::detection::learned::default_scenario;
@@ -34,10 +35,14 @@ fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does
         lstm_agree: 0.5,
         ticks: 2,
     };
-    let model = ResidualModel::from_airframe(&airframe, 0.02, 0.01);
-    let config = ResidualConfig {
-        debounce: DebounceConfig { threshold, ticks },
-        ..ResidualConfig::default()
+    let setup = ResidualSetup {
+        nominal: ResidualModel::from_airframe(&airframe, 0.02, 0.01),
+        config: ResidualConfig {
+            debounce: DebounceConfig { threshold, ticks },
+            ..ResidualConfig::default()
+        },
+        saved: None,
+        identify: None,
     };
     let lstm_debounce = DebounceConfig {
         threshold: 9.6,
@@ -53,7 +58,7 @@ fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does
     for spec in scenario.specs(77, 3, 0.0) {
         let fault = spec.fault.unwrap();
         // The trainer: record, replay; its first confirmation (a false alarm or the detection).
-        let recorded = fused::fly(&scenario, &model, config, &side, &spec).unwrap();
+        let recorded = fused::fly(&scenario, &setup, &side, &spec).unwrap();
         let (s, alarms) = fused::score_events(
             &recorded,
             Some(fault),

@@ -15,9 +15,11 @@
 //! Scoring flies other flights (another seed) with the online detector.
 
 use propguard_core::detect::{
-    AlignmentReport, DebounceConfig, Debouncer, Detector, Fault, Identified, Identifier, IdentifyConfig,
-    ResidualConfig, ResidualDetector, ResidualModel, Stage,
+    AlignmentReport, DebounceConfig, Debouncer, Fault, Identified, Identifier, IdentifyConfig, ResidualConfig,
+    ResidualModel, Stage,
 };
+use propguard_core::detector::{DetectorInput, FaultDetector, Residual};
+use propguard_core::identification::IdentifySchedule;
 use propguard_core::motors::{Motor, MotorHealth};
 use rayon::prelude::*;
 
@@ -34,6 +36,58 @@ pub(crate) fn stage_of(scenario: &Scenario, spec: &FlightSpec) -> Stage {
     match (scenario.stage, spec.first_failed) {
         (StageKind::ThreeToTwo, Some(first_failed)) => Stage::ThreeToTwo { first_failed },
         _ => Stage::FourToThree,
+    }
+}
+
+/// How every flight's residual detector is built: the daemon's own
+/// [`Residual`] (the object its supervisor steps, in-flight identification
+/// included), with the settings under calibration or evaluation.
+#[derive(Debug, Clone)]
+pub struct ResidualSetup {
+    /// The airframe's model (the identification's prior and reference).
+    pub nominal: ResidualModel,
+    /// Debounce, window and alignment.
+    pub config: ResidualConfig,
+    /// An earlier identification of the vehicle, flown from the start as the
+    /// daemon flies a saved one.
+    pub saved: Option<Identified>,
+    /// The daemon's in-flight identification (`None`: `[identify]` off).
+    pub identify: Option<IdentifySchedule>,
+}
+
+impl ResidualSetup {
+    /// The model a flight starts with.
+    pub fn model(&self) -> &ResidualModel {
+        self.saved.as_ref().map_or(&self.nominal, |s| &s.model)
+    }
+
+    /// The same setup with another debounce, window and alignment.
+    pub fn with_config(&self, config: ResidualConfig) -> ResidualSetup {
+        ResidualSetup {
+            config,
+            ..self.clone()
+        }
+    }
+
+    /// The detector of one flight of `scenario`, watching its stage.
+    pub fn build(&self, scenario: &Scenario, spec: &FlightSpec) -> anyhow::Result<Residual> {
+        let mut det = match self.identify {
+            Some(schedule) => Residual::with_model(self.nominal.clone(), self.config)?
+                .with_identification(schedule, self.saved.clone())?,
+            None => Residual::with_model(self.model().clone(), self.config)?,
+        };
+        if let Stage::ThreeToTwo { first_failed } = stage_of(scenario, spec) {
+            det.enter_three_to_two(first_failed);
+        }
+        Ok(det)
+    }
+}
+
+/// The detectors' input of one simulated tick.
+pub fn detector_input(tick: &super::flights::Tick) -> DetectorInput {
+    DetectorInput {
+        residual: tick.input,
+        observation: Some(tick.observation),
     }
 }
 
@@ -133,16 +187,16 @@ fn raw_config(base: &ResidualConfig) -> ResidualConfig {
 /// Fly `specs` recording the detector's raw evidence.
 pub fn trace(
     scenario: &Scenario,
-    model: &ResidualModel,
-    base: &ResidualConfig,
+    setup: &ResidualSetup,
     specs: &[FlightSpec],
     quiet: bool,
 ) -> anyhow::Result<Vec<Trace>> {
     let bar = progress(specs.len(), "calibration flights", quiet);
+    let raw = setup.with_config(raw_config(&setup.config));
     let out = specs
         .par_iter()
         .map(|spec| {
-            let mut det = ResidualDetector::new(model.clone(), raw_config(base), stage_of(scenario, spec))?;
+            let mut det = raw.build(scenario, spec)?;
             let mut last: Vec<(Option<Motor>, f64)> = Vec::with_capacity(MAX_TICKS);
             let mut tr = Trace {
                 healthy_max: [0.0; MAX_TICKS],
@@ -160,7 +214,7 @@ pub fn trace(
                 if healthy && tick.input.airborne {
                     tr.healthy_s += 0.01;
                 }
-                det.update(&tick.input, tick.t);
+                det.update(&detector_input(tick), tick.t);
                 let Some(ev) = det.last_evidence() else {
                     if !tick.input.airborne {
                         last.clear();
@@ -398,8 +452,7 @@ pub struct AlarmAt {
 /// Fly `specs` with the online detector.
 pub fn score(
     scenario: &Scenario,
-    model: &ResidualModel,
-    config: ResidualConfig,
+    setup: &ResidualSetup,
     specs: &[FlightSpec],
     quiet: bool,
 ) -> anyhow::Result<Vec<Scored>> {
@@ -407,7 +460,7 @@ pub fn score(
     let out = specs
         .par_iter()
         .map(|spec| {
-            let mut det = ResidualDetector::new(model.clone(), config, stage_of(scenario, spec))?;
+            let mut det = setup.build(scenario, spec)?;
             let fault_t = spec.fault.map(|f| f.0);
             let mut s = Scored {
                 failure: spec.fault.map(|(_, m)| (m, None)),
@@ -428,7 +481,7 @@ pub fn score(
                 if !faulty && tick.input.airborne {
                     s.healthy_s += 0.01;
                 }
-                let v = det.update(&tick.input, tick.t);
+                let v = det.update(&detector_input(tick), tick.t);
                 let in_window = fault_t.is_none_or(|f| t_s < f + ACCURACY_AFTER_S);
                 if tick.input.airborne && in_window {
                     let truth = match spec.fault {
@@ -452,7 +505,7 @@ pub fn score(
                         motor: m.number(),
                         score: Some(v.score),
                     });
-                    det.reset();
+                    det.reset_verdict();
                 }
                 fault_t.is_none_or(|f| t_s < f + DETECT_WITHIN_S)
             })?;

@@ -45,17 +45,15 @@
 //! the detectors are passive): once recorded for the LSTM's windows, once
 //! with the residual detector online and the rule replayed tick by tick.
 
-use propguard_core::detect::{
-    Debouncer, Detector, FeatureLayout, ResidualConfig, ResidualDetector, ResidualModel, VehicleTime,
-    WindowEvidence,
-};
+use propguard_core::detect::{Debouncer, FeatureLayout, VehicleTime, WindowEvidence};
+use propguard_core::detector::FaultDetector;
 use propguard_core::motors::Motor;
 use rayon::prelude::*;
 use serde::Serialize;
 
 pub use propguard_core::detect::agreement::{Agreement, AgreementRule};
 
-use super::campaign::{self, Scored, Stats};
+use super::campaign::{self, ResidualSetup, Scored, Stats};
 use super::dataset;
 use super::flights::{FlightSpec, Scenario, DETECT_WITHIN_S};
 use super::learned;
@@ -90,11 +88,11 @@ pub struct LstmSide<'a> {
     pub debounce: propguard_core::detect::DebounceConfig,
 }
 
-/// Fly `spec` twice and return its ticks (the residual online with `config`).
+/// Fly `spec` twice and return its ticks (the daemon's residual detector
+/// online, built by `residual`).
 pub fn fly(
     scenario: &Scenario,
-    model: &ResidualModel,
-    config: ResidualConfig,
+    residual: &ResidualSetup,
     lstm: &LstmSide<'_>,
     spec: &FlightSpec,
 ) -> anyhow::Result<Vec<FusedTick>> {
@@ -106,11 +104,11 @@ pub fn fly(
         &indicatif::ProgressBar::hidden(),
     )?;
     let lstm_ev = learned::flight_evidence(lstm.net, &ds, 0, lstm.steps)?;
-    let mut det = ResidualDetector::new(model.clone(), config, campaign::stage_of(scenario, spec))?;
+    let mut det = residual.build(scenario, spec)?;
     let mut out = Vec::with_capacity(lstm_ev.len());
     let mut k = 0;
     scenario.fly(spec, &scenario.pilot, |tick| {
-        let v = det.update(&tick.input, tick.t);
+        let v = det.update(&campaign::detector_input(tick), tick.t);
         let residual = if v.evaluated {
             det.last_evidence()
                 .and_then(|e| e.candidate.map(|m| (m, e.score)))
@@ -436,8 +434,7 @@ pub fn choose(
 /// Fly every spec (in parallel) and return its ticks and fault.
 pub fn fly_all(
     scenario: &Scenario,
-    model: &ResidualModel,
-    config: ResidualConfig,
+    residual: &ResidualSetup,
     lstm: &LstmSide<'_>,
     specs: &[FlightSpec],
     bar: &indicatif::ProgressBar,
@@ -445,7 +442,7 @@ pub fn fly_all(
     specs
         .par_iter()
         .map(|spec| {
-            let ticks = fly(scenario, model, config, lstm, spec)?;
+            let ticks = fly(scenario, residual, lstm, spec)?;
             bar.inc(1);
             Ok((ticks, spec.fault))
         })

@@ -11,10 +11,17 @@
 //!    is chosen for zero false alarms there, each tick count's threshold
 //!    checked out of sample on the other half of the flights
 //!    ([`campaign::choose`]). The identification leaves yaw nominal as the
-//!    daemon does (`--experiment identify_yaw=true` fits it too).
+//!    daemon does (`--experiment identify_yaw=true` fits it too). With
+//!    `--model in-flight` nothing is identified offline: every flight, of
+//!    calibration and of evaluation, starts from the nominal model and
+//!    identifies its own on the daemon's shipped schedule, as the daemon
+//!    does on a vehicle's first flight.
 //! 2. Evaluation set (`--seed`): `--flights` failure flights (a random motor,
 //!    at a random time in flight) and `--healthy-hours` of healthy flights
-//!    (60 s each), flown with the online detector. Latency = confirmed
+//!    (60 s each), flown with the online detector. Every flight's residual
+//!    detector, in calibration and evaluation, is the daemon's own object
+//!    ([`propguard_core::detector::Residual`], which its supervisor steps,
+//!    built by [`campaign::ResidualSetup`]). Latency = confirmed
 //!    verdict − fault time; a detection later than 1 s (or none before a
 //!    crash) is a miss; naming another motor is a wrong motor; every
 //!    confirmed verdict in healthy flight (healthy flights and the healthy
@@ -58,10 +65,11 @@ use std::time::Instant;
 
 use anyhow::Context;
 use propguard_core::detect::{AlignConfig, DebounceConfig, ResidualConfig, ResidualModel};
+use propguard_core::detector::SHIPPED_IDENTIFY;
 use propguard_core::Airframe;
 use serde::Serialize;
 
-use campaign::{Choice, Scored, Stats};
+use campaign::{Choice, ResidualSetup, Scored, Stats};
 use experiment::Experiments;
 use flights::{LossKind, Pilot, Scenario, StageKind};
 use report::{plot, print_summary, write_result};
@@ -100,9 +108,14 @@ pub enum DetectorArg {
 /// `--model`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum ModelArg {
-    /// Identified from healthy calibration flights.
+    /// Identified from healthy calibration flights, flown as the daemon
+    /// flies a saved identification.
     Identified,
-    /// The airframe's nominal values.
+    /// The airframe's nominal values, identified in flight on the daemon's
+    /// shipped schedule from each flight's start: the daemon's first flight
+    /// of a vehicle.
+    InFlight,
+    /// The airframe's nominal values (`[identify]` off).
     Nominal,
 }
 
@@ -397,8 +410,16 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
     if x.model_uncertainty {
         nominal.uncertainty = propguard_core::detector::ResidualSettings::SHIPPED.uncertainty;
     }
-    let (model, identification) = match args.model {
-        ModelArg::Nominal => (nominal.clone(), serde_json::json!({"model": "nominal"})),
+    let (saved, identification) = match args.model {
+        ModelArg::Nominal => (None, serde_json::json!({"model": "nominal"})),
+        ModelArg::InFlight => (
+            None,
+            serde_json::json!({
+                "model": "in-flight",
+                "solve_every_s": SHIPPED_IDENTIFY.solve_every_s,
+                "until_s": SHIPPED_IDENTIFY.until_s,
+            }),
+        ),
         ModelArg::Identified => {
             let specs = scenario.identification_specs(calibration_seed, args.identification_flights.max(1));
             let id = campaign::identify(&scenario, &nominal, &specs, x.identify_yaw, quiet)?;
@@ -420,7 +441,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
                 "at_bounds": id.at_bounds(),
                 "identify_yaw": x.identify_yaw,
             });
-            (id.model, json)
+            (Some(id), json)
         }
     };
 
@@ -437,24 +458,31 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         },
         ..ResidualConfig::default()
     };
-    let traces = campaign::trace(&scenario, &model, &base, &cal_specs, quiet)?;
+    // The daemon's detector object: a saved identification is flown from the
+    // start; with `in-flight`, each flight identifies its own from takeoff.
+    let setup = ResidualSetup {
+        nominal,
+        config: base,
+        saved,
+        identify: (args.model == ModelArg::InFlight).then_some(SHIPPED_IDENTIFY),
+    };
+    let traces = campaign::trace(&scenario, &setup, &cal_specs, quiet)?;
     let margin = x.threshold_margin;
     let choice = campaign::choose(&traces, |m| (m * margin).max(10.0), tail_rate);
     drop(traces);
 
     // 3. Evaluation.
-    let config = ResidualConfig {
+    let setup = setup.with_config(ResidualConfig {
         debounce: DebounceConfig {
             threshold: choice.threshold,
             ticks: choice.ticks,
         },
         ..base
-    };
+    });
     let specs = scenario.specs(args.seed, args.flights, args.healthy_hours);
     if args.detector == DetectorArg::Fused {
         let ctx = FusedContext {
-            model: &model,
-            config,
+            residual: &setup,
             cal_specs: &cal_specs,
             specs: &specs,
             identification,
@@ -464,7 +492,7 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         };
         return run_fused_eval(args, &scenario, ctx, started);
     }
-    let scored = campaign::score(&scenario, &model, config, &specs, quiet)?;
+    let scored = campaign::score(&scenario, &setup, &specs, quiet)?;
     let result = summarize(
         "residual",
         args,
@@ -586,6 +614,7 @@ fn summarize(
         detector,
         model: match args.model {
             ModelArg::Identified => "identified",
+            ModelArg::InFlight => "in-flight",
             ModelArg::Nominal => "nominal",
         },
         flights: args.flights,
@@ -760,8 +789,7 @@ fn load_lstm(
 }
 
 struct FusedContext<'a> {
-    model: &'a ResidualModel,
-    config: ResidualConfig,
+    residual: &'a ResidualSetup,
     cal_specs: &'a [flights::FlightSpec],
     specs: &'a [flights::FlightSpec],
     identification: serde_json::Value,
@@ -786,17 +814,17 @@ fn run_fused_eval(
         debounce: lstm_debounce,
     };
     let bar = campaign::progress(ctx.cal_specs.len(), "fusion calibration flights", args.quiet);
-    let cal = fused::fly_all(scenario, ctx.model, ctx.config, &lstm, ctx.cal_specs, &bar)?;
+    let cal = fused::fly_all(scenario, ctx.residual, &lstm, ctx.cal_specs, &bar)?;
     bar.finish_and_clear();
     let fchoice = fused::choose(
         &cal,
-        ctx.config.debounce.threshold,
+        ctx.residual.config.debounce.threshold,
         lstm_debounce,
         ctx.experiments.lstm_margin,
     );
     drop(cal);
     let bar = campaign::progress(ctx.specs.len(), "evaluation flights", args.quiet);
-    let flights = fused::fly_all(scenario, ctx.model, ctx.config, &lstm, ctx.specs, &bar)?;
+    let flights = fused::fly_all(scenario, ctx.residual, &lstm, ctx.specs, &bar)?;
     bar.finish_and_clear();
     // Each flight scored once per detector: its outcome, and every false alarm
     // with the flight (index into the evaluation specs and its seed).
