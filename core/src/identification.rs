@@ -206,3 +206,39 @@ impl SavedModel {
         Ok(saved)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Airframe;
+
+    fn saved(samples: u64) -> Identified {
+        let model = crate::detector::nominal_model(&Airframe::paper(), 0.02);
+        Identified {
+            model,
+            samples,
+            lag_s: 0.03,
+            delay_s: 0.0,
+            inertia_kg_m2: Airframe::paper().inertia_kg_m2,
+            fit_rms_rad_s2: [0.0; 3],
+            nominal_rms_rad_s2: None,
+            clamped: Vec::new(),
+            at_grid_edge: false,
+        }
+    }
+
+    #[test]
+    fn a_saved_model_from_more_data_than_the_schedule_takes_stops_the_identification_at_once() {
+        let nominal = crate::detector::nominal_model(&Airframe::paper(), 0.02);
+        let schedule = crate::detector::SHIPPED_IDENTIFY;
+        let full = (schedule.until_s * 100.0) as u64;
+        let id = |s: Option<u64>| {
+            InFlightIdentification::new(nominal.clone(), schedule, s.map(saved).as_ref())
+                .unwrap()
+                .stopped()
+        };
+        assert!(!id(None));
+        assert!(!id(Some(full - 1)), "a model from less data can still be replaced");
+        assert!(id(Some(full)));
+    }
+}
