@@ -21,6 +21,7 @@ pub mod notify;
 pub mod ort_runtime;
 pub mod policy;
 pub mod protocol;
+pub mod px4;
 pub mod record;
 pub mod replay;
 pub mod session;
