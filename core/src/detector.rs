@@ -4,8 +4,8 @@
 
 use crate::detect::residual::ResidualError;
 use crate::detect::{
-    AlignmentReport, Detector, Evidence, Identified, ModelUncertainty, ResidualConfig, ResidualDetector, ResidualInput, ResidualModel,
-    Stage, VehicleTime, Verdict, WindowClassifier, WindowDetector, WindowInput,
+    AlignmentReport, Detector, Evidence, Identified, ModelUncertainty, ResidualConfig, ResidualDetector,
+    ResidualInput, ResidualModel, Stage, VehicleTime, Verdict, WindowClassifier, WindowDetector, WindowInput,
 };
 
 use crate::identification::{IdentifySchedule, InFlightIdentification};

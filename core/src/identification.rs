@@ -238,7 +238,10 @@ mod tests {
                 .stopped()
         };
         assert!(!id(None));
-        assert!(!id(Some(full - 1)), "a model from less data can still be replaced");
+        assert!(
+            !id(Some(full - 1)),
+            "a model from less data can still be replaced"
+        );
         assert!(id(Some(full)));
     }
 }

@@ -15,8 +15,8 @@
 //! Scoring flies other flights (another seed) with the online detector.
 
 use propguard_core::detect::{
-    AlignmentReport, DebounceConfig, Debouncer, Fault, Identified, Identifier, IdentifyConfig, ResidualConfig,
-    ResidualModel, Stage,
+    AlignmentReport, DebounceConfig, Debouncer, Fault, Identified, Identifier, IdentifyConfig,
+    ResidualConfig, ResidualModel, Stage,
 };
 use propguard_core::detector::{DetectorInput, FaultDetector, Residual};
 use propguard_core::identification::IdentifySchedule;

@@ -458,13 +458,14 @@ pub fn run_detection_eval(args: &DetectionArgs) -> anyhow::Result<()> {
         },
         ..ResidualConfig::default()
     };
-    // The daemon's detector object: a saved identification is flown from the
-    // start; with `in-flight`, each flight identifies its own from takeoff.
+    // The daemon's detector object with its identification: a saved
+    // identification is flown from the start (and replaced only by one from
+    // more data); with `in-flight`, each flight identifies its own from takeoff.
     let setup = ResidualSetup {
         nominal,
         config: base,
         saved,
-        identify: (args.model == ModelArg::InFlight).then_some(SHIPPED_IDENTIFY),
+        identify: (args.model != ModelArg::Nominal).then_some(SHIPPED_IDENTIFY),
     };
     let traces = campaign::trace(&scenario, &setup, &cal_specs, quiet)?;
     let margin = x.threshold_margin;
