@@ -8,6 +8,8 @@
 //! - [`offboard`]: what to send, tick by tick: proof of life while watching,
 //!   the switch to offboard and the motor setpoints while taking over,
 //!   silence on release.
+//! - [`setup`]: refuses a PX4 whose own failsafes would fight a takeover
+//!   (flight termination on tilt, its motor-failure failsafe).
 //!
 //! Not built yet: the transport to the bridge (a DDS participant beside the
 //! Micro XRCE-DDS Agent), and its wiring into the session; the daemon still
@@ -16,3 +18,4 @@
 pub mod motor_map;
 pub mod msgs;
 pub mod offboard;
+pub mod setup;
