@@ -70,10 +70,22 @@ pub struct Found {
     pub source: RuntimeSource,
 }
 
+/// No library was named and none was found beside the binary.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("no library given (models.ort_lib, ORT_DYLIB_PATH) and none in {looked:?}")]
+pub struct NotFound {
+    /// The folders searched, in order.
+    pub looked: Vec<String>,
+}
+
 /// The library to load: `configured`, else `ORT_DYLIB_PATH` (`env`), else
 /// the first found beside `exe` (the running binary). `Err` lists where it
 /// was looked for.
-pub fn locate(configured: Option<&Path>, env: Option<PathBuf>, exe: Option<&Path>) -> Result<Found, String> {
+pub fn locate(
+    configured: Option<&Path>,
+    env: Option<PathBuf>,
+    exe: Option<&Path>,
+) -> Result<Found, NotFound> {
     if let Some(p) = configured {
         return Ok(Found {
             path: p.to_path_buf(),
@@ -96,9 +108,7 @@ pub fn locate(configured: Option<&Path>, env: Option<PathBuf>, exe: Option<&Path
         }
     }
     let looked: Vec<String> = folders.iter().map(|(d, _)| d.display().to_string()).collect();
-    Err(format!(
-        "no library given (models.ort_lib, ORT_DYLIB_PATH) and none in {looked:?}"
-    ))
+    Err(NotFound { looked })
 }
 
 /// The folders searched beside a binary in `bin_dir`, in order.
@@ -172,9 +182,9 @@ pub fn init_runtime(lib: Option<&Path>) -> Result<ort::environment::Environment,
         std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from),
         exe.as_deref(),
     )
-    .map_err(|reason| ModelError::Runtime {
+    .map_err(|e| ModelError::Runtime {
         path: PathBuf::new(),
-        reason,
+        reason: e.to_string(),
     })?;
     let result = RUNTIME.get_or_init(|| {
         if !found.path.is_file() {
@@ -221,7 +231,7 @@ mod tests {
         assert_eq!((f.path.as_path(), f.source), (named, RuntimeSource::Configured));
         let f = locate(None, Some("/env/lib.so".into()), Some(&exe)).unwrap();
         assert_eq!(f.source, RuntimeSource::Environment);
-        let e = locate(None, None, Some(&exe)).unwrap_err();
+        let e = locate(None, None, Some(&exe)).unwrap_err().to_string();
         assert!(
             e.contains("no library given") && e.contains("lib/propguard"),
             "{e}"

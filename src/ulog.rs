@@ -123,13 +123,26 @@ pub struct Layout {
     size: usize,
 }
 
+/// A topic whose layout cannot be built (its subscription is skipped).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+enum LayoutError {
+    /// Formats nested deeper than any PX4 log's.
+    #[error("{0}: nested too deep")]
+    TooDeep(String),
+    /// A format the log never defined.
+    #[error("no format {0}")]
+    NoFormat(String),
+}
+
 impl Layout {
     /// The layout of format `name` among `formats` (`type field` lists).
-    fn build(name: &str, formats: &Formats, depth: usize) -> Result<Layout, String> {
+    fn build(name: &str, formats: &Formats, depth: usize) -> Result<Layout, LayoutError> {
         if depth > 8 {
-            return Err(format!("{name}: nested too deep"));
+            return Err(LayoutError::TooDeep(name.to_string()));
         }
-        let fields = formats.get(name).ok_or_else(|| format!("no format {name}"))?;
+        let fields = formats
+            .get(name)
+            .ok_or_else(|| LayoutError::NoFormat(name.to_string()))?;
         let mut layout = Layout::default();
         for FieldDef {
             ty,

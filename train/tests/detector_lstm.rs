@@ -1,14 +1,17 @@
 //! The LSTM detector pipeline end to end at smoke size: dataset → training →
 //! ONNX → read-back; the offline replay of `eval detection --detector lstm`
-//! equals the online `WindowDetector` tick by tick; references for
+//! equals the online `WindowDetector`, and the daemon's `Lstm` wrapper of it,
+//! tick by tick; references for
 //! tests/python/test_onnx_models.py (ONNX Runtime) in `target/onnx-check/`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use propguard_core::detect::{
-    DebounceConfig, Detector, FeatureLayout, Stage, VehicleTime, WindowDetector, WindowInput,
+    CommandSample, DebounceConfig, Detector, FeatureLayout, ResidualInput, Stage, VehicleTime,
+    WindowDetector, WindowInput,
 };
+use propguard_core::detector::{DetectorInput, FaultDetector, Lstm};
 use propguard_core::observation::ObservationV1;
 use propguard_train::detection::dataset::{self, Dataset};
 use propguard_train::detection::flights::{FlightSpec, Pilot, StageKind};
@@ -317,6 +320,19 @@ fn offline_replay_equals_the_online_detector_tick_by_tick() {
             debounce,
         )
         .unwrap();
+        // The daemon's wrapper of it, fed as the supervisor feeds it.
+        let mut wrapped = Lstm::new(
+            WindowDetector::new(
+                OnlineClassifier::new(net.clone(), steps),
+                FeatureLayout::V1Commands,
+                steps,
+                0.01,
+                Stage::FourToThree,
+                debounce,
+            )
+            .unwrap(),
+            None,
+        );
         let mut online_alarm = false;
         let mut first_alarm = None;
         let mut online_detection = None;
@@ -332,7 +348,22 @@ fn offline_replay_equals_the_online_detector_tick_by_tick() {
                 command,
                 airborne: meta.is_airborne(k),
             };
-            let v = online.update(&input, VehicleTime::from_secs_f64(k as f64 * 0.01));
+            let t = VehicleTime::from_secs_f64(k as f64 * 0.01);
+            let v = online.update(&input, t);
+            let daemon = DetectorInput {
+                residual: ResidualInput {
+                    gyro: None,
+                    command: Some(CommandSample { t, command }),
+                    attitude: None,
+                    airborne: meta.is_airborne(k),
+                },
+                observation: Some(ObservationV1(o)),
+            };
+            assert_eq!(
+                wrapped.update(&daemon, t),
+                v,
+                "flight {f} tick {k}: the daemon's wrapper"
+            );
             match (online.last_evidence(), offline[k]) {
                 (None, None) => {}
                 (Some(a), Some(b)) => {
