@@ -44,7 +44,7 @@ impl ActuatorBackend for SetActuatorControlTarget {
 }
 
 /// Every command finite and in [0, 1].
-fn usable(command: &[f32; MOTOR_COUNT]) -> bool {
+pub(crate) fn usable(command: &[f32; MOTOR_COUNT]) -> bool {
     command.iter().all(|c| c.is_finite() && (0.0..=1.0).contains(c))
 }
 

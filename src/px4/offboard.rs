@@ -119,12 +119,14 @@ impl Px4Takeover {
                 true
             }
             (phase, Some(motors)) => {
-                let mode_due = match phase {
-                    Phase::TakingOver { last_mode_command_us } => {
-                        !self.px4_in_offboard && now_us.saturating_sub(last_mode_command_us) >= MODE_RETRY_US
-                    }
-                    _ => true,
+                // The mode command goes out on the first tick of a takeover,
+                // then again every MODE_RETRY_US until PX4 reports offboard.
+                let last = match phase {
+                    Phase::TakingOver { last_mode_command_us } => Some(last_mode_command_us),
+                    _ => None,
                 };
+                let mode_due =
+                    last.is_none_or(|t| !self.px4_in_offboard && now_us.saturating_sub(t) >= MODE_RETRY_US);
                 if mode_due {
                     out.push(ToPx4::Command(VehicleCommand::offboard_mode(
                         now_us,
@@ -132,13 +134,10 @@ impl Px4Takeover {
                         self.source,
                     )));
                 }
-                let last_mode_command_us = match phase {
-                    Phase::TakingOver { last_mode_command_us } if !mode_due => last_mode_command_us,
-                    _ => now_us,
-                };
+                let last_mode_command_us = last.filter(|_| !mode_due).unwrap_or(now_us);
                 self.phase = Phase::TakingOver { last_mode_command_us };
                 out.push(ToPx4::ControlMode(OffboardControlMode::direct_actuator(now_us)));
-                let usable = motors.iter().all(|c| c.is_finite() && (0.0..=1.0).contains(c));
+                let usable = crate::actuator::usable(motors);
                 if usable {
                     out.push(ToPx4::Motors(self.setpoint(now_us, motors)));
                 }

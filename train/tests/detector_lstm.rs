@@ -311,17 +311,7 @@ fn offline_replay_equals_the_online_detector_tick_by_tick() {
         sorted.sort_by(f64::total_cmp);
         let threshold = sorted[sorted.len() * 9 / 10];
         let debounce = DebounceConfig { threshold, ticks: 2 };
-        let mut online = WindowDetector::new(
-            OnlineClassifier::new(net.clone(), steps),
-            FeatureLayout::V1Commands,
-            steps,
-            0.01,
-            Stage::FourToThree,
-            debounce,
-        )
-        .unwrap();
-        // The daemon's wrapper of it, fed as the supervisor feeds it.
-        let mut wrapped = Lstm::new(
+        let window_detector = || {
             WindowDetector::new(
                 OnlineClassifier::new(net.clone(), steps),
                 FeatureLayout::V1Commands,
@@ -330,9 +320,11 @@ fn offline_replay_equals_the_online_detector_tick_by_tick() {
                 Stage::FourToThree,
                 debounce,
             )
-            .unwrap(),
-            None,
-        );
+            .unwrap()
+        };
+        let mut online = window_detector();
+        // The daemon's wrapper of it, fed as the supervisor feeds it.
+        let mut wrapped = Lstm::new(window_detector(), None);
         let mut online_alarm = false;
         let mut first_alarm = None;
         let mut online_detection = None;

@@ -5,7 +5,7 @@
 use propguard_core::detect::{
     DebounceConfig, FeatureLayout, ResidualConfig, ResidualModel, Stage, WindowDetector,
 };
-use propguard_core::detector::{AgreementRule, DetectorInput, FaultDetector, Fused, Lstm, Residual};
+use propguard_core::detector::{AgreementRule, FaultDetector, Fused, Lstm, Residual};
 use propguard_core::motors::Motor;
 use propguard_core::Airframe;
 
@@ -17,7 +17,7 @@ use propguard_core::Airframe;
 /// nominal model) slows the residual alone, so agreement matters.
 #[test]
 fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does() {
-    use propguard_train::detection::campaign::ResidualSetup;
+    use propguard_train::detection::campaign::{detector_input, ResidualSetup};
     use propguard_train::detection::flights::{Pilot, Scenario, StageKind};
     use propguard_train::detection::fused;
     use propguard_train::detection::learned::default_scenario;
@@ -87,11 +87,7 @@ fn the_daemon_fused_detector_confirms_where_the_trainers_replay_of_the_rule_does
         let mut daemon = None;
         scenario
             .fly(&spec, &scenario.pilot, |tick| {
-                let input = DetectorInput {
-                    residual: tick.input,
-                    observation: Some(tick.observation),
-                };
-                let v = d.update(&input, tick.t);
+                let v = d.update(&detector_input(tick), tick.t);
                 // Each part's own verdict, as the record holds it.
                 let parts = d.parts().map(|p| p.expect("fused has two parts"));
                 assert_eq!(parts.map(|p| p.0), ["residual", "lstm"]);
