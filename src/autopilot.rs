@@ -331,6 +331,26 @@ pub fn param_request(target: (u8, u8), name: &str) -> MavMessage {
     })
 }
 
+/// The name and value a PX4 PARAM_VALUE carries. PX4 sends an integer
+/// parameter bytewise (MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE): the
+/// float's four bytes are the integer's, not its value converted.
+pub fn px4_param_value(d: &dialect::PARAM_VALUE_DATA) -> Option<(String, f32)> {
+    use dialect::MavParamType as T;
+    let name = d.param_id.to_str().ok()?.trim_end_matches('\0').to_string();
+    let bits = d.param_value.to_bits();
+    let v = match d.param_type {
+        T::MAV_PARAM_TYPE_REAL32 => d.param_value,
+        T::MAV_PARAM_TYPE_INT32 => bits as i32 as f32,
+        T::MAV_PARAM_TYPE_UINT32 => bits as f32,
+        T::MAV_PARAM_TYPE_INT16 => bits as u16 as i16 as f32,
+        T::MAV_PARAM_TYPE_UINT16 => bits as u16 as f32,
+        T::MAV_PARAM_TYPE_INT8 => bits as u8 as i8 as f32,
+        T::MAV_PARAM_TYPE_UINT8 => bits as u8 as f32,
+        _ => return None,
+    };
+    v.is_finite().then_some((name, v))
+}
+
 /// The name and value a PARAM_VALUE carries.
 pub fn param_value(d: &dialect::PARAM_VALUE_DATA) -> Option<(String, f64)> {
     let name = d.param_id.to_str().ok()?.trim_end_matches('\0').to_string();

@@ -91,6 +91,10 @@ pub struct RunArgs {
     /// No in-flight identification of the residual model (identify.enabled = false).
     #[arg(long)]
     pub no_identify: bool,
+    /// How PX4's motors are reached (overrides px4.bridge): `dds` takes PX4 over
+    /// through its uXRCE-DDS bridge (docs/px4.md).
+    #[arg(long, value_enum)]
+    pub px4_bridge: Option<crate::config::Px4BridgeKind>,
 }
 
 impl RunArgs {
@@ -142,6 +146,9 @@ impl RunArgs {
         }
         if self.no_identify {
             f.identify.enabled = false;
+        }
+        if let Some(b) = self.px4_bridge {
+            f.px4.bridge = b;
         }
         f.validate()
     }

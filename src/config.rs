@@ -61,6 +61,30 @@ pub enum DetectorKind {
     Fused,
 }
 
+/// How the daemon reaches PX4's motors (`px4.bridge`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Px4BridgeKind {
+    /// None: on PX4 the daemon detects and alerts only (PX4 ≥ 1.14 takes no
+    /// motor override over MAVLink).
+    #[default]
+    None,
+    /// PX4's uXRCE-DDS bridge: offboard mode with direct actuator control,
+    /// published beside the Micro XRCE-DDS Agent (a build with the
+    /// `px4-dds` feature; docs/px4.md).
+    Dds,
+}
+
+/// `[px4]`: taking a PX4 over (docs/px4.md).
+#[derive(Debug, Clone, Default, Deserialize, Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Px4Config {
+    /// How the motors are reached.
+    pub bridge: Px4BridgeKind,
+    /// The DDS domain (PX4's `UXRCE_DDS_DOM_ID`, 0 by default).
+    pub dds_domain: u16,
+}
+
 /// Log output format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
@@ -498,6 +522,8 @@ pub struct FileConfig {
     pub resume: ResumeConfig,
     /// `[log]`.
     pub log: LogConfig,
+    /// `[px4]`.
+    pub px4: Px4Config,
 }
 
 /// Validated configuration.
@@ -521,6 +547,8 @@ pub struct Config {
     pub resume: ResumeConfig,
     /// `[log]`.
     pub log: LogConfig,
+    /// `[px4]`.
+    pub px4: Px4Config,
 }
 
 impl Config {
@@ -623,6 +651,28 @@ impl FileConfig {
                     l.pwm_max_us
                 ),
             ));
+        }
+        if self.px4.bridge == Px4BridgeKind::Dds {
+            if !cfg!(feature = "px4-dds") {
+                return Err(ConfigError::new(
+                    "px4.bridge",
+                    "this propguard was built without the DDS bridge: build it with \
+                     `cargo build --release --features px4-dds`",
+                ));
+            }
+            if l.autopilot == Some(crate::autopilot::Autopilot::ArduPilot) {
+                return Err(ConfigError::new(
+                    "px4.bridge",
+                    "dds takes over a PX4, and link.autopilot = ardupilot",
+                ));
+            }
+            // RTPS maps a domain onto UDP ports 7400 + 250·domain: 232 is the last that fits.
+            if self.px4.dds_domain > 232 {
+                return Err(ConfigError::new(
+                    "px4.dds_domain",
+                    format!("{} is outside 0..=232", self.px4.dds_domain),
+                ));
+            }
         }
         let s = &self.supervisor;
         for (field, v, lo, hi) in [
@@ -736,6 +786,7 @@ impl FileConfig {
             identify: self.identify,
             resume: self.resume,
             log: self.log,
+            px4: self.px4,
         })
     }
 }

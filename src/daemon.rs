@@ -51,6 +51,8 @@ use crate::engagement_file::{unix_ms_now, EngagementFile};
 use crate::link::{LinkCounts, MavLink, Transport};
 use crate::model_file::ModelFile;
 use crate::notify::Notifier;
+use crate::px4::bridge::Px4Bridge;
+use crate::px4::offboard::ToPx4;
 use crate::session::{Notice, Output, Session};
 
 /// What a run did (for tests and the exit summary).
@@ -102,6 +104,10 @@ pub struct LoopConfig {
     pub motor_curve: Option<crate::autopilot::MotorCurve>,
     /// Record telemetry samples and motor commands too (an MCAP record).
     pub record_all_topics: bool,
+    /// PX4's motors go through its DDS bridge (`px4.bridge = "dds"`), sent
+    /// as this (system, component): the session takes a PX4 over in
+    /// offboard mode ([`crate::px4::edge`]).
+    pub px4_bridge: Option<(u8, u16)>,
 }
 
 impl LoopConfig {
@@ -118,16 +124,20 @@ impl LoopConfig {
             engagement_file: None,
             motor_curve: None,
             record_all_topics: false,
+            px4_bridge: None,
         }
     }
 }
 
 /// Run the loop until `shutdown`: the [`Session`] decides, this loop moves
 /// bytes and timers.
+/// `px4` is PX4's DDS bridge, when `config.px4_bridge` asks for one.
+#[allow(clippy::too_many_arguments)]
 pub async fn run_loop<T: Transport>(
     link: MavLink<T>,
     core: Supervisor,
     actuator: Box<dyn ActuatorBackend>,
+    px4: Option<Box<dyn Px4Bridge>>,
     config: LoopConfig,
     record: Record,
     notifier: Option<Notifier>,
@@ -143,6 +153,8 @@ pub async fn run_loop<T: Transport>(
         notifier,
         model_file,
         engagement_file,
+        px4,
+        px4_error_said: false,
         commands_sent: 0,
     };
     let mut out = Vec::new();
@@ -176,6 +188,8 @@ struct Io<T: Transport> {
     notifier: Option<Notifier>,
     model_file: Option<ModelFile>,
     engagement_file: Option<EngagementFile>,
+    px4: Option<Box<dyn Px4Bridge>>,
+    px4_error_said: bool,
     commands_sent: u64,
 }
 
@@ -220,6 +234,23 @@ impl<T: Transport> Io<T> {
                         }
                     }
                 }
+                Output::Px4(m) => match self.px4.as_mut().map(|b| b.send(&m)) {
+                    Some(Ok(())) => {
+                        if matches!(m, ToPx4::Motors(_)) {
+                            self.commands_sent += 1;
+                        }
+                    }
+                    Some(Err(e)) if !self.px4_error_said => {
+                        tracing::error!(error = %e, "PX4's DDS bridge did not take a message");
+                        self.px4_error_said = true;
+                    }
+                    Some(Err(_)) => {}
+                    None if !self.px4_error_said => {
+                        tracing::error!("a message for PX4's DDS bridge, but no bridge is open");
+                        self.px4_error_said = true;
+                    }
+                    None => {}
+                },
                 Output::ClearEngagement => {
                     if let Some(f) = self.engagement_file.as_ref() {
                         if let Err(e) = f.clear() {

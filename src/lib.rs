@@ -67,6 +67,9 @@ pub enum RunError {
     /// The link could not be opened.
     #[error(transparent)]
     Link(#[from] link::LinkError),
+    /// PX4's DDS bridge could not be opened.
+    #[error("px4.bridge = dds: the DDS participant could not be created: {0}")]
+    Px4Bridge(std::io::Error),
     /// The decision record file.
     #[error("--record {}: {source}", path.display())]
     Record {
@@ -239,6 +242,27 @@ pub fn model_file(config: &Config) -> Option<model_file::ModelFile> {
         airframe: config.airframe.name.clone(),
         nominal: detector::nominal_model(&config.airframe, config.supervisor.gyro_noise_rad_s),
     })
+}
+
+/// PX4's DDS bridge, if `px4.bridge` asks for it (validation has refused
+/// `dds` in a build without the `px4-dds` feature).
+fn px4_bridge(config: &Config) -> Result<Option<Box<dyn px4::bridge::Px4Bridge>>, RunError> {
+    match config.px4.bridge {
+        config::Px4BridgeKind::None => Ok(None),
+        #[cfg(feature = "px4-dds")]
+        config::Px4BridgeKind::Dds => {
+            let dds = px4::bridge::Dds::new(config.px4.dds_domain).map_err(RunError::Px4Bridge)?;
+            tracing::info!(
+                domain = config.px4.dds_domain,
+                "PX4's DDS bridge: participant created"
+            );
+            Ok(Some(Box::new(dds)))
+        }
+        #[cfg(not(feature = "px4-dds"))]
+        config::Px4BridgeKind::Dds => Err(RunError::Px4Bridge(std::io::Error::other(
+            "this build has no DDS bridge (the px4-dds feature)",
+        ))),
+    }
 }
 
 /// Where this daemon records its engagements, if anywhere.
@@ -415,10 +439,18 @@ async fn serve_supervisor<T: link::Transport>(
         record_all_topics: record.as_ref().is_some_and(record::Recorder::wants_all_topics),
         ..daemon::LoopConfig::new(l)
     };
+    let px4_bridge = px4_bridge(config)?;
+    let loop_config = daemon::LoopConfig {
+        px4_bridge: px4_bridge
+            .is_some()
+            .then_some((l.system_id, u16::from(l.component_id))),
+        ..loop_config
+    };
     let report = daemon::run_loop(
         mav,
         core,
         Box::new(actuator::SetActuatorControlTarget),
+        px4_bridge,
         loop_config,
         record,
         notifier,

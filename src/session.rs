@@ -21,6 +21,8 @@ use crate::actuator::{ActuatorBackend, ArduPilotBridge};
 use crate::autopilot::{self, Autopilot, MotorCurve, OutputDecoder, OutputUnits};
 use crate::daemon::{log_event, LoopConfig, RunReport};
 use crate::protocol;
+use crate::px4::edge::Px4Edge;
+use crate::px4::offboard::ToPx4;
 use crate::record::Topic;
 
 /// Streams the core needs at full rate (with the autopilot's motor outputs).
@@ -66,6 +68,8 @@ pub enum Output {
     },
     /// Remove the engagement record: the motors are handed back for good.
     ClearEngagement,
+    /// Publish this on PX4's DDS bridge (its `ActuatorMotors` counted as a command).
+    Px4(ToPx4),
 }
 
 /// Vehicle time between two writes of the engagement record while engaged (s).
@@ -98,6 +102,9 @@ pub struct Session {
     curve_error_said: bool,
     /// Vehicle time of the last engagement record written.
     engagement_saved: Option<VehicleTime>,
+    /// PX4's actuator edge, with the DDS bridge configured.
+    px4: Option<Px4Edge>,
+    px4_refusal_said: bool,
 }
 
 impl Session {
@@ -140,6 +147,8 @@ impl Session {
             params: Default::default(),
             curve_error_said: false,
             engagement_saved: None,
+            px4: config.px4_bridge.map(|source| Px4Edge::new(autopilot, source)),
+            px4_refusal_said: false,
             config,
         };
         if let Some(curve) = recorded_curve {
@@ -207,6 +216,11 @@ impl Session {
                     .iter()
                     .filter(|n| !self.params.contains_key(**n))
                 {
+                    out.push(Output::Send(autopilot::param_request(self.autopilot, name)));
+                }
+            }
+            if let (Some(edge), Some(Autopilot::Px4)) = (&self.px4, self.autopilot_known) {
+                for name in edge.missing_params() {
                     out.push(Output::Send(autopilot::param_request(self.autopilot, name)));
                 }
             }
@@ -337,6 +351,26 @@ impl Session {
                     self.last_heartbeat = now - Duration::from_secs(10);
                 }
             }
+            MavMessage::HEARTBEAT(d) if self.autopilot_known == Some(Autopilot::Px4) => {
+                if let Some(edge) = self.px4.as_mut() {
+                    edge.on_heartbeat(d.custom_mode);
+                }
+            }
+            MavMessage::PARAM_VALUE(d) if self.autopilot_known == Some(Autopilot::Px4) => {
+                let (Some(edge), Some((name, value))) = (self.px4.as_mut(), autopilot::px4_param_value(d))
+                else {
+                    return;
+                };
+                match edge.on_param(&name, value) {
+                    Some(Ok(map)) => {
+                        tracing::info!(?map, "PX4's motor order and failsafes read: it can be taken over")
+                    }
+                    Some(Err(e)) => {
+                        tracing::error!("{e}: PropGuard will not take this PX4 over (it only detects)")
+                    }
+                    None => {}
+                }
+            }
             MavMessage::PARAM_VALUE(d) if self.autopilot_known == Some(Autopilot::ArduPilot) => {
                 let Some((name, value)) = autopilot::param_value(d) else {
                     return;
@@ -422,7 +456,30 @@ impl Session {
                 self.engagement_saved = Some(now);
             }
         }
-        if let Some(c) = tick.command {
+        if let (Some(edge), Some(Autopilot::Px4)) = (self.px4.as_mut(), self.autopilot_known) {
+            let mut sent = Vec::new();
+            match edge.tick(now.as_us(), tick.command.as_ref(), &mut sent) {
+                Ok(true) => {
+                    if let (Some(c), true) = (tick.command, self.config.record_all_topics) {
+                        let line =
+                            serde_json::json!({"t_s": now.as_secs_f64(), "cmd": c, "backend": "px4_dds"});
+                        out.push(Output::Record(Topic::MotorCommand, now.as_us(), line));
+                    }
+                }
+                Ok(false) => tick
+                    .events
+                    .extend(self.core.release(now, "actuator refused the command")),
+                Err(e) => {
+                    if !self.px4_refusal_said {
+                        tracing::error!(t_s = now.as_secs_f64(), "cannot take PX4 over: {e}");
+                        self.px4_refusal_said = true;
+                    }
+                    tick.events
+                        .extend(self.core.release(now, "PX4 cannot be taken over"));
+                }
+            }
+            out.extend(sent.into_iter().map(Output::Px4));
+        } else if let Some(c) = tick.command {
             match self.actuator.message(&c, self.autopilot, now.as_us()) {
                 Some(m) => {
                     if self.config.record_all_topics {
@@ -536,6 +593,7 @@ mod tests {
             engagement_file: None,
             motor_curve: None,
             record_all_topics: false,
+            px4_bridge: None,
         };
         Session::new(
             core,

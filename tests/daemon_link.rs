@@ -7,40 +7,28 @@
 //! policies fly in daemon_sitl.rs), so none of this needs ONNX Runtime.
 
 mod common;
+#[path = "common/scripted.rs"]
+mod scripted;
+
+use scripted::{decode_all, frame, hover_step, rt, stand_in_core, RawAutopilot, AUTOPILOT};
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
-use mavlink::{MavHeader, MavlinkReader, MavlinkVersion, MessageData};
+use mavlink::{MavHeader, MessageData};
 use propguard::autopilot::Autopilot;
-use propguard::config::{EngageMode, SupervisorConfig};
+use propguard::config::EngageMode;
 use propguard::daemon::{run_loop, LoopConfig, RunReport};
 use propguard::link::{self, MavLink, SerialTransport, SigningKey, UdpTransport};
 use propguard::notify::Notifier;
-use propguard::policy::{Policies, PolicyInfo, PolicyModel};
 use propguard::protocol;
-use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::supervisor::{Event, Supervisor};
 use propguard_core::Airframe;
-use tokio::net::UdpSocket;
 use tokio_util::sync::CancellationToken;
 
 const KEY: [u8; 32] = [0x5a; 32];
-const AUTOPILOT: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 1,
-    sequence: 0,
-};
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .unwrap()
-}
-
 fn temp_dir(tag: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("propguard-link-{}-{tag}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -48,23 +36,8 @@ fn temp_dir(tag: &str) -> PathBuf {
     dir
 }
 
-fn frame(header: MavHeader, m: &MavMessage, signing: Option<&mavlink::SigningData>) -> Vec<u8> {
-    let mut bytes = Vec::new();
-    mavlink::write_v2_msg_signed(&mut bytes, header, m, signing).unwrap();
-    bytes
-}
-
 fn signing(key: [u8; 32]) -> mavlink::SigningData {
     mavlink::SigningData::from_config(mavlink::SigningConfig::new(key, 0, true, false))
-}
-
-fn decode_all(bytes: &[u8], signing: Option<&mavlink::SigningData>) -> Vec<(MavHeader, MavMessage)> {
-    let mut reader = MavlinkReader::new(bytes);
-    let mut out = Vec::new();
-    while let Ok(m) = reader.read_message_signed::<MavMessage>(MavlinkVersion::V2, signing) {
-        out.push(m);
-    }
-    out
 }
 
 // ---------------------------------------------------------------- serial
@@ -135,39 +108,6 @@ fn a_real_exchange_over_a_pseudo_terminal() {
 
 // ---------------------------------------------------------------- signing over UDP
 
-/// A stand-in autopilot on a loopback port: learns the daemon's address from its first datagram.
-struct RawAutopilot {
-    socket: UdpSocket,
-}
-
-impl RawAutopilot {
-    async fn bind() -> RawAutopilot {
-        RawAutopilot {
-            socket: UdpSocket::bind("127.0.0.1:0").await.unwrap(),
-        }
-    }
-
-    fn addr(&self) -> SocketAddr {
-        self.socket.local_addr().unwrap()
-    }
-
-    /// Wait for the daemon's first datagram and talk only to it from then on.
-    async fn accept(&self) -> Vec<u8> {
-        let mut buf = vec![0u8; 2048];
-        let (n, from) = tokio::time::timeout(Duration::from_secs(5), self.socket.recv_from(&mut buf))
-            .await
-            .expect("the daemon spoke")
-            .unwrap();
-        self.socket.connect(from).await.unwrap();
-        buf.truncate(n);
-        buf
-    }
-
-    async fn send(&self, bytes: &[u8]) {
-        self.socket.send(bytes).await.unwrap();
-    }
-}
-
 #[test]
 fn over_udp_only_validly_signed_packets_from_the_autopilot_are_heard() {
     rt().block_on(async {
@@ -213,59 +153,6 @@ fn over_udp_only_validly_signed_packets_from_the_autopilot_are_heard() {
 
 // ---------------------------------------------------------------- the loop against peers
 
-/// Always the same action.
-#[derive(Debug)]
-struct Constant(PolicyInfo);
-
-impl PolicyModel for Constant {
-    fn info(&self) -> &PolicyInfo {
-        &self.0
-    }
-    fn act(&mut self, _obs: &[f32], out: &mut [f32]) -> Result<(), propguard::policy::InferenceError> {
-        out.fill(0.0);
-        Ok(())
-    }
-}
-
-fn constant(canonical: MotorHealth) -> Box<dyn PolicyModel> {
-    Box::new(Constant(PolicyInfo {
-        path: "constant".into(),
-        motors: canonical.working_count(),
-        canonical,
-        action_scale_n: 2.25,
-        action_delay_steps: 0,
-        attitude_error: propguard_core::control::AttitudeError::RotationVector,
-        dt_s: 0.01,
-        history_steps: 0,
-        airframe: "paper".into(),
-        commit: None,
-        shaping: None,
-    }))
-}
-
-/// A decision core with the real residual detector and constant policies.
-fn stand_in_core(engage: EngageMode) -> Supervisor {
-    let airframe = Airframe::paper();
-    let config = SupervisorConfig {
-        engage,
-        ..SupervisorConfig::default()
-    };
-    let detector = propguard_core::detector::Residual::new(
-        &airframe,
-        config.gyro_noise_rad_s,
-        config.residual_threshold,
-        config.residual_ticks,
-    )
-    .unwrap();
-    let m1 = MotorHealth::ALL_WORKING.with_failed(Motor::M1);
-    let policies = Policies {
-        four: Some(constant(MotorHealth::ALL_WORKING)),
-        three: Some(constant(m1)),
-        two: Some(constant(m1.with_failed(Motor::M2))),
-    };
-    Supervisor::new(airframe, config.params(None), Box::new(detector), policies)
-}
-
 fn loop_config() -> LoopConfig {
     LoopConfig {
         stream_hz: 100.0,
@@ -277,6 +164,7 @@ fn loop_config() -> LoopConfig {
         engagement_file: None,
         motor_curve: None,
         record_all_topics: false,
+        px4_bridge: None,
     }
 }
 
@@ -308,6 +196,7 @@ fn spawn_loop_with(
             mav,
             core,
             Box::new(propguard::actuator::SetActuatorControlTarget),
+            None,
             config,
             None,
             notifier,
@@ -317,48 +206,6 @@ fn spawn_loop_with(
         .expect("loop")
     });
     (token, handle)
-}
-
-/// One 10 ms step of a hovering vehicle at 5 m (vehicle time `ms`).
-fn hover_step(ms: u32, with_position: bool) -> Vec<MavMessage> {
-    let mut out = vec![MavMessage::ATTITUDE_QUATERNION(
-        dialect::ATTITUDE_QUATERNION_DATA {
-            time_boot_ms: ms,
-            q1: 1.0,
-            ..Default::default()
-        },
-    )];
-    if with_position {
-        out.push(MavMessage::LOCAL_POSITION_NED(dialect::LOCAL_POSITION_NED_DATA {
-            time_boot_ms: ms,
-            z: -5.0,
-            ..Default::default()
-        }));
-    }
-    let mut actuator = [0.0f32; 32];
-    actuator[..4].fill(0.45);
-    out.push(MavMessage::ACTUATOR_OUTPUT_STATUS(
-        dialect::ACTUATOR_OUTPUT_STATUS_DATA {
-            time_usec: u64::from(ms) * 1000,
-            active: 4,
-            actuator,
-        },
-    ));
-    if ms.is_multiple_of(100) {
-        out.push(MavMessage::HEARTBEAT(dialect::HEARTBEAT_DATA {
-            mavtype: dialect::MavType::MAV_TYPE_QUADROTOR,
-            autopilot: dialect::MavAutopilot::MAV_AUTOPILOT_PX4,
-            base_mode: dialect::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED,
-            system_status: dialect::MavState::MAV_STATE_ACTIVE,
-            mavlink_version: 3,
-            custom_mode: 0,
-        }));
-        out.push(MavMessage::EXTENDED_SYS_STATE(dialect::EXTENDED_SYS_STATE_DATA {
-            vtol_state: dialect::MavVtolState::MAV_VTOL_STATE_UNDEFINED,
-            landed_state: dialect::MavLandedState::MAV_LANDED_STATE_IN_AIR,
-        }));
-    }
-    out
 }
 
 /// Overrides the autopilot got while it played `steps` 10 ms steps; `position(step)`
@@ -834,6 +681,7 @@ fn a_daemon_stalled_longer_than_the_link_timeout_does_not_call_the_link_lost() {
                 mav,
                 core,
                 Box::new(propguard::actuator::SetActuatorControlTarget),
+                None,
                 loop_config(),
                 None,
                 None,

@@ -440,11 +440,12 @@ fn target_daemon_loop(cases: u32, random: bool) -> Outcome {
             engagement_file: None,
             motor_curve: None,
             record_all_topics: false,
+            px4_bridge: None,
         };
         let report = rt().block_on(async {
             tokio::time::timeout(
                 Duration::from_secs(15),
-                run_loop(mav, core, backend, config, None, None, done),
+                run_loop(mav, core, backend, None, config, None, None, done),
             )
             .await
         });

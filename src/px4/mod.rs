@@ -11,10 +11,14 @@
 //! - [`setup`]: refuses a PX4 whose own failsafes would fight a takeover
 //!   (flight termination on tilt, its motor-failure failsafe).
 //!
-//! Not built yet: the transport to the bridge (a DDS participant beside the
-//! Micro XRCE-DDS Agent), and its wiring into the session; the daemon still
-//! flies PX4 with `--engage never`.
+//! - [`edge`]: what the daemon must read from a PX4 before it may take it
+//!   over, and the takeover tick by tick (the session's PX4 actuator edge).
+//! - [`cdr`], [`bridge`]: the messages' bytes and the DDS participant that
+//!   publishes them beside the Micro XRCE-DDS Agent (`px4-dds` feature).
 
+pub mod bridge;
+pub mod cdr;
+pub mod edge;
 pub mod motor_map;
 pub mod msgs;
 pub mod offboard;

@@ -400,30 +400,48 @@ struct Rollout {
 }
 
 /// `warm`'s network and normalization with an input of `history_steps`
-/// past steps: unchanged if it already has them; from a layout-v1 policy,
-/// the past's weights are zero (the same actions as `warm`) and its
-/// normalization is the present's (rates as the v1 rates, actions around
-/// 0 with the spread of a hover's corrections).
+/// past steps, at least as many as `warm` has: unchanged if it already has
+/// them; else the older steps' weights are zero (the same actions as
+/// `warm`) and their normalization is that of `warm`'s newest past step,
+/// or for a layout-v1 policy the present's (rates as the v1 rates,
+/// actions around 0 with the spread of a hover's corrections).
 fn with_history(warm: &crate::onnx::PolicyFile, history_steps: usize, k: usize) -> (Mlp, Vec<f32>, Vec<f32>) {
-    if warm.history_steps() == history_steps {
+    let warm_history = warm.history_steps();
+    if warm_history == history_steps {
         return (warm.mlp.clone(), warm.obs_mean.clone(), warm.obs_std.clone());
     }
-    let inputs = input_len(history_steps, k);
+    let (warm_inputs, inputs) = (input_len(warm_history, k), input_len(history_steps, k));
     let (mut mean, mut std) = (warm.obs_mean.clone(), warm.obs_std.clone());
-    for _ in 0..history_steps {
-        mean.extend_from_slice(&warm.obs_mean[V1_ANGULAR_VELOCITY..V1_ANGULAR_VELOCITY + 3]);
-        std.extend_from_slice(&warm.obs_std[V1_ANGULAR_VELOCITY..V1_ANGULAR_VELOCITY + 3]);
-        mean.extend(std::iter::repeat_n(0.0, k));
-        std.extend(std::iter::repeat_n(0.3, k));
+    let (step_mean, step_std): (Vec<f32>, Vec<f32>) = if warm_history > 0 {
+        let step = LAYOUT_V1_LEN..LAYOUT_V1_LEN + 3 + k;
+        (warm.obs_mean[step.clone()].to_vec(), warm.obs_std[step].to_vec())
+    } else {
+        let rates = V1_ANGULAR_VELOCITY..V1_ANGULAR_VELOCITY + 3;
+        (
+            warm.obs_mean[rates.clone()]
+                .iter()
+                .copied()
+                .chain(std::iter::repeat_n(0.0, k))
+                .collect(),
+            warm.obs_std[rates]
+                .iter()
+                .copied()
+                .chain(std::iter::repeat_n(0.3, k))
+                .collect(),
+        )
+    };
+    for _ in warm_history..history_steps {
+        mean.extend_from_slice(&step_mean);
+        std.extend_from_slice(&step_std);
     }
     let mut sizes = warm.mlp.sizes.clone();
     sizes[0] = inputs;
     let (_, w_end) = warm.mlp.layer_offsets(0);
     let fan_out = warm.mlp.sizes[1];
-    let mut params = Vec::with_capacity(warm.mlp.params.len() + fan_out * (inputs - LAYOUT_V1_LEN));
-    for row in warm.mlp.params[..w_end].chunks(LAYOUT_V1_LEN) {
+    let mut params = Vec::with_capacity(warm.mlp.params.len() + fan_out * (inputs - warm_inputs));
+    for row in warm.mlp.params[..w_end].chunks(warm_inputs) {
         params.extend_from_slice(row);
-        params.extend(std::iter::repeat_n(0.0, inputs - LAYOUT_V1_LEN));
+        params.extend(std::iter::repeat_n(0.0, inputs - warm_inputs));
     }
     params.extend_from_slice(&warm.mlp.params[w_end..]);
     (Mlp { sizes, params }, mean, std)
@@ -487,8 +505,8 @@ impl Trainer {
             [warm_inputs, HIDDEN[0], HIDDEN[1], k]
         );
         anyhow::ensure!(
-            warm_history == config.history_steps || warm_history == 0,
-            "the warm-start policy has {warm_history} past steps in its input, not {}",
+            warm_history <= config.history_steps,
+            "the warm-start policy has {warm_history} past steps in its input, more than {}",
             config.history_steps
         );
         let warm_map = warm.action_map(airframe, health)?;
