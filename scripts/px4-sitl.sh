@@ -46,6 +46,19 @@ export ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-$(scripts/ort-path.sh)}
 OUT=${OUT:-$REPO/out/px4-sitl}
 AIRFRAME=${AIRFRAME:-$REPO/airframes/px4_sih_quadx.toml}
 DAEMON_ARGS=${DAEMON_ARGS:-}
+# AGENT (a MicroXRCEAgent binary): the takeover. The agent runs beside PX4
+# (UDP 8888), the daemon publishes on PX4's DDS bridge (a build with
+# --features px4-dds) and engages on a fault with CONTROLLER (default
+# model-based: no policy is trained for this vehicle yet).
+AGENT=${AGENT:-}
+CONTROLLER=${CONTROLLER:-model-based}
+ENGAGE_ARGS=(--engage never)
+if [[ -n $AGENT ]]; then
+  [[ -x $AGENT ]] || { echo "AGENT=$AGENT is not an executable MicroXRCEAgent" >&2; exit 2; }
+  ENGAGE_ARGS=(--engage on-fault --px4-bridge dds --controller "$CONTROLLER")
+  POST_S=${POST_S:-10}
+fi
+POST_S=${POST_S:-4}
 mkdir -p "$OUT"
 IDENTIFY_FILE=${IDENTIFY_FILE-$OUT/identified-model.json}
 IDENTIFY_ARGS=()
@@ -71,6 +84,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
 kind, motor, hover_s, tap_port, daemon_port, events_json = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]), sys.argv[6]
+post_s = float(sys.argv[7])
 t_wall0 = time.time()
 def log(*a):
     print(f"[{time.time() - t_wall0:6.1f}s]", *a, file=sys.stderr, flush=True)
@@ -140,7 +154,7 @@ class Tap(threading.Thread):
                 self.counts.setdefault(n, []).append(now)
                 if n == "ACTUATOR_OUTPUT_STATUS": self.outputs.append((m.time_usec / 1e6, list(m.actuator[:4]), m.active))
                 elif n == "SERVO_OUTPUT_RAW": self.servo.append((m.time_usec / 1e6, [m.servo1_raw, m.servo2_raw, m.servo3_raw, m.servo4_raw]))
-                elif n == "LOCAL_POSITION_NED": self.pos.append((m.time_boot_ms / 1e3, m.z, m.vz))
+                elif n == "LOCAL_POSITION_NED": self.pos.append((m.time_boot_ms / 1e3, m.z, m.vz, m.x, m.y))
                 elif n == "ATTITUDE_QUATERNION":
                     w, x, y, z = m.q1, m.q2, m.q3, m.q4
                     roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
@@ -236,7 +250,7 @@ if kind == "fail":
                 mavutil.mavlink.FAILURE_TYPE_OFF, motor, wait=True)
     log("inject ack", r)
     result.update(motor=motor, inject_ack=r, inject_sent_t_s=inject_t)
-    end = time.time() + 4
+    end = time.time() + post_s
     while time.time() < end: pump(0.2)
 else:
     command(mavutil.mavlink.MAV_CMD_NAV_LAND, wait=True)
@@ -266,9 +280,16 @@ if kind == "fail":
         if post:
             result["peak_roll_pitch_deg_0_5s"] = round(math.degrees(max(max(abs(a[1]), abs(a[2])) for a in post)), 1)
             result["peak_rate_deg_s_0_5s"] = round(math.degrees(max(max(abs(a[3]), abs(a[4])) for a in post)), 1)
-        ground = next((t for t, z, vz in pos if t > t0 and z > -0.15), None)
+        ground = next((t for t, z, vz, _, _ in pos if t > t0 and z > -0.15), None)
         result["ground_t_s"] = ground
         result["time_to_ground_s"] = round(ground - t0, 3) if ground else None
+        result["survived"] = ground is None
+        hold = [p for p in pos if t_hover0 <= p[0] <= inject_t]
+        if hold and ground is None:
+            hx, hy, hz = (sum(p[i] for p in hold) / len(hold) for i in (3, 4, 1))
+            after = [p for p in pos if p[0] >= t0 + 2.0]
+            if after:
+                result["max_error_after_recovery_m"] = round(max(math.dist((p[3], p[4], p[1]), (hx, hy, hz)) for p in after), 2)
 evs = {}
 for link, t, i in tap.events + gcs_events:
     evs.setdefault((t, i), {"t_s": t, "id": i, "name": event_names.get(i, event_names.get(i & 0xFFFFFF, None)), "links": []})["links"].append(link)
@@ -291,23 +312,31 @@ for run in "${RUNS[@]}"; do
   [[ $kind == fail ]] && tag="$i-fail$motor"
   # A fresh PX4 each run: its own working copy of the rootfs, no saved parameters.
   work="$TMP/px4-$i"; mkdir -p "$work"
+  if [[ -n $AGENT ]]; then
+    LD_LIBRARY_PATH="$(dirname "$AGENT")/../lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" \
+      "$AGENT" udp4 -p 8888 >"$OUT/$tag.agent.log" 2>&1 &
+    agent=$!; PIDS+=("$agent")
+  fi
   (cd "$work" && PX4_SIM_MODEL=sihsim_quadx PX4_SIMULATOR=sihsim exec "$PX4_BUILD/bin/px4" -d \
       -w "$work" "$PX4_BUILD/etc" >"$OUT/$tag.px4.log" 2>&1) &
   px4=$!; PIDS+=("$px4")
   sleep 3
-  "$PROPGUARD" run --connect udp:127.0.0.1:14541 --engage never --airframe "$AIRFRAME" \
+  "$PROPGUARD" run --connect udp:127.0.0.1:14541 "${ENGAGE_ARGS[@]}" --airframe "$AIRFRAME" \
       --log-format json "${IDENTIFY_ARGS[@]}" $DAEMON_ARGS >"$OUT/$tag.daemon.log" 2>&1 &
   dmn=$!; PIDS+=("$dmn")
   set +e
   "$PYTHON" "$TMP/mission.py" "$kind" "$motor" "$hover" 14540 14541 \
-      "$PX4_BUILD/events/*.json*" >"$OUT/$tag.mission.json" 2>"$OUT/$tag.mission.log"
+      "$PX4_BUILD/events/*.json*" "$POST_S" >"$OUT/$tag.mission.json" 2>"$OUT/$tag.mission.log"
   rc=$?
   set -e
-  kill "$dmn" "$px4" 2>/dev/null || true
+  kill "$dmn" "$px4" ${agent:-} 2>/dev/null || true
   wait "$dmn" 2>/dev/null || true; wait "$px4" 2>/dev/null || true
-  "$PYTHON" - "$OUT/$tag.mission.json" "$OUT/$tag.daemon.log" "$rc" "$run" <<'PY' | tee "$OUT/$tag.json"
-import json, sys
-mission, daemon_log, rc, run = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+  [[ -n ${agent:-} ]] && { wait "$agent" 2>/dev/null || true; }
+  ulg=$(find "$work" -name '*.ulg' -printf '%T@ %p\n' 2>/dev/null | sort -n | tail -1 | cut -d' ' -f2-)
+  [[ -n $ulg ]] && cp "$ulg" "$OUT/$tag.ulg"
+  "$PYTHON" - "$OUT/$tag.mission.json" "$OUT/$tag.daemon.log" "$rc" "$run" "$OUT/$tag.ulg" <<'PY' | tee "$OUT/$tag.json"
+import json, os, sys
+mission, daemon_log, rc, run, ulg = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4], sys.argv[5]
 try: r = json.load(open(mission))
 except Exception: r = {"error": "mission client failed", "rc": rc}
 r["run"] = run
@@ -335,6 +364,17 @@ if "hover_start_t_s" in r:
             r["detect_t_s"] = None
         fd = [e for e in r.get("px4_events", []) if e["t_s"] >= r["onset_t_s"] and e.get("name") and "failure_detector" in e["name"]]
         r["px4_failure_detector"] = ({"name": fd[0]["name"], "latency_ms": round((fd[0]["t_s"] - r["onset_t_s"]) * 1e3, 1)} if fd else None)
+        # The takeover in PX4's own log: when it entered offboard (nav_state 14)
+        # after the daemon named the fault.
+        if r.get("detect_t_s") is not None and os.path.exists(ulg):
+            try:
+                from pyulog import ULog
+                st = ULog(ulg, ["vehicle_status"]).get_dataset("vehicle_status").data
+                t_off = next((t / 1e6 for t, n in zip(st["timestamp"], st["nav_state"]) if n == 14 and t / 1e6 >= r["onset_t_s"]), None)
+                r["px4_offboard_t_s"] = t_off
+                r["takeover_latency_ms"] = round((t_off - r["detect_t_s"]) * 1e3, 1) if t_off is not None else None
+            except Exception as e:
+                r["ulog_error"] = str(e)
 print(json.dumps(r))
 PY
   runs_json+=("$OUT/$tag.json")

@@ -105,16 +105,22 @@ fn check_stream_period(path: &std::path::Path, dt_s: f64, stream_hz: f64) -> Res
 
 /// Build the decision core of `config`: loads and checks every model.
 pub fn build_supervisor(config: &Config) -> Result<Supervisor, RunError> {
-    let policies = match config.supervisor.engage {
+    let s = &config.supervisor;
+    let policies = match s.engage {
         // Detect-only: the motors are never commanded, no policy is needed.
         config::EngageMode::Never => policy::Policies::default(),
-        e => policy::load_policies(&config.models, &config.airframe, e == config::EngageMode::Always)?,
+        e => policy::load_policies(
+            &config.models,
+            &config.airframe,
+            e == config::EngageMode::Always,
+            // The model-based controller flies three and two motors itself.
+            s.controller == config::Controller::Ppo,
+        )?,
     };
     for policy in policies.iter() {
         let info = policy.info();
         check_stream_period(&info.path, info.dt_s, config.link.stream_hz)?;
     }
-    let s = &config.supervisor;
     let period_s = detector::RESIDUAL_PERIOD_S;
     let uses_residual = matches!(
         s.detector,
@@ -490,5 +496,20 @@ mod tests {
         );
         config.link.stream_hz = 100.0;
         assert!(build_supervisor(&config).is_ok());
+    }
+
+    #[test]
+    fn the_model_based_controller_engages_without_a_policy_of_another_airframe() {
+        // The shipped policies are `paper`'s; the model-based controller flies
+        // three and two motors of any airframe, so on a fault it needs none.
+        let airframe = concat!(env!("CARGO_MANIFEST_DIR"), "/airframes/px4_sih_quadx.toml");
+        let mut config = Config::for_airframe(airframe).expect("config");
+        config.models.dir = concat!(env!("CARGO_MANIFEST_DIR"), "/onnx").into();
+        config.supervisor.controller = config::Controller::ModelBased;
+        assert!(build_supervisor(&config).is_ok());
+        // The PPO controller would fly `paper`'s policy on it: refused (before
+        // any runtime is needed, or for the lack of one).
+        config.supervisor.controller = config::Controller::Ppo;
+        assert!(build_supervisor(&config).is_err());
     }
 }

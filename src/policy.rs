@@ -276,15 +276,23 @@ impl PolicyModel for OnnxPolicy {
     }
 }
 
-/// Load the policies of `models`: the 3-motor one is required, the 4-motor
-/// one when `need_four` (engage `always`), the 2-motor one if present.
+/// Load the policies of `models`: the 4-motor one when `need_four` (engage
+/// `always`), else if present; with `fly_three_and_two` (the PPO
+/// controller) the 3-motor one, required, and the 2-motor one if present.
 pub fn load_policies(
     models: &crate::config::ModelsConfig,
     airframe: &Airframe,
     need_four: bool,
+    fly_three_and_two: bool,
 ) -> Result<Policies, ModelError> {
+    if !need_four && !fly_three_and_two {
+        return Ok(Policies::default());
+    }
     init_runtime(models.ort_lib.as_deref())?;
     let load = |motors: usize, required: bool| -> Result<Option<Box<dyn PolicyModel>>, ModelError> {
+        if motors < 4 && !fly_three_and_two {
+            return Ok(None);
+        }
         let path = models.policy_path(motors);
         if !required && !path.exists() {
             tracing::warn!(path = %path.display(), motors, "no policy file: this case is not served");

@@ -353,7 +353,24 @@ impl Session {
             }
             MavMessage::HEARTBEAT(d) if self.autopilot_known == Some(Autopilot::Px4) => {
                 if let Some(edge) = self.px4.as_mut() {
+                    let was = edge.px4_in_offboard();
                     edge.on_heartbeat(d.custom_mode);
+                    if edge.px4_in_offboard() != was {
+                        let t_s = self.report.last_t.as_secs_f64();
+                        match edge.px4_in_offboard() {
+                            true => tracing::info!(
+                                event = "px4_offboard",
+                                t_s,
+                                "PX4 in offboard mode: the daemon flies its motors"
+                            ),
+                            false => tracing::warn!(
+                                event = "px4_offboard_left",
+                                t_s,
+                                main_mode = (d.custom_mode >> 16) & 0xFF,
+                                "PX4 left offboard mode"
+                            ),
+                        }
+                    }
                 }
             }
             MavMessage::PARAM_VALUE(d) if self.autopilot_known == Some(Autopilot::Px4) => {

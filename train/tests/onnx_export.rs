@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use propguard_core::control::AttitudeError;
 use propguard_core::motors::{Motor, MotorHealth};
+use propguard_core::observation::input_len;
 use propguard_core::Airframe;
 use propguard_train::onnx::{policy_metadata, policy_model, to_bytes, PolicyFile};
 use propguard_train::ppo::{Agent, PpoConfig, Trainer};
@@ -165,6 +166,25 @@ fn a_warm_start_from_an_exported_policy_flies_that_policy_and_goes_on_training()
     if warm.history_steps() > 0 {
         let err = Trainer::warm_start(&airframe, health, PpoConfig::default(), 3, &warm).unwrap_err();
         assert!(err.to_string().contains("past steps"), "{err}");
+        // It starts one with a longer memory, which acts as it did whatever the older steps.
+        let (short, long) = (warm.history_steps(), warm.history_steps() + 2);
+        let longer = PpoConfig {
+            history_steps: long,
+            ..small_config(1)
+        };
+        let t = Trainer::warm_start(&airframe, health, longer, 3, &warm).unwrap();
+        let (w_short, w_long) = (input_len(short, 3), input_len(long, 3));
+        assert_eq!(t.agent.policy.sizes[0], w_long);
+        let older = random_observations(32, w_long - w_short, 5);
+        let input: Vec<f32> = obs
+            .chunks(w_short)
+            .zip(older.chunks(w_long - w_short))
+            .flat_map(|(a, b)| a.iter().chain(b).copied())
+            .collect();
+        assert!(
+            worst(&t.agent.act(&input), &want) < 1e-4,
+            "acts as the shorter memory did"
+        );
     }
 
     // A warm start goes on flying the inner loop its model was trained with.
