@@ -49,7 +49,9 @@ DAEMON_ARGS=${DAEMON_ARGS:-}
 # AGENT (a MicroXRCEAgent binary): the takeover. The agent runs beside PX4
 # (UDP 8888), the daemon publishes on PX4's DDS bridge (a build with
 # --features px4-dds) and engages on a fault with CONTROLLER (default
-# model-based: no policy is trained for this vehicle yet).
+# model-based: no policy is trained for this vehicle yet). KILL_DAEMON_S:
+# kill -9 the daemon that many seconds after the loss (PX4's offboard-loss
+# failsafe then takes over; the report says after how long).
 AGENT=${AGENT:-}
 CONTROLLER=${CONTROLLER:-model-based}
 ENGAGE_ARGS=(--engage never)
@@ -250,8 +252,14 @@ if kind == "fail":
                 mavutil.mavlink.FAILURE_TYPE_OFF, motor, wait=True)
     log("inject ack", r)
     result.update(motor=motor, inject_ack=r, inject_sent_t_s=inject_t)
+    kill_s = float(os.environ.get("KILL_DAEMON_S") or "nan")
     end = time.time() + post_s
-    while time.time() < end: pump(0.2)
+    while time.time() < end:
+        pump(0.2)
+        if math.isfinite(kill_s) and time.time() >= end - post_s + kill_s and "daemon_killed_t_s" not in result:
+            os.kill(int(os.environ["DAEMON_PID"]), 9)   # the daemon dies while engaged
+            result["daemon_killed_t_s"] = state["t_boot"]
+            log("daemon killed")
 else:
     command(mavutil.mavlink.MAV_CMD_NAV_LAND, wait=True)
     end = time.time() + 12
@@ -325,7 +333,7 @@ for run in "${RUNS[@]}"; do
       --log-format json "${IDENTIFY_ARGS[@]}" $DAEMON_ARGS >"$OUT/$tag.daemon.log" 2>&1 &
   dmn=$!; PIDS+=("$dmn")
   set +e
-  "$PYTHON" "$TMP/mission.py" "$kind" "$motor" "$hover" 14540 14541 \
+  DAEMON_PID=$dmn "$PYTHON" "$TMP/mission.py" "$kind" "$motor" "$hover" 14540 14541 \
       "$PX4_BUILD/events/*.json*" "$POST_S" >"$OUT/$tag.mission.json" 2>"$OUT/$tag.mission.log"
   rc=$?
   set -e
@@ -373,6 +381,12 @@ if "hover_start_t_s" in r:
                 t_off = next((t / 1e6 for t, n in zip(st["timestamp"], st["nav_state"]) if n == 14 and t / 1e6 >= r["onset_t_s"]), None)
                 r["px4_offboard_t_s"] = t_off
                 r["takeover_latency_ms"] = round((t_off - r["detect_t_s"]) * 1e3, 1) if t_off is not None else None
+                if r.get("daemon_killed_t_s") is not None:
+                    # PX4's offboard-loss failsafe: when it left offboard after the daemon died.
+                    k = r["daemon_killed_t_s"]
+                    t_left = next((t / 1e6 for t, n in zip(st["timestamp"], st["nav_state"]) if n != 14 and t / 1e6 >= k), None)
+                    r["px4_left_offboard_t_s"] = t_left
+                    r["offboard_loss_failsafe_s"] = round(t_left - k, 3) if t_left is not None else None
             except Exception as e:
                 r["ulog_error"] = str(e)
 print(json.dumps(r))
