@@ -218,22 +218,16 @@ async fn play(ap: &RawAutopilot, steps: u32, position: impl Fn(u32) -> bool) -> 
         sequence: 0,
     };
     let mut overrides_at = Vec::new();
-    let mut buf = vec![0u8; 2048];
     let start = tokio::time::Instant::now();
     for step in 0..steps {
         let ms = 10 * (step + 1);
-        for m in hover_step(ms, position(step)) {
-            ap.send(&frame(AUTOPILOT, &m, None)).await;
-        }
         // A stranger's takeover attempt and line noise: both must be ignored.
         ap.send(&frame(stranger, &protocol::heartbeat(false), None)).await;
         ap.send(&[0xfd, 0x09, 0x00, 0x00, 0x00, 0x01, 0x01, 0x1e]).await;
         let next = start + Duration::from_millis(u64::from(ms));
-        while let Ok(Ok(n)) = tokio::time::timeout_at(next, ap.socket.recv(&mut buf)).await {
-            for (_, m) in decode_all(&buf[..n], None) {
-                if matches!(m, MavMessage::SET_ACTUATOR_CONTROL_TARGET(_)) {
-                    overrides_at.push(step);
-                }
+        for m in ap.step(&hover_step(ms, position(step)), next).await {
+            if matches!(m, MavMessage::SET_ACTUATOR_CONTROL_TARGET(_)) {
+                overrides_at.push(step);
             }
         }
     }
@@ -308,7 +302,6 @@ fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_p
         let mut asked_params = std::collections::BTreeSet::new();
         let mut intervals = std::collections::BTreeMap::new();
         let mut pwm_commands: Vec<[f32; 4]> = Vec::new();
-        let mut buf = vec![0u8; 2048];
         let start = tokio::time::Instant::now();
         for step in 0..300u32 {
             let ms = 10 * (step + 1);
@@ -342,34 +335,29 @@ fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_p
                     custom_mode: 4,
                 }));
             }
-            for m in out {
-                ap.send(&frame(AUTOPILOT, &m, None)).await;
-            }
             let next = start + Duration::from_millis(u64::from(ms));
-            while let Ok(Ok(n)) = tokio::time::timeout_at(next, ap.socket.recv(&mut buf)).await {
-                for (_, m) in decode_all(&buf[..n], None) {
-                    match m {
-                        MavMessage::PARAM_REQUEST_READ(d) => {
-                            let name = d.param_id.to_str().unwrap().trim_end_matches('\0').to_string();
-                            let (_, v) = *params.iter().find(|(k, _)| *k == name).expect("a known parameter");
-                            asked_params.insert(name.clone());
-                            let answer = MavMessage::PARAM_VALUE(dialect::PARAM_VALUE_DATA {
-                                param_value: v,
-                                param_count: 1000,
-                                param_index: 0,
-                                param_id: name.as_str().into(),
-                                param_type: dialect::MavParamType::MAV_PARAM_TYPE_REAL32,
-                            });
-                            ap.send(&frame(AUTOPILOT, &answer, None)).await;
-                        }
-                        MavMessage::COMMAND_LONG(d) if d.command == dialect::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
-                            intervals.insert(d.param1 as u32, d.param2);
-                        }
-                        MavMessage::SET_ACTUATOR_CONTROL_TARGET(d) => {
-                            pwm_commands.push(d.controls[..4].try_into().unwrap());
-                        }
-                        _ => {}
+            for m in ap.step(&out, next).await {
+                match m {
+                    MavMessage::PARAM_REQUEST_READ(d) => {
+                        let name = d.param_id.to_str().unwrap().trim_end_matches('\0').to_string();
+                        let (_, v) = *params.iter().find(|(k, _)| *k == name).expect("a known parameter");
+                        asked_params.insert(name.clone());
+                        let answer = MavMessage::PARAM_VALUE(dialect::PARAM_VALUE_DATA {
+                            param_value: v,
+                            param_count: 1000,
+                            param_index: 0,
+                            param_id: name.as_str().into(),
+                            param_type: dialect::MavParamType::MAV_PARAM_TYPE_REAL32,
+                        });
+                        ap.send(&frame(AUTOPILOT, &answer, None)).await;
                     }
+                    MavMessage::COMMAND_LONG(d) if d.command == dialect::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => {
+                        intervals.insert(d.param1 as u32, d.param2);
+                    }
+                    MavMessage::SET_ACTUATOR_CONTROL_TARGET(d) => {
+                        pwm_commands.push(d.controls[..4].try_into().unwrap());
+                    }
+                    _ => {}
                 }
             }
         }
@@ -722,7 +710,6 @@ fn stream_requests_are_repeated_while_no_attitude_arrives() {
         let (token, handle) = spawn_loop(ap.addr(), stand_in_core(EngageMode::OnFault), None, None);
         ap.accept().await;
         let mut asked_at = Vec::new();
-        let mut buf = vec![0u8; 2048];
         let start = tokio::time::Instant::now();
         for step in 0..600u32 {
             let ms = 10 * (step + 1);
@@ -731,18 +718,13 @@ fn stream_requests_are_repeated_while_no_attitude_arrives() {
             if step < 300 {
                 out.retain(|m| matches!(m, MavMessage::HEARTBEAT(_)));
             }
-            for m in out {
-                ap.send(&frame(AUTOPILOT, &m, None)).await;
-            }
             let next = start + Duration::from_millis(u64::from(ms));
-            while let Ok(Ok(n)) = tokio::time::timeout_at(next, ap.socket.recv(&mut buf)).await {
-                for (_, m) in decode_all(&buf[..n], None) {
-                    if let MavMessage::COMMAND_LONG(d) = m {
-                        if d.command == dialect::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL
-                            && d.param1 as u32 == dialect::ATTITUDE_QUATERNION_DATA::ID
-                        {
-                            asked_at.push(step);
-                        }
+            for m in ap.step(&out, next).await {
+                if let MavMessage::COMMAND_LONG(d) = m {
+                    if d.command == dialect::MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL
+                        && d.param1 as u32 == dialect::ATTITUDE_QUATERNION_DATA::ID
+                    {
+                        asked_at.push(step);
                     }
                 }
             }

@@ -20,7 +20,7 @@ use propguard::px4::bridge::Px4Bridge;
 use propguard::px4::edge::PARAMS;
 use propguard::px4::offboard::ToPx4;
 use propguard_core::supervisor::Event;
-use scripted::{decode_all, frame, hover_step, rt, stand_in_core, RawAutopilot, AUTOPILOT};
+use scripted::{frame, hover_step, rt, stand_in_core, RawAutopilot, AUTOPILOT};
 use tokio_util::sync::CancellationToken;
 
 /// The DDS participant's place: keeps what it was asked to publish.
@@ -133,7 +133,6 @@ async fn fly(steps: u32, fight: bool) -> Flight {
         mavlink_overrides: 0,
     };
     let mut main_mode = 3; // POSCTL
-    let mut buf = vec![0u8; 2048];
     let start = tokio::time::Instant::now();
     for step in 0..30 + steps {
         let ms = 10 * (step + 1);
@@ -148,21 +147,16 @@ async fn fly(steps: u32, fight: bool) -> Flight {
                 m => m,
             }));
         }
-        for m in out {
-            ap.send(&frame(AUTOPILOT, &m, None)).await;
-        }
         let next = start + Duration::from_millis(u64::from(ms));
-        while let Ok(Ok(n)) = tokio::time::timeout_at(next, ap.socket.recv(&mut buf)).await {
-            for (_, m) in decode_all(&buf[..n], None) {
-                match m {
-                    MavMessage::PARAM_REQUEST_READ(d) => {
-                        let name = d.param_id.to_str().unwrap().trim_end_matches('\0').to_string();
-                        ap.send(&frame(AUTOPILOT, &param_value(&name, fight), None)).await;
-                        f.asked.insert(name);
-                    }
-                    MavMessage::SET_ACTUATOR_CONTROL_TARGET(_) => f.mavlink_overrides += 1,
-                    _ => {}
+        for m in ap.step(&out, next).await {
+            match m {
+                MavMessage::PARAM_REQUEST_READ(d) => {
+                    let name = d.param_id.to_str().unwrap().trim_end_matches('\0').to_string();
+                    ap.send(&frame(AUTOPILOT, &param_value(&name, fight), None)).await;
+                    f.asked.insert(name);
                 }
+                MavMessage::SET_ACTUATOR_CONTROL_TARGET(_) => f.mavlink_overrides += 1,
+                _ => {}
             }
         }
         let published = recorder.0.lock().unwrap();

@@ -75,6 +75,20 @@ impl RawAutopilot {
     pub async fn send(&self, bytes: &[u8]) {
         self.socket.send(bytes).await.unwrap();
     }
+
+    /// One step of the script: send `messages` as the autopilot, then hear
+    /// the daemon until `until`; what it sent, decoded.
+    pub async fn step(&self, messages: &[MavMessage], until: tokio::time::Instant) -> Vec<MavMessage> {
+        for m in messages {
+            self.send(&frame(AUTOPILOT, m, None)).await;
+        }
+        let mut heard = Vec::new();
+        let mut buf = vec![0u8; 2048];
+        while let Ok(Ok(n)) = tokio::time::timeout_at(until, self.socket.recv(&mut buf)).await {
+            heard.extend(decode_all(&buf[..n], None).into_iter().map(|(_, m)| m));
+        }
+        heard
+    }
 }
 
 /// Always the same action.
