@@ -17,10 +17,10 @@
 #   SEED=N           seed of random:N (default 1); HOVER_MIN/HOVER_MAX (5/20 s).
 #   PROPGUARD        the daemon (default target/release/propguard).
 #   CONFIG           a TOML file for the daemon (--config), optional.
-#   DAEMON_ARGS      extra daemon flags (word-split; default "--engage never",
-#                    detect only, because no recovery policy is trained for
-#                    ardupilot_quadx yet: the daemon refuses the `paper` ones).
-#                    For recovery: DAEMON_ARGS="--engage on-fault --models DIR".
+#   DAEMON_ARGS      extra daemon flags (word-split; default "--engage on-fault
+#                    --models onnx/ardupilot_quadx": recovery with the policy
+#                    trained for ardupilot_quadx, README's flags). Detect only:
+#                    DAEMON_ARGS="--engage never".
 #   AIRFRAME         daemon airframe (preset or TOML; default
 #                    airframes/ardupilot_quadx.toml; empty: the CONFIG file's).
 #   AUTOPILOT        daemon --autopilot (default ardupilot; empty: none given).
@@ -66,7 +66,7 @@ PYTHON=${PYTHON:-$REPO/target/pyenv/bin/python}
 "$PYTHON" -c 'import pymavlink' || { echo "$PYTHON has no pymavlink" >&2; exit 2; }
 OUT=$(realpath -m "${OUT:-$REPO/out/ardupilot-sitl}")  # absolute: the runs work in other folders
 IDENTIFY_FILE=${IDENTIFY_FILE-$OUT/identified-model.json}
-DAEMON_ARGS=${DAEMON_ARGS-"--engage never"}
+DAEMON_ARGS=${DAEMON_ARGS-"--engage on-fault --models onnx/ardupilot_quadx"}
 CONFIG=${CONFIG:-}
 AIRFRAME=${AIRFRAME-$REPO/airframes/ardupilot_quadx.toml}
 AUTOPILOT=${AUTOPILOT-ardupilot}

@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
-# PropGuard against PX4 SITL with the SIH simulator (quadrotor X), detect-only.
+# PropGuard against PX4 SITL with the SIH simulator (quadrotor X).
 #
 # PX4 >= 1.14 takes no actuator override from a companion over MAVLink (its
-# direct motor control is the DDS bridge), so on PX4 the daemon can only
-# detect and alert: it runs with --engage never (no policy loaded, no motor
-# command sent). It reads PX4's ACTUATOR_OUTPUT_STATUS in PWM (units told
-# apart by range) and names a motor PX4 reports stopped (below PWM min).
+# direct motor control is the DDS bridge). Without AGENT the daemon detects
+# and alerts only (--engage never, no motor command sent); with AGENT it
+# takes the motors over through the Micro XRCE-DDS Agent (docs/px4.md). It
+# reads PX4's ACTUATOR_OUTPUT_STATUS in PWM (units told apart by range) and
+# names a motor PX4 reports stopped (below PWM min).
 #
 # Usage:
 #   PX4_DIR=/path/to/PX4-Autopilot scripts/px4-sitl.sh [RUN ...]
 #     RUN = healthy[:HOVER_S]           take off to 5 m, hover, land by disarm
 #         | fail:MOTOR[:HOVER_S]        take off, hover, MAV_CMD_INJECT_FAILURE motor off
+#         | random:N                    N failures at random motors after a random
+#                                       hover (HOVER_MIN..HOVER_MAX s, 5..20), from SEED (1)
 #     default: healthy:60 fail:1:20 fail:2:20 fail:3:20 fail:4:20
 # Needs: a built PX4 ($PX4_DIR/build/px4_sitl_default/bin/px4, see
 # ../shared/REAL-AUTOPILOTS.md), the release daemon (PROPGUARD, default
@@ -23,7 +26,10 @@
 # daemon's identified residual model, kept across the runs like on one
 # vehicle: delete it to start from the airframe's nominal model.
 #
-# Wiring (all loopback):
+# Wiring (the daemon, the tap and the mission on loopback; PX4 SITL itself
+# binds its MAVLink ports 14580, 18570, 14280, 13030 and 19450 on every
+# interface, and the Agent its UDP 8888: run it on a machine whose network
+# you trust, or firewall those ports):
 #   PX4 onboard link  udp 14580 (listens) -> 14540  <-> tap (this script's
 #   Python, counts what PX4 streams)  127.0.0.1:14541 <-> daemon
 #   (--connect udp:127.0.0.1:14541); PX4 latches onto the first peer that
@@ -65,7 +71,24 @@ mkdir -p "$OUT"
 IDENTIFY_FILE=${IDENTIFY_FILE-$OUT/identified-model.json}
 IDENTIFY_ARGS=()
 [[ -n $IDENTIFY_FILE ]] && IDENTIFY_ARGS=(--identify-file "$IDENTIFY_FILE")
-RUNS=("$@")
+SEED=${SEED:-1} HOVER_MIN=${HOVER_MIN:-5} HOVER_MAX=${HOVER_MAX:-20}
+# Expand random:N into fail:MOTOR:HOVER_S runs (deterministic for a SEED).
+RUNS=()
+for run in "$@"; do
+  if [[ $run == random:* ]]; then
+    mapfile -t more < <("$PYTHON" - "${run#random:}" "$SEED" "$HOVER_MIN" "$HOVER_MAX" <<'PY'
+import random, sys
+n, seed, lo, hi = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
+rng = random.Random(seed)
+for _ in range(n):
+    print(f"fail:{rng.randint(1, 4)}:{rng.uniform(lo, hi):.1f}")
+PY
+)
+    RUNS+=("${more[@]}")
+  else
+    RUNS+=("$run")
+  fi
+done
 [[ ${#RUNS[@]} -gt 0 ]] || RUNS=(healthy:60 fail:1:20 fail:2:20 fail:3:20 fail:4:20)
 
 TMP=$(mktemp -d)
