@@ -108,12 +108,31 @@ fn exported_policy_equals_the_trainers_network() {
 fn committed_policies_parse_and_leave_references_for_onnx_runtime() {
     let onnx_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../onnx");
     let dir = check_dir();
+    // onnx/policy_*.onnx and the per-airframe folders' (onnx/<airframe>/policy_*.onnx).
+    let mut paths = Vec::new();
     for entry in std::fs::read_dir(&onnx_dir).unwrap() {
         let path = entry.unwrap().path();
-        let name = path.file_stem().unwrap().to_string_lossy().to_string();
-        if !name.starts_with("policy_") || path.extension().is_none_or(|e| e != "onnx") {
+        match path.is_dir() {
+            true => paths.extend(std::fs::read_dir(&path).unwrap().map(|e| e.unwrap().path())),
+            false => paths.push(path),
+        }
+    }
+    for path in paths {
+        let stem = path.file_stem().unwrap().to_string_lossy().to_string();
+        if !stem.starts_with("policy_") || path.extension().is_none_or(|e| e != "onnx") {
             continue;
         }
+        let folder = path
+            .parent()
+            .unwrap()
+            .file_name()
+            .unwrap()
+            .to_string_lossy()
+            .to_string();
+        let name = match folder.as_str() {
+            "onnx" => stem,
+            airframe => format!("{airframe}_{stem}"),
+        };
         let file = PolicyFile::read(&path).unwrap();
         assert_eq!(file.meta("kind"), Some("policy"), "{name}");
         let motors: usize = file.meta("motors").unwrap().parse().unwrap();
