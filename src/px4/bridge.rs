@@ -118,9 +118,11 @@ mod dds {
 
     /// The DDS participant that publishes to PX4's bridge.
     pub struct Dds {
+        // Declared first, so dropped first: a writer outliving its
+        // participant cannot unregister (rustdds warns at every exit).
+        writers: Vec<DataWriter<Body, AsEncoded>>,
         // Kept alive: the writers' participant (its discovery threads).
         _participant: DomainParticipant,
-        writers: Vec<DataWriter<Body, AsEncoded>>,
     }
 
     impl std::fmt::Debug for Dds {
@@ -154,8 +156,8 @@ mod dds {
                 writers.push(publisher.create_datawriter_no_key(&t, None).map_err(other)?);
             }
             Ok(Dds {
-                _participant: participant,
                 writers,
+                _participant: participant,
             })
         }
     }
