@@ -133,13 +133,14 @@ pub struct ModelUncertainty {
 impl ModelUncertainty {
     /// For the envelope of DESIGN.md (motors ±5 %, centre of mass ≤ 1 cm,
     /// inertia ±25 %, lag 20–60 ms and latency 0–20 ms): chosen with `eval
-    /// system --uncertainty` on calibration seed 8001 for no false verdict
-    /// at the least latency (docs/envelope.md); the motor term is below the
-    /// mismatch because the debounce already tolerates a steady bias.
+    /// system --uncertainty` on calibration seed 8001 (20 h on four motors)
+    /// for no false verdict at the least latency (docs/envelope.md); the
+    /// motor term is below the mismatch because the debounce already
+    /// tolerates a steady bias.
     pub const ENVELOPE: ModelUncertainty = ModelUncertainty {
-        motor_relative: 0.03,
+        motor_relative: 0.045,
         inertia_relative: 0.35,
-        timing_s: 0.02,
+        timing_s: 0.03,
     };
 
     /// Check the numbers.
