@@ -15,6 +15,8 @@ echo "== cargo fmt --check"
 cargo fmt --all -- --check
 echo "== cargo clippy -D warnings"
 cargo clippy --workspace --all-targets -- -D warnings
+echo "== cargo clippy --features px4-dds (PX4's DDS participant)"
+cargo clippy -p propguard --lib --features px4-dds -- -D warnings
 echo "== Python environment (pymavlink, onnxruntime)"
 scripts/python-env.sh --tests-only >/dev/null
 ORT_DYLIB_PATH=$(scripts/ort-path.sh)
