@@ -1,13 +1,17 @@
-//! PropGuard against PX4 SITL (SIH quadrotor X), detect-only: runs
-//! `scripts/px4-sitl.sh` with one healthy hover and one injected motor
-//! failure when `PX4_DIR` names a PX4 tree with `build/px4_sitl_default`
-//! built (see ../shared/REAL-AUTOPILOTS.md); skipped, with a message, when it
-//! does not, so that CI on a bare machine stays green.
+//! PropGuard against PX4 SITL (SIH quadrotor X): runs `scripts/px4-sitl.sh`
+//! when `PX4_DIR` names a PX4 tree with `build/px4_sitl_default` built
+//! (docs/px4.md); skipped, with a message, when it does not, so that CI on a
+//! bare machine stays green.
 //!
-//! It checks that both flights ran, PX4 streamed the three messages the
-//! daemon asks for, the injected failure was named (the right motor, within
-//! 0.5 s of PX4's first stopped report) and the healthy hover raised no
-//! alarm. Measured numbers: docs/px4.md.
+//! Detect-only: one healthy hover and one injected motor failure; both
+//! flights ran, PX4 streamed the three messages the daemon asks for, the
+//! failure was named (the right motor, within 0.5 s of PX4's first stopped
+//! report) and the healthy hover raised no alarm.
+//!
+//! The takeover (`AGENT` = a MicroXRCEAgent, a `--features px4-dds` build):
+//! one failure with the daemon engaged through the DDS bridge; named right,
+//! no second verdict, PX4 in offboard soon after the verdict (its own log).
+//! Measured numbers: docs/px4.md.
 
 use std::path::Path;
 use std::process::Command;
@@ -65,5 +69,61 @@ fn px4_sih_detect_only() {
     assert!(
         latency_ms < 500.0,
         "named {latency_ms} ms after the stop: {summary}"
+    );
+}
+
+#[test]
+fn px4_sih_takeover_through_the_dds_bridge() {
+    let (Some(px4), Some(agent)) = (std::env::var_os("PX4_DIR"), std::env::var_os("AGENT")) else {
+        eprintln!("skipped: PX4_DIR or AGENT (a MicroXRCEAgent binary) is not set");
+        return;
+    };
+    if !cfg!(feature = "px4-dds") {
+        eprintln!("skipped: the daemon has no DDS bridge (cargo test --features px4-dds)");
+        return;
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::env::temp_dir().join(format!("propguard-px4-takeover-{}", std::process::id()));
+    let run = Command::new(root.join("scripts/px4-sitl.sh"))
+        .arg("fail:1:10")
+        .env("PX4_DIR", &px4)
+        .env("AGENT", &agent)
+        .env("OUT", &out)
+        .env("CONTROLLER", "ppo")
+        .env(
+            "DAEMON_ARGS",
+            format!("--models {}", root.join("onnx/px4_sih_quadx").display()),
+        )
+        .env("IDENTIFY_FILE", "")
+        .env("PROPGUARD", env!("CARGO_BIN_EXE_propguard"))
+        .output()
+        .expect("run scripts/px4-sitl.sh");
+    let stdout = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "px4-sitl.sh failed: {}\n{stdout}",
+        run.status
+    );
+    let flight: serde_json::Value = stdout
+        .lines()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .expect("one flight's line");
+    eprintln!("flight: {flight}");
+    assert_eq!(flight["detect_correct_motor"], true, "{flight}");
+    assert_eq!(
+        flight["false_alarms"].as_array().map(Vec::len),
+        Some(0),
+        "{flight}"
+    );
+    assert_eq!(
+        flight["daemon_faults"].as_array().map(Vec::len),
+        Some(1),
+        "a second verdict: {flight}"
+    );
+    // 32–48 ms measured; the bound leaves room for a loaded machine.
+    let takeover_ms = flight["takeover_latency_ms"].as_f64().unwrap_or(f64::INFINITY);
+    assert!(
+        takeover_ms < 100.0,
+        "PX4 in offboard {takeover_ms} ms after the verdict: {flight}"
     );
 }
