@@ -104,10 +104,6 @@ pub struct LoopConfig {
     pub motor_curve: Option<crate::autopilot::MotorCurve>,
     /// Record telemetry samples and motor commands too (an MCAP record).
     pub record_all_topics: bool,
-    /// PX4's motors go through its DDS bridge (`px4.bridge = "dds"`), sent
-    /// as this (system, component): the session takes a PX4 over in
-    /// offboard mode ([`crate::px4::edge`]).
-    pub px4_bridge: Option<(u8, u16)>,
 }
 
 impl LoopConfig {
@@ -124,14 +120,14 @@ impl LoopConfig {
             engagement_file: None,
             motor_curve: None,
             record_all_topics: false,
-            px4_bridge: None,
         }
     }
 }
 
 /// Run the loop until `shutdown`: the [`Session`] decides, this loop moves
 /// bytes and timers.
-/// `px4` is PX4's DDS bridge, when `config.px4_bridge` asks for one.
+/// With `px4`, PX4's DDS bridge, the session takes a PX4 over through it
+/// ([`Session::with_px4`]).
 #[allow(clippy::too_many_arguments)]
 pub async fn run_loop<T: Transport>(
     link: MavLink<T>,
@@ -147,6 +143,10 @@ pub async fn run_loop<T: Transport>(
     let model_file = config.model_file.clone();
     let engagement_file = config.engagement_file.clone();
     let mut session = Session::new(core, actuator, config, link.autopilot(), watchdog, Instant::now());
+    if px4.is_some() {
+        let (system, component) = link.ours();
+        session = session.with_px4((system, u16::from(component)));
+    }
     let mut io = Io {
         link,
         record,
@@ -234,23 +234,21 @@ impl<T: Transport> Io<T> {
                         }
                     }
                 }
-                Output::Px4(m) => match self.px4.as_mut().map(|b| b.send(&m)) {
-                    Some(Ok(())) => {
-                        if matches!(m, ToPx4::Motors(_)) {
-                            self.commands_sent += 1;
+                Output::Px4(m) => {
+                    let sent = match self.px4.as_mut() {
+                        Some(bridge) => bridge.send(&m),
+                        None => Err(std::io::Error::other("no bridge is open")),
+                    };
+                    match sent {
+                        Ok(()) if matches!(m, ToPx4::Motors(_)) => self.commands_sent += 1,
+                        Ok(()) => {}
+                        Err(e) if !self.px4_error_said => {
+                            tracing::error!(error = %e, "PX4's DDS bridge did not take a message");
+                            self.px4_error_said = true;
                         }
+                        Err(_) => {}
                     }
-                    Some(Err(e)) if !self.px4_error_said => {
-                        tracing::error!(error = %e, "PX4's DDS bridge did not take a message");
-                        self.px4_error_said = true;
-                    }
-                    Some(Err(_)) => {}
-                    None if !self.px4_error_said => {
-                        tracing::error!("a message for PX4's DDS bridge, but no bridge is open");
-                        self.px4_error_said = true;
-                    }
-                    None => {}
-                },
+                }
                 Output::ClearEngagement => {
                     if let Some(f) = self.engagement_file.as_ref() {
                         if let Err(e) = f.clear() {

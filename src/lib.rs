@@ -446,12 +446,6 @@ async fn serve_supervisor<T: link::Transport>(
         ..daemon::LoopConfig::new(l)
     };
     let px4_bridge = px4_bridge(config)?;
-    let loop_config = daemon::LoopConfig {
-        px4_bridge: px4_bridge
-            .is_some()
-            .then_some((l.system_id, u16::from(l.component_id))),
-        ..loop_config
-    };
     let report = daemon::run_loop(
         mav,
         core,

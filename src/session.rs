@@ -72,6 +72,12 @@ pub enum Output {
     Px4(ToPx4),
 }
 
+/// The record of a motor command `c` sent at `now` through `backend`.
+fn command_record(now: VehicleTime, c: &[f32; propguard_core::motors::MOTOR_COUNT], backend: &str) -> Output {
+    let line = serde_json::json!({"t_s": now.as_secs_f64(), "cmd": c, "backend": backend});
+    Output::Record(Topic::MotorCommand, now.as_us(), line)
+}
+
 /// Vehicle time between two writes of the engagement record while engaged (s).
 const SAVE_ENGAGEMENT_EVERY_S: f64 = 0.2;
 
@@ -147,7 +153,7 @@ impl Session {
             params: Default::default(),
             curve_error_said: false,
             engagement_saved: None,
-            px4: config.px4_bridge.map(|source| Px4Edge::new(autopilot, source)),
+            px4: None,
             px4_refusal_said: false,
             config,
         };
@@ -156,6 +162,13 @@ impl Session {
             session.use_motor_curve(curve);
         }
         session
+    }
+
+    /// Take a PX4 over through its DDS bridge, as `source` (our system,
+    /// component): [`Output::Px4`] carries what to publish.
+    pub fn with_px4(mut self, source: (u8, u16)) -> Session {
+        self.px4 = Some(Px4Edge::new(self.autopilot, source));
+        self
     }
 
     /// Read ArduPilot's motor outputs and command its motors through `curve`.
@@ -478,9 +491,7 @@ impl Session {
             match edge.tick(now.as_us(), tick.command.as_ref(), &mut sent) {
                 Ok(true) => {
                     if let (Some(c), true) = (tick.command, self.config.record_all_topics) {
-                        let line =
-                            serde_json::json!({"t_s": now.as_secs_f64(), "cmd": c, "backend": "px4_dds"});
-                        out.push(Output::Record(Topic::MotorCommand, now.as_us(), line));
+                        out.push(command_record(now, &c, "px4_dds"));
                     }
                 }
                 Ok(false) => tick
@@ -500,8 +511,7 @@ impl Session {
             match self.actuator.message(&c, self.autopilot, now.as_us()) {
                 Some(m) => {
                     if self.config.record_all_topics {
-                        let line = serde_json::json!({"t_s": now.as_secs_f64(), "cmd": c, "backend": self.actuator.name()});
-                        out.push(Output::Record(Topic::MotorCommand, now.as_us(), line));
+                        out.push(command_record(now, &c, self.actuator.name()));
                     }
                     out.push(Output::Command(m))
                 }
@@ -610,7 +620,6 @@ mod tests {
             engagement_file: None,
             motor_curve: None,
             record_all_topics: false,
-            px4_bridge: None,
         };
         Session::new(
             core,

@@ -164,7 +164,6 @@ fn loop_config() -> LoopConfig {
         engagement_file: None,
         motor_curve: None,
         record_all_topics: false,
-        px4_bridge: None,
     }
 }
 

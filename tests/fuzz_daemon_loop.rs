@@ -440,7 +440,6 @@ fn target_daemon_loop(cases: u32, random: bool) -> Outcome {
             engagement_file: None,
             motor_curve: None,
             record_all_topics: false,
-            px4_bridge: None,
         };
         let report = rt().block_on(async {
             tokio::time::timeout(

@@ -103,7 +103,6 @@ async fn fly(steps: u32, fight: bool) -> Flight {
         engagement_file: None,
         motor_curve: None,
         record_all_topics: false,
-        px4_bridge: Some((1, 191)),
     };
     let token = CancellationToken::new();
     let stop = token.clone();

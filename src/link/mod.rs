@@ -224,6 +224,12 @@ impl<T: Transport> MavLink<T> {
         self.autopilot
     }
 
+    /// Our own (system, component), as every message we send says.
+    pub fn ours(&self) -> (u8, u8) {
+        // The header's system id was made from a u8 (`MavLink::new`).
+        (self.header.system_id as u8, self.header.component_id)
+    }
+
     /// Send one message (errors are counted and returned).
     pub async fn send(&mut self, message: &MavMessage) -> io::Result<()> {
         let mut bytes = Vec::with_capacity(280);
