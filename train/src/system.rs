@@ -92,6 +92,9 @@ pub struct SystemFlight {
     pub max_error_after_recovery_m: f64,
     /// Vehicle time flown (s): to the end, or to the crash.
     pub flown_s: f64,
+    /// The principal inertias of the last in-flight identification before
+    /// the first loss over the vehicle's, per axis (`None`: none solved yet).
+    pub identified_inertia_scale: Option<[f64; 3]>,
 }
 
 /// What a campaign flies.
@@ -239,6 +242,7 @@ pub fn fly(
         second_idle: false,
         max_error_after_recovery_m: f64::NAN,
         flown_s: 0.0,
+        identified_inertia_scale: None,
     };
     let mut engaged_target: Option<Vector3<f64>> = None;
     let last_loss_s = spec.second_s.unwrap_or(spec.first.0);
@@ -274,6 +278,11 @@ pub fn fly(
         let tick = core.tick(&[status, target, position, outputs, attitude]);
         if let Some(c) = tick.command {
             held = Some((c.map(f64::from), t_s));
+        }
+        if let Some(identified) = tick.identified.as_ref().filter(|_| t_s < spec.first.0) {
+            let truth = spec.vehicle.inertia_kg_m2;
+            out.identified_inertia_scale =
+                Some(std::array::from_fn(|i| identified.inertia_kg_m2[i] / truth[i]));
         }
         for e in &tick.events {
             match e {
@@ -360,6 +369,12 @@ pub struct SystemSummary {
     pub second_latency_s: crate::eval::Spread,
     /// Largest error after recovery over the single-loss survivors (m).
     pub max_error_after_single_loss_m: crate::eval::Spread,
+    /// Flights with an identification solved before the first loss.
+    pub identified_flights: usize,
+    /// Over them: the largest error of an identified principal inertia (|identified / true − 1|).
+    pub identified_inertia_error: crate::eval::Spread,
+    /// Over them: the error of the identified Iyy / Ixx (|identified ratio / true ratio − 1|).
+    pub identified_pitch_over_roll_error: crate::eval::Spread,
     /// Crash rate and false verdicts per flight in bins of each drawn parameter.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub crashes_by_parameter: Vec<crate::vehicle::ParameterBins>,
@@ -414,6 +429,10 @@ pub fn summarize(
         })
         .sum();
     let false_all: usize = flights.iter().map(|f| f.false_verdicts.len()).sum();
+    let identified: Vec<[f64; 3]> = flights
+        .iter()
+        .filter_map(|f| f.identified_inertia_scale)
+        .collect();
     SystemSummary {
         hours_4to3,
         hours_3to2,
@@ -443,6 +462,13 @@ pub fn summarize(
                 .filter(|f| !f.crashed)
                 .map(|f| f.max_error_after_recovery_m),
         ),
+        identified_flights: identified.len(),
+        identified_inertia_error: Spread::of(
+            identified
+                .iter()
+                .map(|s| s.iter().map(|v| (v - 1.0).abs()).fold(0.0, f64::max)),
+        ),
+        identified_pitch_over_roll_error: Spread::of(identified.iter().map(|s| (s[1] / s[0] - 1.0).abs())),
         crashes_by_parameter: crashes,
         false_verdicts_by_parameter: false_by,
     }

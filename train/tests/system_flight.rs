@@ -140,3 +140,44 @@ fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detecto
         "the case no longer tests the protection: {bare:?}"
     );
 }
+
+/// What the identification tells of a vehicle whose pitch inertia exceeds
+/// its roll inertia (the vehicles the three-motor policy loses most often,
+/// docs/envelope.md): after 20 s of flight it has solved, and its Iyy / Ixx
+/// is the vehicle's within 10 %, whatever the common scale it finds.
+#[test]
+fn the_identification_finds_a_pitch_heavy_vehicle_s_inertia_ratio() {
+    let paper = Airframe::paper();
+    let mut pitch_heavy = paper.clone();
+    pitch_heavy.inertia_kg_m2 = [7e-3 * 0.8, 7e-3 * 1.2, 12e-3];
+    let vehicle = VehicleSpec::Fixed {
+        name: "pitch-heavy".into(),
+        airframe: Box::new(pitch_heavy),
+    };
+    let policies = system::policies(policy("policy_3.onnx"), policy("policy_2.onnx"));
+    let plan = system::SystemPlan {
+        flights: 2,
+        double_share: 0.0,
+        first_loss_s: (25.0, 30.0),
+        after_last_loss_s: 1.0,
+        seed: 7501,
+    };
+    let specs = system::specs(&paper, &vehicle, &plan).expect("specs");
+    let flights: Vec<_> = specs
+        .iter()
+        .map(|s| {
+            system::fly(
+                &paper,
+                &ResidualSettings::SHIPPED,
+                &SupervisorParams::default(),
+                s,
+                &policies,
+            )
+            .expect("flight")
+        })
+        .collect();
+    let summary = system::summarize(&paper, &vehicle, &flights);
+    eprintln!("{}", serde_json::to_string(&flights).unwrap());
+    assert_eq!(summary.identified_flights, 2, "{summary:?}");
+    assert!(summary.identified_pitch_over_roll_error.max < 0.1, "{summary:?}");
+}
