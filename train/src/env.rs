@@ -160,6 +160,12 @@ pub struct RecoveryEnv {
     /// the policy is trained for (`None`: every episode flies that airframe).
     /// The control map keeps believing the nominal airframe, as the daemon does.
     pub vehicle_envelope: Option<propguard_core::envelope::Envelope>,
+    /// With a vehicle envelope: the share of training vehicles whose pitch
+    /// inertia is at least their roll inertia (the envelope's own: one
+    /// half). The three-motor vehicles with Iyy > Ixx are the ones lost
+    /// most often (docs/envelope.md); above one half a roll-heavy draw has
+    /// its Ixx and Iyy swapped often enough to reach the share.
+    pub pitch_heavy_share: f64,
     nominal: Airframe,
     vehicle_rng: ChaCha8Rng,
     pending: Vec<[f64; MOTOR_COUNT]>,
@@ -168,6 +174,31 @@ pub struct RecoveryEnv {
     airborne_once: Vec<bool>,
     /// Each vehicle's policy memory (layout v1h), cleared at its episode's start.
     memory: Vec<PolicyMemory>,
+}
+
+/// One training vehicle drawn from `envelope` around `nominal`, with Iyy ≥
+/// Ixx in `pitch_heavy_share` of the draws ([`RecoveryEnv::pitch_heavy_share`]):
+/// a draw on the side the share has too many of has its Ixx and Iyy swapped
+/// with the probability that brings it to the share. No extra random
+/// number at one half (older runs replay exactly), nor at 0 or 1. `None`
+/// if the envelope gives no valid vehicle.
+fn training_vehicle(
+    envelope: &propguard_core::envelope::Envelope,
+    nominal: &Airframe,
+    pitch_heavy_share: f64,
+    rng: &mut ChaCha8Rng,
+) -> Option<Airframe> {
+    let (mut vehicle, _) = envelope.draw(nominal, &mut || rng.gen::<f64>()).ok()?;
+    let [ixx, iyy, _] = vehicle.inertia_kg_m2;
+    let swap = if iyy < ixx {
+        2.0 * pitch_heavy_share - 1.0
+    } else {
+        1.0 - 2.0 * pitch_heavy_share
+    };
+    if swap >= 1.0 || (swap > 0.0 && rng.gen_bool(swap)) {
+        vehicle.inertia_kg_m2.swap(0, 1);
+    }
+    Some(vehicle)
 }
 
 fn truncated_normal(rng: &mut ChaCha8Rng, std: f64) -> f64 {
@@ -292,6 +323,7 @@ impl RecoveryEnv {
             takeoff_fraction: 0.0,
             hover_fraction: 0.0,
             vehicle_envelope: None,
+            pitch_heavy_share: 0.5,
             nominal: airframe.clone(),
             vehicle_rng,
             pending: vec![[0.0; MOTOR_COUNT]; count],
@@ -337,7 +369,7 @@ impl RecoveryEnv {
             let rng = &mut self.vehicle_rng;
             // The envelope was validated when it was set; a draw that fails
             // keeps the vehicle it had, and the nominal airframe is valid.
-            if let Ok((vehicle, _)) = envelope.draw(&self.nominal, &mut || rng.gen::<f64>()) {
+            if let Some(vehicle) = training_vehicle(envelope, &self.nominal, self.pitch_heavy_share, rng) {
                 let _ = self.batch.set_airframe(i, &vehicle);
             }
         }
@@ -495,6 +527,36 @@ mod tests {
         // Every episode at its start, so none is truncated within a test.
         env.steps.fill(0);
         env
+    }
+
+    #[test]
+    fn training_vehicles_are_pitch_heavy_in_the_share_asked_for() {
+        use rand::SeedableRng;
+        let paper = Airframe::paper();
+        let envelope = propguard_core::envelope::Envelope::DESIGN;
+        let share_of = |share: f64| {
+            let mut rng = ChaCha8Rng::seed_from_u64(5);
+            let n = 4000;
+            let heavy = (0..n)
+                .map(|_| training_vehicle(&envelope, &paper, share, &mut rng).unwrap())
+                .filter(|v| v.inertia_kg_m2[1] >= v.inertia_kg_m2[0])
+                .count();
+            heavy as f64 / n as f64
+        };
+        assert_eq!(share_of(1.0), 1.0);
+        assert_eq!(share_of(0.0), 0.0);
+        for share in [0.5, 0.8, 0.3] {
+            let got = share_of(share);
+            assert!((got - share).abs() < 0.03, "asked {share}, drew {got}");
+        }
+        // At one half the draws are the envelope's own, untouched.
+        let mut a = ChaCha8Rng::seed_from_u64(6);
+        let mut b = ChaCha8Rng::seed_from_u64(6);
+        for _ in 0..100 {
+            let drawn = training_vehicle(&envelope, &paper, 0.5, &mut a).unwrap();
+            let plain = envelope.draw(&paper, &mut || b.gen::<f64>()).unwrap().0;
+            assert_eq!(drawn, plain);
+        }
     }
 
     #[test]

@@ -244,6 +244,12 @@ struct PolicyArgs {
     /// fly, not the preset alone.
     #[arg(long)]
     vehicle_envelope: bool,
+    /// With `--vehicle-envelope`: the share (0..=1) of training vehicles
+    /// whose pitch inertia is at least their roll inertia, the three-motor
+    /// vehicles lost most often (default: the envelope's own, one half;
+    /// with `--resume`, changes the checkpoint's from here on).
+    #[arg(long)]
+    pitch_heavy_share: Option<f64>,
     /// Past steps of its own angular velocity and actions the policy is
     /// shown beside the observation (layout v1h; 0 = layout v1, memoryless):
     /// how the body answers its recent actions tells it which vehicle it
@@ -305,6 +311,13 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
         if let Some(share) = args.hover_starts {
             ckpt.config.hover_fraction = episode_share("--hover-starts", share)?;
         }
+        if let Some(share) = args.pitch_heavy_share {
+            ckpt.config.pitch_heavy_share = episode_share("--pitch-heavy-share", share)?;
+        }
+        anyhow::ensure!(
+            ckpt.config.pitch_heavy_share == 0.5 || ckpt.config.vehicle_envelope.is_some(),
+            "--pitch-heavy-share draws from the vehicle envelope: the checkpoint was not trained with one"
+        );
         let mut t = Trainer::resume(&airframe, ckpt)?;
         t.config.total_steps = args.steps;
         t
@@ -326,6 +339,16 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             attitude_error: args.pd_attitude_error,
             vehicle_envelope: args.vehicle_envelope.then(|| airframe.envelope()),
             history_steps: args.history_steps.unwrap_or(0),
+            pitch_heavy_share: match args.pitch_heavy_share {
+                Some(share) => {
+                    anyhow::ensure!(
+                        args.vehicle_envelope,
+                        "--pitch-heavy-share needs --vehicle-envelope"
+                    );
+                    episode_share("--pitch-heavy-share", share)?
+                }
+                None => 0.5,
+            },
             reward,
             ..PpoConfig::default()
         };

@@ -95,6 +95,13 @@ pub struct PpoConfig {
     /// Past steps in the policy's input (layout v1h; 0 = v1, memoryless).
     #[serde(default)]
     pub history_steps: usize,
+    /// Share of envelope vehicles with Iyy ≥ Ixx (see [`RecoveryEnv`]).
+    #[serde(default = "half")]
+    pub pitch_heavy_share: f64,
+}
+
+fn half() -> f64 {
+    0.5
 }
 
 fn default_action_scale_fraction() -> f64 {
@@ -131,6 +138,7 @@ impl Default for PpoConfig {
             attitude_error: propguard_core::control::AttitudeError::RotationVector,
             vehicle_envelope: None,
             history_steps: 0,
+            pitch_heavy_share: 0.5,
         }
     }
 }
@@ -574,6 +582,7 @@ impl Trainer {
             e.validate()?;
         }
         env.vehicle_envelope = config.vehicle_envelope;
+        env.pitch_heavy_share = config.pitch_heavy_share;
         env.set_attitude_error(agent.attitude_error);
         env.set_history_steps(agent.history_steps);
         env.restart_keeping_clocks();
