@@ -80,21 +80,8 @@ mkdir -p "$OUT"
 
 # Expand random:N into fail:MOTOR:HOVER_S runs (deterministic for a SEED).
 RUNS=()
-for run in "$@"; do
-  if [[ $run == random:* ]]; then
-    mapfile -t more < <("$PYTHON" - "${run#random:}" "$SEED" "$HOVER_MIN" "$HOVER_MAX" <<'PY'
-import random, sys
-n, seed, lo, hi = int(sys.argv[1]), int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])
-rng = random.Random(seed)
-for _ in range(n):
-    print(f"fail:{rng.randint(1, 4)}:{rng.uniform(lo, hi):.1f}")
-PY
-)
-    RUNS+=("${more[@]}")
-  else
-    RUNS+=("$run")
-  fi
-done
+expanded=$("$PYTHON" "$REPO/scripts/expand-runs.py" "$SEED" "$HOVER_MIN" "$HOVER_MAX" "$@") # a bad random:N stops the script here
+[[ -n $expanded ]] && mapfile -t RUNS <<<"$expanded"
 [[ ${#RUNS[@]} -gt 0 ]] || RUNS=(healthy:30 fail:1:15 fail:2:15 fail:3:15 fail:4:15)
 
 need_daemon=0
