@@ -13,8 +13,35 @@
 //! no second verdict, PX4 in offboard soon after the verdict (its own log).
 //! Measured numbers: docs/px4.md.
 
+use std::ffi::OsString;
 use std::path::Path;
 use std::process::Command;
+
+/// Run `scripts/px4-sitl.sh RUNS` with this build's daemon and `env`, in an
+/// output folder of its own; it must succeed. Its stdout and JSON lines.
+fn px4_sitl(runs: &[&str], env: &[(&str, OsString)]) -> (String, Vec<serde_json::Value>) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let out = std::env::temp_dir().join(format!("propguard-px4-{}-{}", runs.join("-"), std::process::id()));
+    let run = Command::new(root.join("scripts/px4-sitl.sh"))
+        .args(runs)
+        .envs(env.iter().map(|(k, v)| (k, v)))
+        .env("OUT", &out)
+        .env("PROPGUARD", env!("CARGO_BIN_EXE_propguard"))
+        .output()
+        .expect("run scripts/px4-sitl.sh");
+    let stdout = String::from_utf8_lossy(&run.stdout).into_owned();
+    assert!(
+        run.status.success(),
+        "px4-sitl.sh failed: {}\n{stdout}\n{}",
+        run.status,
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let lines = stdout
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    (stdout, lines)
+}
 
 #[test]
 fn px4_sih_detect_only() {
@@ -26,25 +53,7 @@ fn px4_sih_detect_only() {
         eprintln!("skipped: no build/px4_sitl_default/bin/px4 under PX4_DIR");
         return;
     }
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = std::env::temp_dir().join(format!("propguard-px4-sitl-{}", std::process::id()));
-    let run = Command::new(root.join("scripts/px4-sitl.sh"))
-        .args(["healthy:20", "fail:1:10"])
-        .env("OUT", &out)
-        .env("PROPGUARD", env!("CARGO_BIN_EXE_propguard"))
-        .output()
-        .expect("run scripts/px4-sitl.sh");
-    let stdout = String::from_utf8_lossy(&run.stdout);
-    assert!(
-        run.status.success(),
-        "px4-sitl.sh failed: {}\n{stdout}\n{}",
-        run.status,
-        String::from_utf8_lossy(&run.stderr)
-    );
-    let lines: Vec<serde_json::Value> = stdout
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect();
+    let (stdout, lines) = px4_sitl(&["healthy:20", "fail:1:10"], &[]);
     assert_eq!(lines.len(), 3, "two runs and a summary:\n{stdout}");
     for run in &lines[..2] {
         let rates = &run["onboard_link_rates_hz_during_hover"];
@@ -82,32 +91,18 @@ fn px4_sih_takeover_through_the_dds_bridge() {
         eprintln!("skipped: the daemon has no DDS bridge (cargo test --features px4-dds)");
         return;
     }
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let out = std::env::temp_dir().join(format!("propguard-px4-takeover-{}", std::process::id()));
-    let run = Command::new(root.join("scripts/px4-sitl.sh"))
-        .arg("fail:1:10")
-        .env("PX4_DIR", &px4)
-        .env("AGENT", &agent)
-        .env("OUT", &out)
-        .env("CONTROLLER", "ppo")
-        .env(
-            "DAEMON_ARGS",
-            format!("--models {}", root.join("onnx/px4_sih_quadx").display()),
-        )
-        .env("IDENTIFY_FILE", "")
-        .env("PROPGUARD", env!("CARGO_BIN_EXE_propguard"))
-        .output()
-        .expect("run scripts/px4-sitl.sh");
-    let stdout = String::from_utf8_lossy(&run.stdout);
-    assert!(
-        run.status.success(),
-        "px4-sitl.sh failed: {}\n{stdout}",
-        run.status
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("onnx/px4_sih_quadx");
+    let (_, lines) = px4_sitl(
+        &["fail:1:10"],
+        &[
+            ("PX4_DIR", px4),
+            ("AGENT", agent),
+            ("CONTROLLER", "ppo".into()),
+            ("DAEMON_ARGS", format!("--models {}", models.display()).into()),
+            ("IDENTIFY_FILE", "".into()),
+        ],
     );
-    let flight: serde_json::Value = stdout
-        .lines()
-        .find_map(|l| serde_json::from_str(l).ok())
-        .expect("one flight's line");
+    let flight = lines.first().expect("one flight's line");
     eprintln!("flight: {flight}");
     assert_eq!(flight["detect_correct_motor"], true, "{flight}");
     assert_eq!(
