@@ -25,6 +25,20 @@ fn policy(name: &str) -> TrainedPolicy {
     .expect("metadata")
 }
 
+/// Fly every one of `specs` with the core believing `paper`.
+fn fly_all(
+    specs: &[system::SystemSpec],
+    settings: &ResidualSettings,
+    params: &SupervisorParams,
+    policies: &(dyn Fn() -> propguard_core::policy::Policies + Sync),
+) -> Vec<system::SystemFlight> {
+    let paper = Airframe::paper();
+    specs
+        .iter()
+        .map(|s| system::fly(&paper, settings, params, s, policies).expect("flight"))
+        .collect()
+}
+
 #[test]
 fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
     let paper = Airframe::paper();
@@ -35,19 +49,12 @@ fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
         ..Default::default()
     };
     let specs = system::specs(&paper, &VehicleSpec::Nominal, &plan).expect("specs");
-    let flights: Vec<_> = specs
-        .iter()
-        .map(|s| {
-            system::fly(
-                &paper,
-                &ResidualSettings::SHIPPED,
-                &SupervisorParams::default(),
-                s,
-                &policies,
-            )
-            .expect("flight")
-        })
-        .collect();
+    let flights = fly_all(
+        &specs,
+        &ResidualSettings::SHIPPED,
+        &SupervisorParams::default(),
+        &policies,
+    );
     let summary = system::summarize(&paper, &VehicleSpec::Nominal, &flights);
     eprintln!("{}", serde_json::to_string(&summary).unwrap());
     assert!(
@@ -70,10 +77,7 @@ fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
         controller: propguard_core::supervisor::Controller::ModelBased,
         ..SupervisorParams::default()
     };
-    let flights: Vec<_> = specs
-        .iter()
-        .map(|s| system::fly(&paper, &ResidualSettings::SHIPPED, &model_based, s, &policies).expect("flight"))
-        .collect();
+    let flights = fly_all(&specs, &ResidualSettings::SHIPPED, &model_based, &policies);
     let summary = system::summarize(&paper, &VehicleSpec::Nominal, &flights);
     eprintln!("model-based: {}", serde_json::to_string(&summary).unwrap());
     assert_eq!(summary.false_verdicts, 0, "{summary:?}");
@@ -110,16 +114,11 @@ fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detecto
         ..Default::default()
     };
     let specs = system::specs(&paper, &vehicle, &plan).expect("specs");
-    let fly_all = |settings: &ResidualSettings| {
-        let flights: Vec<_> = specs
-            .iter()
-            .map(|s| {
-                system::fly(&paper, settings, &SupervisorParams::default(), s, &policies).expect("flight")
-            })
-            .collect();
+    let summary_with = |settings: &ResidualSettings| {
+        let flights = fly_all(&specs, settings, &SupervisorParams::default(), &policies);
         system::summarize(&paper, &vehicle, &flights)
     };
-    let shipped = fly_all(&ResidualSettings::SHIPPED);
+    let shipped = summary_with(&ResidualSettings::SHIPPED);
     eprintln!("shipped: {}", serde_json::to_string(&shipped).unwrap());
     assert_eq!(shipped.false_verdicts, 0, "{shipped:?}");
     assert_eq!(
@@ -127,7 +126,7 @@ fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detecto
         (0, 0),
         "{shipped:?}"
     );
-    let bare = fly_all(&ResidualSettings {
+    let bare = summary_with(&ResidualSettings {
         uncertainty: Default::default(),
         ..ResidualSettings::SHIPPED
     });
@@ -163,19 +162,12 @@ fn the_identification_finds_a_pitch_heavy_vehicle_s_inertia_ratio() {
         seed: 7501,
     };
     let specs = system::specs(&paper, &vehicle, &plan).expect("specs");
-    let flights: Vec<_> = specs
-        .iter()
-        .map(|s| {
-            system::fly(
-                &paper,
-                &ResidualSettings::SHIPPED,
-                &SupervisorParams::default(),
-                s,
-                &policies,
-            )
-            .expect("flight")
-        })
-        .collect();
+    let flights = fly_all(
+        &specs,
+        &ResidualSettings::SHIPPED,
+        &SupervisorParams::default(),
+        &policies,
+    );
     let summary = system::summarize(&paper, &vehicle, &flights);
     eprintln!("{}", serde_json::to_string(&flights).unwrap());
     assert_eq!(summary.identified_flights, 2, "{summary:?}");
