@@ -176,6 +176,10 @@ pub struct RecoveryEnv {
     memory: Vec<PolicyMemory>,
 }
 
+/// The envelope's own share of pitch-heavy vehicles (Iyy ≥ Ixx): draws at
+/// this [`RecoveryEnv::pitch_heavy_share`] are left as drawn.
+pub const ENVELOPE_PITCH_HEAVY_SHARE: f64 = 0.5;
+
 /// One training vehicle drawn from `envelope` around `nominal`, with Iyy ≥
 /// Ixx in `pitch_heavy_share` of the draws ([`RecoveryEnv::pitch_heavy_share`]):
 /// a draw on the side the share has too many of has its Ixx and Iyy swapped
@@ -323,7 +327,7 @@ impl RecoveryEnv {
             takeoff_fraction: 0.0,
             hover_fraction: 0.0,
             vehicle_envelope: None,
-            pitch_heavy_share: 0.5,
+            pitch_heavy_share: ENVELOPE_PITCH_HEAVY_SHARE,
             nominal: airframe.clone(),
             vehicle_rng,
             pending: vec![[0.0; MOTOR_COUNT]; count],
@@ -553,7 +557,7 @@ mod tests {
         let mut a = ChaCha8Rng::seed_from_u64(6);
         let mut b = ChaCha8Rng::seed_from_u64(6);
         for _ in 0..100 {
-            let drawn = training_vehicle(&envelope, &paper, 0.5, &mut a).unwrap();
+            let drawn = training_vehicle(&envelope, &paper, ENVELOPE_PITCH_HEAVY_SHARE, &mut a).unwrap();
             let plain = envelope.draw(&paper, &mut || b.gen::<f64>()).unwrap().0;
             assert_eq!(drawn, plain);
         }

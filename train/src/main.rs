@@ -10,6 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use propguard_core::motors::MotorHealth;
 use propguard_core::shown_target::TargetShaping;
 use propguard_core::Airframe;
+use propguard_train::env::ENVELOPE_PITCH_HEAVY_SHARE;
 use propguard_train::plot::{line_plots, Panel, Series};
 mod eval_cli;
 mod system_cli;
@@ -298,6 +299,10 @@ fn episode_share(flag: &str, share: f64) -> anyhow::Result<f64> {
 fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
     let airframe = Airframe::resolve(&args.airframe)?;
     let health = health_from(args.motors, &args.failed)?;
+    let pitch_heavy_share = args
+        .pitch_heavy_share
+        .map(|share| episode_share("--pitch-heavy-share", share))
+        .transpose()?;
     let ckpt_path = checkpoint_path(&args.out);
     let mut trainer = if args.resume {
         let text = std::fs::read_to_string(&ckpt_path)
@@ -311,11 +316,12 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
         if let Some(share) = args.hover_starts {
             ckpt.config.hover_fraction = episode_share("--hover-starts", share)?;
         }
-        if let Some(share) = args.pitch_heavy_share {
-            ckpt.config.pitch_heavy_share = episode_share("--pitch-heavy-share", share)?;
+        if let Some(share) = pitch_heavy_share {
+            ckpt.config.pitch_heavy_share = share;
         }
         anyhow::ensure!(
-            ckpt.config.pitch_heavy_share == 0.5 || ckpt.config.vehicle_envelope.is_some(),
+            ckpt.config.pitch_heavy_share == ENVELOPE_PITCH_HEAVY_SHARE
+                || ckpt.config.vehicle_envelope.is_some(),
             "--pitch-heavy-share draws from the vehicle envelope: the checkpoint was not trained with one"
         );
         let mut t = Trainer::resume(&airframe, ckpt)?;
@@ -339,15 +345,15 @@ fn train_policy(args: &PolicyArgs) -> anyhow::Result<()> {
             attitude_error: args.pd_attitude_error,
             vehicle_envelope: args.vehicle_envelope.then(|| airframe.envelope()),
             history_steps: args.history_steps.unwrap_or(0),
-            pitch_heavy_share: match args.pitch_heavy_share {
+            pitch_heavy_share: match pitch_heavy_share {
                 Some(share) => {
                     anyhow::ensure!(
                         args.vehicle_envelope,
                         "--pitch-heavy-share needs --vehicle-envelope"
                     );
-                    episode_share("--pitch-heavy-share", share)?
+                    share
                 }
-                None => 0.5,
+                None => ENVELOPE_PITCH_HEAVY_SHARE,
             },
             reward,
             ..PpoConfig::default()

@@ -96,12 +96,12 @@ pub struct PpoConfig {
     #[serde(default)]
     pub history_steps: usize,
     /// Share of envelope vehicles with Iyy ≥ Ixx (see [`RecoveryEnv`]).
-    #[serde(default = "half")]
+    #[serde(default = "envelope_pitch_heavy_share")]
     pub pitch_heavy_share: f64,
 }
 
-fn half() -> f64 {
-    0.5
+fn envelope_pitch_heavy_share() -> f64 {
+    crate::env::ENVELOPE_PITCH_HEAVY_SHARE
 }
 
 fn default_action_scale_fraction() -> f64 {
@@ -138,7 +138,7 @@ impl Default for PpoConfig {
             attitude_error: propguard_core::control::AttitudeError::RotationVector,
             vehicle_envelope: None,
             history_steps: 0,
-            pitch_heavy_share: 0.5,
+            pitch_heavy_share: crate::env::ENVELOPE_PITCH_HEAVY_SHARE,
         }
     }
 }
