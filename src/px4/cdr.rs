@@ -25,39 +25,26 @@ pub fn encode<M: Px4Message>(message: &M) -> Vec<u8> {
     body
 }
 
-fn align(body: &mut Vec<u8>, size: usize) {
-    while !body.len().is_multiple_of(size) {
+/// One primitive: aligned to its own size, then its little-endian bytes.
+fn put_primitive<const N: usize>(body: &mut Vec<u8>, bytes: [u8; N]) {
+    while !body.len().is_multiple_of(N) {
         body.push(0);
     }
+    body.extend_from_slice(&bytes);
 }
 
 fn put(body: &mut Vec<u8>, value: &FieldValue) {
     match value {
-        FieldValue::Bool(v) => body.push(u8::from(*v)),
-        FieldValue::U8(v) => body.push(*v),
-        FieldValue::U16(v) => {
-            align(body, 2);
-            body.extend_from_slice(&v.to_le_bytes());
-        }
-        FieldValue::U32(v) => {
-            align(body, 4);
-            body.extend_from_slice(&v.to_le_bytes());
-        }
-        FieldValue::U64(v) => {
-            align(body, 8);
-            body.extend_from_slice(&v.to_le_bytes());
-        }
-        FieldValue::F32(v) => {
-            align(body, 4);
-            body.extend_from_slice(&v.to_le_bytes());
-        }
-        FieldValue::F64(v) => {
-            align(body, 8);
-            body.extend_from_slice(&v.to_le_bytes());
-        }
+        FieldValue::Bool(v) => put_primitive(body, [u8::from(*v)]),
+        FieldValue::U8(v) => put_primitive(body, [*v]),
+        FieldValue::U16(v) => put_primitive(body, v.to_le_bytes()),
+        FieldValue::U32(v) => put_primitive(body, v.to_le_bytes()),
+        FieldValue::U64(v) => put_primitive(body, v.to_le_bytes()),
+        FieldValue::F32(v) => put_primitive(body, v.to_le_bytes()),
+        FieldValue::F64(v) => put_primitive(body, v.to_le_bytes()),
         FieldValue::F32Array(values) => {
             for v in values {
-                put(body, &FieldValue::F32(*v));
+                put_primitive(body, v.to_le_bytes());
             }
         }
     }
