@@ -144,7 +144,7 @@ pub fn build_supervisor(config: &Config) -> Result<Supervisor, RunError> {
                     solve_every_s: config.identify.solve_every_s,
                     until_s: config.identify.until_s,
                 }),
-            uncertainty: detector::ResidualSettings::SHIPPED.uncertainty,
+            ..detector::ResidualSettings::SHIPPED
         };
         let saved = if config.identify.enabled {
             match model_file(config).map(|f| f.load()) {

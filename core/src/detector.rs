@@ -83,6 +83,9 @@ pub struct ResidualSettings {
     pub identify: Option<IdentifySchedule>,
     /// How wrong the model may be besides the gyro noise.
     pub uncertainty: ModelUncertainty,
+    /// Share of the residual a lost motor must explain
+    /// ([`ResidualConfig::min_explained_share`]).
+    pub min_explained_share: f64,
 }
 
 impl ResidualSettings {
@@ -93,6 +96,7 @@ impl ResidualSettings {
         gyro_noise_rad_s: 0.02,
         identify: Some(SHIPPED_IDENTIFY),
         uncertainty: ModelUncertainty::ENVELOPE,
+        min_explained_share: crate::detect::default_min_explained_share(),
     };
 
     /// The detector for `airframe`, starting from `saved` (an earlier
@@ -103,7 +107,11 @@ impl ResidualSettings {
         airframe: &Airframe,
         saved: Option<Identified>,
     ) -> Result<Residual, ResidualSetupError> {
-        let r = Residual::new(airframe, self.gyro_noise_rad_s, self.threshold, self.ticks)?
+        let mut config = ResidualConfig::default();
+        config.debounce.threshold = self.threshold;
+        config.debounce.ticks = self.ticks;
+        config.min_explained_share = self.min_explained_share;
+        let r = Residual::with_model(nominal_model(airframe, self.gyro_noise_rad_s), config)?
             .with_uncertainty(self.uncertainty)?;
         let saved = saved.map(|mut s| {
             s.model.uncertainty = self.uncertainty;

@@ -49,6 +49,10 @@ pub(crate) struct SystemArgs {
     /// (default: as shipped, `ModelUncertainty::ENVELOPE`).
     #[arg(long, value_delimiter = ',')]
     uncertainty: Vec<f64>,
+    /// The share (0..1) of the residual a lost motor must explain (default:
+    /// as shipped, `propguard_core::detect::default_min_explained_share`).
+    #[arg(long)]
+    min_explained_share: Option<f64>,
     /// Also write every flight (JSON lines) and the summary here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -94,6 +98,7 @@ pub(crate) fn eval_system(args: &SystemArgs) -> anyhow::Result<()> {
             [] => shipped.uncertainty,
             _ => anyhow::bail!("--uncertainty takes three numbers: motor_relative,inertia_relative,timing_s"),
         },
+        min_explained_share: args.min_explained_share.unwrap_or(shipped.min_explained_share),
         ..shipped
     };
     settings

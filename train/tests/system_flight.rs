@@ -94,7 +94,8 @@ fn the_shipped_core_flies_single_and_double_losses_on_the_nominal_vehicle() {
 /// 20 % more mass and inertia and a 10 ms command latency, the core believing
 /// `paper`. As shipped it names no healthy motor and keeps every single-loss
 /// vehicle up; judged with the gyro noise alone (the detector before the
-/// model uncertainty) it switches healthy motors off in most flights.
+/// model uncertainty and the explained-share check) it switches healthy
+/// motors off in most flights.
 #[test]
 fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detector() {
     let paper = Airframe::paper();
@@ -128,10 +129,11 @@ fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detecto
     );
     let bare = summary_with(&ResidualSettings {
         uncertainty: Default::default(),
+        min_explained_share: 0.0,
         ..ResidualSettings::SHIPPED
     });
     eprintln!(
-        "without the model uncertainty: {}",
+        "without the model uncertainty and the explained share: {}",
         serde_json::to_string(&bare).unwrap()
     );
     assert!(

@@ -49,7 +49,7 @@ pub use align::{AlignConfig, AlignmentReport, CommandSample, GyroSample};
 pub use debounce::{DebounceConfig, Debouncer};
 pub use identify::{Identified, Identifier, IdentifyConfig, IdentifyError, PriorStd};
 pub use model::{AxisModel, ModelUncertainty, ResidualModel};
-pub use residual::{Evidence, ResidualConfig, ResidualDetector, ResidualInput};
+pub use residual::{default_min_explained_share, Evidence, ResidualConfig, ResidualDetector, ResidualInput};
 pub use verdict::{Fault, Stage, VehicleTime, Verdict};
 pub use window::{FeatureLayout, WindowClassifier, WindowDetector, WindowEvidence, WindowInput};
 

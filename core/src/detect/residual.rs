@@ -15,6 +15,13 @@
 //! residuals (under "healthy" it is χ²(1)-like whatever the thrust, so one
 //! threshold serves every flight condition); the best onset counts. The best-scoring motor is the candidate; its
 //! posterior under equal priors is `e^{J_k/2} / (1 + Σ_j e^{J_j/2})`.
+//! A candidate must also explain the evidence: its score `J_k` is what its
+//! fitted loss removes from the scaled residual energy `Σ r·r` of its best
+//! onset's intervals, and where `J_k / Σ r·r` is below
+//! [`ResidualConfig::min_explained_share`] it is no candidate. A lost
+//! motor leaves a residual along its own signature; a vehicle tumbling out
+//! of the regime the model holds in leaves one the model misses on every
+//! axis, which any hypothesis scores against but none explains.
 //! The [`super::debounce`] rule turns candidates into a verdict.
 //!
 //! Stage 4→3 weighs all four motors. Stage 3→2 removes the first failed
@@ -66,6 +73,19 @@ pub struct ResidualConfig {
     pub warmup_s: f64,
     /// Stream alignment limits.
     pub align: AlignConfig,
+    /// Smallest share (0..1) of the window's scaled residual energy a
+    /// candidate's fitted loss must explain (`J_k / Σ r·r`).
+    #[serde(default = "default_min_explained_share")]
+    pub min_explained_share: f64,
+}
+
+/// The shipped [`ResidualConfig::min_explained_share`] (also where a saved
+/// config has none). Chosen on calibration seed 8101 (docs/envelope.md):
+/// the false verdicts at 3→2 explained 0.41–0.79 of their window, 95 % of
+/// the real losses' intervals over the threshold more than 0.82 (3→2) and
+/// 0.87 (4→3).
+pub const fn default_min_explained_share() -> f64 {
+    0.8
 }
 
 impl Default for ResidualConfig {
@@ -82,6 +102,7 @@ impl Default for ResidualConfig {
             },
             warmup_s: 0.15,
             align: AlignConfig::default(),
+            min_explained_share: default_min_explained_share(),
         }
     }
 }
@@ -98,6 +119,9 @@ pub struct Evidence {
     pub score: f64,
     /// Its fitted lost fraction.
     pub loss_fraction: f64,
+    /// The share of the window's scaled residual energy its fitted loss
+    /// explains (0 if none).
+    pub explained_share: f64,
     /// Score of each motor's hypothesis (0 for motors not weighed).
     pub scores: [f64; MOTOR_COUNT],
     /// Scaled residual of this interval per axis (σ units).
@@ -167,6 +191,9 @@ impl ResidualDetector {
         }
         if !(config.warmup_s.is_finite() && config.warmup_s >= 0.0) {
             return Err(ResidualError::Config("warmup_s"));
+        }
+        if !(0.0..1.0).contains(&config.min_explained_share) {
+            return Err(ResidualError::Config("min_explained_share (0..1)"));
         }
         let aligner = Aligner::new(config.align, model.command_delay_s);
         let debouncer = Debouncer::new(config.debounce);
@@ -333,15 +360,17 @@ impl ResidualDetector {
         let (smin, smax) = (self.config.min_loss_fraction, self.config.max_loss_fraction);
         let mut scores = [0.0; MOTOR_COUNT];
         let mut fractions = [0.0; MOTOR_COUNT];
+        let mut explained = [0.0; MOTOR_COUNT];
         let len = self.window.len();
         for k in working.working() {
-            let (mut a_sum, mut g_sum) = (0.0, 0.0);
+            let (mut a_sum, mut g_sum, mut r_sum) = (0.0, 0.0, 0.0);
             // Newest first: onset j intervals ago, j = 1..filled; keep the best.
             for j in 1..=self.filled {
                 let e = &self.window[(self.next_slot + len - j) % len];
                 for a in 0..3 {
                     a_sum += e.r[a] * e.g[k.index()][a];
                     g_sum += e.g[k.index()][a] * e.g[k.index()][a];
+                    r_sum += e.r[a] * e.r[a];
                 }
                 if g_sum <= 0.0 {
                     continue;
@@ -351,6 +380,8 @@ impl ResidualDetector {
                 if score > scores[k.index()] {
                     scores[k.index()] = score;
                     fractions[k.index()] = a_sum / g_sum;
+                    // The score is what the fit removes from Σ r·r, so ≤ r_sum.
+                    explained[k.index()] = score / r_sum;
                 }
             }
         }
@@ -361,13 +392,15 @@ impl ResidualDetector {
         let candidate = match (self.stage, best) {
             (Stage::ThreeToTwo { first_failed }, Some(k)) if k != first_failed.opposite() => None,
             (_, b) => b,
-        };
+        }
+        .filter(|k| explained[k.index()] >= self.config.min_explained_share);
         let score = candidate.map_or(0.0, |k| scores[k.index()]);
         Some(Evidence {
             t: VehicleTime::from_us(iv.t1_us as u64),
             candidate,
             score,
             loss_fraction: candidate.map_or(0.0, |k| fractions[k.index()]),
+            explained_share: candidate.map_or(0.0, |k| explained[k.index()]),
             scores,
             residual_sigma: entry.r,
         })

@@ -52,6 +52,9 @@ pub(crate) struct Plant {
     pub(crate) gyro_noise_rad_s: f64,
     /// Excitation torque standard deviation (N·m).
     pub(crate) excitation_n_m: f64,
+    /// A torque from outside the motors (N·m, body FRD), from `disturbance_from_s`.
+    pub(crate) disturbance_n_m: [f64; 3],
+    pub(crate) disturbance_from_s: f64,
     /// Command stamps are shifted by this (µs): a misaligned stream.
     pub(crate) command_stamp_offset_us: i64,
     /// Thrust scale per motor (efficiency × loss).
@@ -74,6 +77,8 @@ impl Plant {
             airframe,
             gyro_noise_rad_s: 0.02,
             excitation_n_m: 0.03,
+            disturbance_n_m: [0.0; 3],
+            disturbance_from_s: 0.0,
             command_stamp_offset_us: 0,
             scale: [1.0; MOTOR_COUNT],
             losses: vec![],
@@ -177,6 +182,11 @@ impl Plant {
         let w = self.omega;
         let inertia = a.inertia_kg_m2;
         let mut torque: [f64; 3] = std::array::from_fn(|i| -a.rotational_drag_n_m_s_rad * w[i]);
+        if t >= self.disturbance_from_s {
+            for (axis, d) in torque.iter_mut().zip(self.disturbance_n_m) {
+                *axis += d;
+            }
+        }
         for m in Motor::ALL {
             let b = a.torque_per_thrust(m);
             for axis in 0..3 {

@@ -52,9 +52,11 @@ fn total_loss_of_each_motor_is_named_within_tens_of_milliseconds() {
         }
     }
     // The plant's excitation drives motors between 40 % and 160 % of hover:
-    // a motor lost while at low thrust shows less and takes longer.
+    // a motor lost while at low thrust shows less and takes longer, and
+    // longer still under the explained-share check (the slowest of these
+    // 24: 58 ms without it, 98 ms with the shipped 0.8; medians 31.5 ms).
     let (median, max) = median_max(latencies);
-    assert!(median <= 0.04 && max <= 0.08, "median {median} max {max}");
+    assert!(median <= 0.04 && max <= 0.1, "median {median} max {max}");
 }
 
 #[test]
@@ -172,10 +174,8 @@ fn a_one_tick_misalignment_is_costly_and_the_right_delay_repairs_it() {
         };
     }
     let (median, max) = median_max(repaired);
-    assert!(
-        median <= 0.04 && max <= 0.08,
-        "repaired median {median} max {max}"
-    );
+    // The slowest: 60 ms without the explained-share check, 100 ms with it.
+    assert!(median <= 0.04 && max <= 0.1, "repaired median {median} max {max}");
     assert!(
         misaligned_cost > 0.05,
         "misalignment cost only {misaligned_cost} s over 6 runs"
@@ -292,7 +292,11 @@ fn posterior_is_a_probability() {
 fn intervals_after_a_lost_command_are_bridged_or_not_judged() {
     let fly = |max_command_gap_s: f64, max_bridged_hole_s: f64| {
         let mut plant = Plant::new(Airframe::paper(), 7);
-        let mut config = ResidualConfig::default();
+        let mut config = ResidualConfig {
+            // The scores of the alignment alone, not the explained-share check on top.
+            min_explained_share: 0.0,
+            ..ResidualConfig::default()
+        };
         config.align.max_command_gap_s = max_command_gap_s;
         config.align.max_bridged_hole_s = max_bridged_hole_s;
         let mut det = ResidualDetector::new(nominal(), config, Stage::FourToThree).unwrap();
@@ -377,4 +381,44 @@ fn lost_gyro_samples_raise_no_healthy_score() {
     assert!(report.intervals_skipped_gap > 10, "no gap was made: {report:?}");
     assert!(report.interval_max_s > 0.025, "no long interval: {report:?}");
     assert!(lossy < 1.5 * clean.max(10.0), "{lossy} vs {clean}");
+}
+
+/// A torque from outside the motors about one body axis (a tether, a
+/// knock, a blade strike on the frame) leaves a residual on that axis alone.
+/// Every motor's signature has all three axes, so some motor's hypothesis
+/// scores against it, but none explains it: with the explained-share check
+/// no motor is named; without it the same flight names one.
+#[test]
+fn a_residual_no_motor_explains_names_no_motor() {
+    let plant_with = |roll_n_m: f64| {
+        let mut plant = Plant::new(Airframe::paper(), 11);
+        plant.disturbance_n_m = [roll_n_m, 0.0, 0.0];
+        plant.disturbance_from_s = 5.0;
+        plant
+    };
+    let fly = |roll_n_m: f64, min_explained_share: f64| {
+        let mut plant = plant_with(roll_n_m);
+        let config = ResidualConfig {
+            min_explained_share,
+            ..ResidualConfig::default()
+        };
+        let mut det = ResidualDetector::new(nominal(), config, Stage::FourToThree).unwrap();
+        run(&mut plant, &mut det, 10.0)
+    };
+    let unchecked = fly(0.1, 0.0);
+    assert!(unchecked.is_some(), "the torque no longer tests the check");
+    let checked = fly(0.1, ResidualConfig::default().min_explained_share);
+    assert_eq!(checked, None, "unchecked: {unchecked:?}");
+    // A real loss under the same torque is still named.
+    let mut plant = plant_with(0.1);
+    plant.losses.push(Loss {
+        t_s: 8.0,
+        motor: Motor::M2,
+        scale: 0.0,
+    });
+    let named = run(&mut plant, &mut detector(Stage::FourToThree), 8.5);
+    assert!(
+        named.is_some_and(|(f, t)| f == Fault::MotorLost(Motor::M2) && t >= 8.0),
+        "{named:?}"
+    );
 }
