@@ -10,9 +10,10 @@ mod common;
 #[path = "common/scripted.rs"]
 mod scripted;
 
-use scripted::{decode_all, frame, hover_step, rt, stand_in_core, RawAutopilot, AUTOPILOT};
+use scripted::{
+    decode_all, frame, hover_step, loop_config, rt, spawn_loop, stand_in_core, RawAutopilot, AUTOPILOT,
+};
 
-use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -20,11 +21,11 @@ use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::{MavHeader, MessageData};
 use propguard::autopilot::Autopilot;
 use propguard::config::EngageMode;
-use propguard::daemon::{run_loop, LoopConfig, RunReport};
+use propguard::daemon::{run_loop, LoopConfig};
 use propguard::link::{self, MavLink, SerialTransport, SigningKey, UdpTransport};
 use propguard::notify::Notifier;
 use propguard::protocol;
-use propguard_core::supervisor::{Event, Supervisor};
+use propguard_core::supervisor::Event;
 use propguard_core::Airframe;
 use tokio_util::sync::CancellationToken;
 
@@ -153,58 +154,9 @@ fn over_udp_only_validly_signed_packets_from_the_autopilot_are_heard() {
 
 // ---------------------------------------------------------------- the loop against peers
 
-fn loop_config() -> LoopConfig {
-    LoopConfig {
-        stream_hz: 100.0,
-        reclaim_after: Duration::from_millis(15),
-        link_timeout: Duration::from_millis(500),
-        autopilot: Some(Autopilot::Px4),
-        pwm_range_us: (1000.0, 2000.0),
-        model_file: None,
-        engagement_file: None,
-        motor_curve: None,
-        record_all_topics: false,
-    }
-}
-
-/// Start the loop over UDP to `autopilot`; returns its stop token and result.
-fn spawn_loop(
-    autopilot: SocketAddr,
-    core: Supervisor,
-    key: Option<SigningKey>,
-    notifier: Option<Notifier>,
-) -> (CancellationToken, tokio::task::JoinHandle<RunReport>) {
-    spawn_loop_with(autopilot, core, key, notifier, loop_config())
-}
-
-/// [`spawn_loop`] with its loop settings.
-fn spawn_loop_with(
-    autopilot: SocketAddr,
-    core: Supervisor,
-    key: Option<SigningKey>,
-    notifier: Option<Notifier>,
-    config: LoopConfig,
-) -> (CancellationToken, tokio::task::JoinHandle<RunReport>) {
-    let token = CancellationToken::new();
-    let stop = token.clone();
-    let handle = tokio::spawn(async move {
-        let transport = UdpTransport::connect(autopilot).await.unwrap();
-        let mav =
-            MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(20)).with_signing(key.as_ref());
-        run_loop(
-            mav,
-            core,
-            Box::new(propguard::actuator::SetActuatorControlTarget),
-            None,
-            config,
-            None,
-            notifier,
-            stop,
-        )
-        .await
-        .expect("loop")
-    });
-    (token, handle)
+/// The loop's settings with the autopilot named PX4 (the scripted one speaks PX4's modes).
+fn px4_loop() -> LoopConfig {
+    loop_config(Some(Autopilot::Px4))
 }
 
 /// Overrides the autopilot got while it played `steps` 10 ms steps; `position(step)`
@@ -237,7 +189,14 @@ async fn play(ap: &RawAutopilot, steps: u32, position: impl Fn(u32) -> bool) -> 
 fn stale_telemetry_stops_the_commands_and_strangers_and_garbage_are_ignored() {
     rt().block_on(async {
         let ap = RawAutopilot::bind().await;
-        let (token, handle) = spawn_loop(ap.addr(), stand_in_core(EngageMode::Always), None, None);
+        let (token, handle) = spawn_loop(
+            ap.addr(),
+            stand_in_core(EngageMode::Always),
+            None,
+            None,
+            None,
+            px4_loop(),
+        );
         ap.accept().await;
         // 1 s fresh, 1 s without position (stale after 50 ms), 1 s fresh again.
         let overrides = play(&ap, 300, |step| !(100..200).contains(&step)).await;
@@ -283,11 +242,8 @@ fn stale_telemetry_stops_the_commands_and_strangers_and_garbage_are_ignored() {
 fn an_ardupilot_is_recognized_its_motor_curve_read_and_its_motors_commanded_in_pwm() {
     rt().block_on(async {
         let ap = RawAutopilot::bind().await;
-        let config = LoopConfig {
-            autopilot: None,
-            ..loop_config()
-        };
-        let (token, handle) = spawn_loop_with(ap.addr(), stand_in_core(EngageMode::Always), None, None, config);
+        let config = loop_config(None);
+        let (token, handle) = spawn_loop(ap.addr(), stand_in_core(EngageMode::Always), None, None, None, config);
         ap.accept().await;
         let params: [(&str, f32); 7] = [
             ("MOT_PWM_MIN", 0.0), // 0: the throttle channel's range, RC3_MIN..RC3_MAX
@@ -418,6 +374,8 @@ fn the_loop_says_ready_once_it_hears_the_autopilot_and_pings_the_watchdog() {
             stand_in_core(EngageMode::OnFault),
             None,
             Some(notifier),
+            None,
+            px4_loop(),
         );
         ap.accept().await;
         tokio::time::sleep(Duration::from_millis(550)).await;
@@ -472,7 +430,14 @@ fn signing_against_propguard_sitl() {
         let addr = server.local_addr();
         let report = rt().block_on(async {
             let core = stand_in_core(EngageMode::OnFault);
-            let (token, handle) = spawn_loop(addr, core, Some(SigningKey::from_bytes(KEY)), None);
+            let (token, handle) = spawn_loop(
+                addr,
+                core,
+                Some(SigningKey::from_bytes(KEY)),
+                None,
+                None,
+                px4_loop(),
+            );
             tokio::time::sleep(Duration::from_millis(1800)).await;
             token.cancel();
             handle.await.unwrap()
@@ -669,7 +634,7 @@ fn a_daemon_stalled_longer_than_the_link_timeout_does_not_call_the_link_lost() {
                 core,
                 Box::new(propguard::actuator::SetActuatorControlTarget),
                 None,
-                loop_config(),
+                px4_loop(),
                 None,
                 None,
                 stop,
@@ -706,7 +671,14 @@ fn a_daemon_stalled_longer_than_the_link_timeout_does_not_call_the_link_lost() {
 fn stream_requests_are_repeated_while_no_attitude_arrives() {
     rt().block_on(async {
         let ap = RawAutopilot::bind().await;
-        let (token, handle) = spawn_loop(ap.addr(), stand_in_core(EngageMode::OnFault), None, None);
+        let (token, handle) = spawn_loop(
+            ap.addr(),
+            stand_in_core(EngageMode::OnFault),
+            None,
+            None,
+            None,
+            px4_loop(),
+        );
         ap.accept().await;
         let mut asked_at = Vec::new();
         let start = tokio::time::Instant::now();

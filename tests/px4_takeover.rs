@@ -14,14 +14,12 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use propguard::config::EngageMode;
-use propguard::daemon::{run_loop, LoopConfig, RunReport};
-use propguard::link::{MavLink, UdpTransport};
+use propguard::daemon::RunReport;
 use propguard::px4::bridge::Px4Bridge;
 use propguard::px4::edge::PARAMS;
 use propguard::px4::offboard::ToPx4;
 use propguard_core::supervisor::Event;
-use scripted::{frame, hover_step, rt, stand_in_core, RawAutopilot, AUTOPILOT};
-use tokio_util::sync::CancellationToken;
+use scripted::{frame, hover_step, loop_config, rt, spawn_loop, stand_in_core, RawAutopilot, AUTOPILOT};
 
 /// The DDS participant's place: keeps what it was asked to publish.
 #[derive(Debug, Clone, Default)]
@@ -93,37 +91,14 @@ struct Flight {
 async fn fly(steps: u32, fight: bool) -> Flight {
     let ap = RawAutopilot::bind().await;
     let recorder = Recorder::default();
-    let config = LoopConfig {
-        stream_hz: 100.0,
-        reclaim_after: Duration::from_millis(15),
-        link_timeout: Duration::from_millis(500),
-        autopilot: None,
-        pwm_range_us: (1000.0, 2000.0),
-        model_file: None,
-        engagement_file: None,
-        motor_curve: None,
-        record_all_topics: false,
-    };
-    let token = CancellationToken::new();
-    let stop = token.clone();
-    let (addr, bridge) = (ap.addr(), recorder.clone());
-    let handle = tokio::spawn(async move {
-        let transport = UdpTransport::connect(addr).await.unwrap();
-        let mav = MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(20));
-        let core = stand_in_core(EngageMode::Always);
-        run_loop(
-            mav,
-            core,
-            Box::new(propguard::actuator::SetActuatorControlTarget),
-            Some(Box::new(bridge)),
-            config,
-            None,
-            None,
-            stop,
-        )
-        .await
-        .expect("loop")
-    });
+    let (token, handle) = spawn_loop(
+        ap.addr(),
+        stand_in_core(EngageMode::Always),
+        None,
+        None,
+        Some(Box::new(recorder.clone())),
+        loop_config(None),
+    );
     ap.accept().await;
     let mut f = Flight {
         report: RunReport::default(),

@@ -9,12 +9,18 @@ use std::time::Duration;
 
 use mavlink::dialects::ardupilotmega::{self as dialect, MavMessage};
 use mavlink::{MavHeader, MavlinkReader, MavlinkVersion};
+use propguard::autopilot::Autopilot;
 use propguard::config::{EngageMode, SupervisorConfig};
+use propguard::daemon::{run_loop, LoopConfig, RunReport};
+use propguard::link::{MavLink, SigningKey, UdpTransport};
+use propguard::notify::Notifier;
 use propguard::policy::{Policies, PolicyInfo, PolicyModel};
+use propguard::px4::bridge::Px4Bridge;
 use propguard_core::motors::{Motor, MotorHealth};
 use propguard_core::supervisor::Supervisor;
 use propguard_core::Airframe;
 use tokio::net::UdpSocket;
+use tokio_util::sync::CancellationToken;
 
 pub const AUTOPILOT: MavHeader = MavHeader {
     system_id: 1,
@@ -186,4 +192,55 @@ pub fn hover_step(ms: u32, with_position: bool) -> Vec<MavMessage> {
         }));
     }
     out
+}
+
+/// The loop's settings against a scripted autopilot: 100 Hz streams, the
+/// motors reclaimed 15 ms after an override stops, the link lost after
+/// 500 ms; `autopilot` as the config would name it (`None`: the loop tells
+/// from the HEARTBEAT).
+pub fn loop_config(autopilot: Option<Autopilot>) -> LoopConfig {
+    LoopConfig {
+        stream_hz: 100.0,
+        reclaim_after: Duration::from_millis(15),
+        link_timeout: Duration::from_millis(500),
+        autopilot,
+        pwm_range_us: (1000.0, 2000.0),
+        model_file: None,
+        engagement_file: None,
+        motor_curve: None,
+        record_all_topics: false,
+    }
+}
+
+/// The daemon's loop (`daemon::run_loop`, as `main` runs it) over loopback
+/// UDP to `autopilot`, overriding through MAVLink and, with `bridge`,
+/// publishing to PX4's DDS side there; returns its stop token and result.
+pub fn spawn_loop(
+    autopilot: SocketAddr,
+    core: Supervisor,
+    key: Option<SigningKey>,
+    notifier: Option<Notifier>,
+    bridge: Option<Box<dyn Px4Bridge>>,
+    config: LoopConfig,
+) -> (CancellationToken, tokio::task::JoinHandle<RunReport>) {
+    let token = CancellationToken::new();
+    let stop = token.clone();
+    let handle = tokio::spawn(async move {
+        let transport = UdpTransport::connect(autopilot).await.unwrap();
+        let mav =
+            MavLink::new(transport, (1, 191), (1, 1), Duration::from_millis(20)).with_signing(key.as_ref());
+        run_loop(
+            mav,
+            core,
+            Box::new(propguard::actuator::SetActuatorControlTarget),
+            bridge,
+            config,
+            None,
+            notifier,
+            stop,
+        )
+        .await
+        .expect("loop")
+    });
+    (token, handle)
 }
