@@ -79,6 +79,9 @@ pub struct SystemFlight {
     pub crashed: bool,
     /// Verdicts naming a motor that was not lost then: (t s, motor).
     pub false_verdicts: Vec<(f64, u8)>,
+    /// The vehicle's tilt from level at each of them (deg): a vehicle
+    /// tumbling out of control, or one flying as the model expects.
+    pub false_verdict_tilt_deg: Vec<f64>,
     /// Detection latency of the first loss (s), `None` = missed.
     pub first_latency_s: Option<f64>,
     /// Detection latency of the second loss (s), `None` = missed or none.
@@ -237,6 +240,7 @@ pub fn fly(
         spec: spec.clone(),
         crashed: false,
         false_verdicts: Vec::new(),
+        false_verdict_tilt_deg: Vec::new(),
         first_latency_s: None,
         second_latency_s: None,
         second_idle: false,
@@ -289,6 +293,9 @@ pub fn fly(
                 Event::Fault { motor, .. } => {
                     if sim.health().is_working(*motor) {
                         out.false_verdicts.push((t_s, motor.number()));
+                        let up_world = sim.state().attitude * Vector3::z();
+                        out.false_verdict_tilt_deg
+                            .push(up_world.z.clamp(-1.0, 1.0).acos().to_degrees());
                     } else if *motor == first && out.first_latency_s.is_none() {
                         out.first_latency_s = Some(t_s - spec.first.0).filter(|l| *l <= DETECT_WITHIN_S);
                     } else if let Some(t2) = spec.second_s.filter(|_| *motor == first.opposite()) {

@@ -117,6 +117,14 @@ fn a_heavier_vehicle_with_latency_gets_no_false_verdict_from_the_shipped_detecto
     let specs = system::specs(&paper, &vehicle, &plan).expect("specs");
     let summary_with = |settings: &ResidualSettings| {
         let flights = fly_all(&specs, settings, &SupervisorParams::default(), &policies);
+        for f in &flights {
+            // Each false verdict comes with the tilt it was named at.
+            assert_eq!(f.false_verdict_tilt_deg.len(), f.false_verdicts.len(), "{f:?}");
+            assert!(
+                f.false_verdict_tilt_deg.iter().all(|t| (0.0..=180.0).contains(t)),
+                "{f:?}"
+            );
+        }
         system::summarize(&paper, &vehicle, &flights)
     };
     let shipped = summary_with(&ResidualSettings::SHIPPED);
