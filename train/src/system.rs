@@ -293,9 +293,8 @@ pub fn fly(
                 Event::Fault { motor, .. } => {
                     if sim.health().is_working(*motor) {
                         out.false_verdicts.push((t_s, motor.number()));
-                        let up_world = sim.state().attitude * Vector3::z();
-                        out.false_verdict_tilt_deg
-                            .push(up_world.z.clamp(-1.0, 1.0).acos().to_degrees());
+                        let tilt_rad = propguard_core::frame::tilt_rad(&sim.state().rotation());
+                        out.false_verdict_tilt_deg.push(tilt_rad.to_degrees());
                     } else if *motor == first && out.first_latency_s.is_none() {
                         out.first_latency_s = Some(t_s - spec.first.0).filter(|l| *l <= DETECT_WITHIN_S);
                     } else if let Some(t2) = spec.second_s.filter(|_| *motor == first.opposite()) {
